@@ -1,0 +1,37 @@
+"""Physics layer: material properties and heat terms as pure functions of arrays (no line, no time)."""
+
+from jaxforge.physics.material import (
+    KELVIN,
+    STEFAN_BOLTZMANN,
+    enthalpy,
+    enthalpy_numpy,
+    specific_heat_en1993,
+    temperature,
+    temperature_numpy,
+)
+from jaxforge.physics.heat import (
+    advance_across_curie,
+    coil_knots,
+    convective_loss,
+    cumulative_along_line,
+    efficiency_smooth,
+    per_segment,
+    radiative_loss,
+)
+
+__all__ = [
+    "KELVIN",
+    "STEFAN_BOLTZMANN",
+    "advance_across_curie",
+    "coil_knots",
+    "convective_loss",
+    "cumulative_along_line",
+    "efficiency_smooth",
+    "enthalpy",
+    "enthalpy_numpy",
+    "per_segment",
+    "radiative_loss",
+    "specific_heat_en1993",
+    "temperature",
+    "temperature_numpy",
+]

@@ -1,0 +1,5 @@
+import sys
+
+from jaxforge.twin.cli import main
+
+sys.exit(main())

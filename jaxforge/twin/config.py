@@ -1,0 +1,280 @@
+"""Static configuration and physical parameters of the heating line.
+
+Two kinds of setting, kept apart on purpose:
+
+* :class:`LineConfig` (static, hashable): everything that changes the shapes of the compiled graph:
+  segment count, number of bars, zones and coils, sub-steps, warm-hold turns.  Changing it recompiles.
+* :class:`LineParams` (a pytree of arrays): every physical value.  It can be vmapped over (domain
+  randomisation, grid search, calibration) and changing it never recompiles.
+
+All values are SI (m, s, W, kg) with temperatures in C, as in the paper.  The defaults are the
+calibrated line documented in ``docs/physics.md``; every number there has its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+MW = 1.0e6
+
+#: The paper's warm-hold pattern (paper 4.1): strokes of 64, 60, 60, 64, 64, 60, 60, 64 s in a 540 s hold.
+#: The strokes add up to 496 s; the paper does not say what fills the other 44 s, so the bar rests
+#: there (after the 8th stroke it is back where the hold began).  See docs/physics.md.
+PAPER_HOLD_TURNS = (64.0, 60.0, 60.0, 64.0, 64.0, 60.0, 60.0, 64.0)
+PAPER_HOLD_DURATION = 540.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LineConfig:
+    """Static configuration of the twin: counts and shapes only."""
+
+    n_segments: int = 40
+    """Segments per bar (equal length, uniform temperature each)."""
+    n_bars: int = 1
+    """Bars on the line.  1 is the paper's episode; more gives continuous production, bars end to end."""
+    n_zones: int = 5
+    """Induction zones."""
+    coils_per_zone: int = 4
+    """Coils in each zone."""
+    n_substeps: int = 2
+    """Sub-steps per control period.  Must keep every segment moving at most its own length per sub-step."""
+    n_hold_turns: int = len(PAPER_HOLD_TURNS)
+    """Turns (back or forth strokes) in a warm-hold pattern."""
+
+    def __post_init__(self):
+        for name in ("n_segments", "n_bars", "n_zones", "coils_per_zone", "n_substeps", "n_hold_turns"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"LineConfig.{name} must be an integer >= 1, got {value!r}")
+
+    @property
+    def n_coils(self) -> int:
+        return self.n_zones * self.coils_per_zone
+
+    @property
+    def coil_zone(self) -> np.ndarray:
+        """Zone index (0-based) of every coil."""
+        return np.repeat(np.arange(self.n_zones), self.coils_per_zone)
+
+
+@struct.dataclass
+class LineParams:
+    """Physical parameters of bar, line and movement: a pytree of float arrays (vmappable)."""
+
+    # --- bar ---------------------------------------------------------------------------------------
+    bar_length: jnp.ndarray  # m
+    diameter: jnp.ndarray  # m
+    density: jnp.ndarray  # kg/m^3
+    cp_scale: jnp.ndarray  # multiplies the EN 1993-1-2 specific-heat curve (1 = standard carbon steel)
+    emissivity: jnp.ndarray  # open-air emissivity of the oxidised surface
+    # --- line --------------------------------------------------------------------------------------
+    line_length: jnp.ndarray  # m, from the entry (x = 0) to the shear
+    coil_start: jnp.ndarray  # (n_coils,) m
+    coil_end: jnp.ndarray  # (n_coils,) m
+    liner_emissivity: jnp.ndarray  # effective emissivity of the bar inside a refractory-lined coil
+    ambient_temperature: jnp.ndarray  # C
+    convection_coefficient: jnp.ndarray  # W/m^2/K^n (1.86)
+    convection_exponent: jnp.ndarray  # n (1.33)
+    efficiency_below_curie: jnp.ndarray  # k below the Curie point
+    efficiency_above_curie: jnp.ndarray  # k above the Curie point
+    curie_temperature: jnp.ndarray  # C
+    curie_width: jnp.ndarray  # C; 0 = sharp switch (integrated exactly), > 0 = logistic transition
+    zone_max_power: jnp.ndarray  # (n_zones,) W; requested powers are clipped to [0, this]
+    # --- movement and time -------------------------------------------------------------------------
+    line_speed: jnp.ndarray  # m/s, forward roller speed in normal production
+    hold_speed: jnp.ndarray  # m/s, speed of the back-and-forth strokes in warm holding
+    hold_turns: jnp.ndarray  # (n_hold_turns,) s, duration of each stroke; the first goes backwards
+    hold_start: jnp.ndarray  # s, time at which warm holding starts by itself (inf: never)
+    hold_duration: jnp.ndarray  # s, length of the warm hold (>= the strokes; the bar rests after them)
+    bar_gap: jnp.ndarray  # m, gap between consecutive bars in continuous production
+    control_period: jnp.ndarray  # s, duration of one `step`
+
+    # Derived quantities (pure functions of the fields, usable under vmap).
+    @property
+    def cross_section(self):
+        return math.pi * self.diameter**2 / 4.0
+
+    @property
+    def mass_per_metre(self):
+        return self.density * self.cross_section
+
+    @property
+    def bar_mass(self):
+        return self.mass_per_metre * self.bar_length
+
+
+
+def zone_layout(
+    coil_lengths: Sequence[float],
+    coil_gaps: Sequence[float],
+    zone_gaps: Sequence[float],
+    entry: float,
+    coils_per_zone: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Coil start and end positions (m) from per-zone coil lengths and gaps.
+
+    ``coil_lengths[z]`` is the length of each coil of zone ``z``, ``coil_gaps[z]`` the gap between its
+    coils (where the pyrometers sit), ``zone_gaps[z]`` the gap between zone ``z`` and zone ``z + 1``,
+    ``entry`` the distance from the line entry to the first coil.
+    """
+    starts, ends = [], []
+    x = float(entry)
+    for z, (length, gap) in enumerate(zip(coil_lengths, coil_gaps)):
+        for c in range(coils_per_zone):
+            starts.append(x)
+            ends.append(x + length)
+            x += length + (gap if c < coils_per_zone - 1 else 0.0)
+        if z < len(coil_lengths) - 1:
+            x += zone_gaps[z]
+    return np.asarray(starts), np.asarray(ends)
+
+
+#: Default layout (m): see docs/physics.md for the calibration.
+DEFAULT_COIL_LENGTHS = (1.4, 3.0, 0.45, 0.45, 0.45)
+DEFAULT_COIL_GAPS = (0.1, 0.1, 0.1, 0.1, 0.1)
+DEFAULT_ZONE_GAPS = (0.2, 0.2, 0.2, 0.2)
+DEFAULT_LINE_LENGTH = 30.0
+#: Distance from the last coil's end to the shear.
+DEFAULT_EXIT_GAP = 0.2
+#: Zone powers of the training setup (paper 4.1), W: zone 1 = 2 MW, zone 2 = 4.2 MW, zones 3-5 controlled.
+DEFAULT_ZONE_POWER = (2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW)
+DEFAULT_ZONE_MAX_POWER = (2.0 * MW, 5.0 * MW, 0.4 * MW, 0.4 * MW, 0.4 * MW)
+
+
+def default_params(config: LineConfig = LineConfig(), **overrides) -> LineParams:
+    """The calibrated default line (docs/physics.md), with any field overridden by keyword.
+
+    The result is validated (see :func:`validate_params`).
+    """
+    if (config.n_zones, config.coils_per_zone) == (5, 4):
+        start, end = zone_layout(DEFAULT_COIL_LENGTHS, DEFAULT_COIL_GAPS, DEFAULT_ZONE_GAPS, 0.0)
+        entry = DEFAULT_LINE_LENGTH - DEFAULT_EXIT_GAP - end[-1]
+        start, end = start + entry, end + entry
+        zone_max = DEFAULT_ZONE_MAX_POWER
+    else:
+        # A generic evenly spaced layout for other zone counts (used by tests and experiments).
+        pitch = 27.0 / config.n_coils
+        start = 1.0 + pitch * np.arange(config.n_coils)
+        end = start + 0.85 * pitch
+        zone_max = (0.4 * MW,) * config.n_zones
+    if config.n_hold_turns == len(PAPER_HOLD_TURNS):
+        turns = PAPER_HOLD_TURNS
+    else:
+        turns = (540.0 / config.n_hold_turns,) * config.n_hold_turns
+    values = dict(
+        bar_length=4.0,
+        diameter=0.13,
+        density=7850.0,
+        cp_scale=1.0,
+        emissivity=0.8,
+        line_length=DEFAULT_LINE_LENGTH,
+        coil_start=start,
+        coil_end=end,
+        liner_emissivity=0.1,
+        ambient_temperature=20.0,
+        convection_coefficient=1.86,
+        convection_exponent=1.33,
+        efficiency_below_curie=0.9,
+        efficiency_above_curie=0.28,
+        curie_temperature=770.0,
+        curie_width=0.0,
+        zone_max_power=zone_max,
+        line_speed=0.04,
+        hold_speed=0.04,
+        hold_turns=turns,
+        hold_start=math.inf,
+        hold_duration=PAPER_HOLD_DURATION,
+        bar_gap=0.5,
+        control_period=5.0,
+    )
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise ValueError(f"unknown LineParams field(s): {sorted(unknown)}; known: {sorted(values)}")
+    values.update(overrides)
+    # Validate the plain numpy values first: a bad configuration fails before JAX compiles anything.
+    validate_params(LineParams(**{k: np.asarray(v, dtype=np.float64) for k, v in values.items()}), config)
+    return LineParams(**{k: jnp.asarray(v, dtype=jnp.result_type(float)) for k, v in values.items()})
+
+
+def _values(params: LineParams, name: str) -> np.ndarray:
+    return np.asarray(getattr(params, name), dtype=np.float64)
+
+
+def validate_params(params: LineParams, config: LineConfig) -> None:
+    """Raise ``ValueError`` naming the field and its allowed range if ``params`` is not a valid line.
+
+    Works on concrete values (call it before jit); a batch of parameters (leading vmap axes) is
+    checked element by element.  Never call it on tracers.
+    """
+
+    def fail(name, allowed, value):
+        raise ValueError(f"LineParams.{name} must be {allowed}, got {value}")
+
+    def check(name, predicate, allowed):
+        v = _values(params, name)
+        if not np.all(np.isfinite(v)):
+            fail(name, f"finite and {allowed}", v)
+        if not np.all(predicate(v)):
+            fail(name, allowed, v)
+
+    positive = lambda v: v > 0  # noqa: E731
+    for name in ("bar_length", "diameter", "density", "cp_scale", "line_length", "control_period", "line_speed"):
+        check(name, positive, "> 0")
+    for name in ("hold_speed", "bar_gap", "convection_coefficient", "curie_width"):
+        check(name, lambda v: v >= 0, ">= 0")
+    check("convection_exponent", lambda v: (v >= 1) & (v <= 2), "in [1, 2]")
+    for name in ("emissivity", "liner_emissivity", "efficiency_below_curie", "efficiency_above_curie"):
+        check(name, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    check("ambient_temperature", lambda v: (v >= -50) & (v <= 100), "in [-50, 100] C")
+    check("curie_temperature", lambda v: (v >= 500) & (v <= 1000), "in [500, 1000] C")
+    check("hold_turns", lambda v: v >= 0, ">= 0 s each")
+    check("hold_duration", lambda v: v >= 0, ">= 0 s")
+    if np.any(_values(params, "hold_turns").sum(-1) > _values(params, "hold_duration") * (1 + 1e-6)):
+        fail("hold_turns", f"strokes adding up to <= hold_duration ({_values(params, 'hold_duration')} s)",
+             _values(params, "hold_turns"))
+    hold_start = _values(params, "hold_start")
+    if np.any(np.isnan(hold_start)) or np.any(hold_start < 0):
+        fail("hold_start", ">= 0 s (inf for no warm hold)", hold_start)
+
+    start, end = _values(params, "coil_start"), _values(params, "coil_end")
+    if start.shape[-1] != config.n_coils or end.shape[-1] != config.n_coils:
+        raise ValueError(
+            f"LineParams.coil_start/coil_end must have {config.n_coils} entries "
+            f"({config.n_zones} zones x {config.coils_per_zone} coils), got {start.shape[-1]}/{end.shape[-1]}"
+        )
+    check("coil_start", lambda v: v >= 0, ">= 0 m (coils inside the line)")
+    check("coil_end", lambda v: v > start, "> coil_start (positive coil lengths)")
+    if np.any(start[..., 1:] < end[..., :-1]):
+        fail("coil_start", "sorted along the line with no overlap (coil_start[j+1] >= coil_end[j])", start)
+    line_length = _values(params, "line_length")
+    if np.any(end[..., -1] > line_length):
+        fail("coil_end", f"<= line_length ({line_length} m): coils past the line end", end)
+    bar_length = _values(params, "bar_length")
+    if np.any(bar_length >= line_length):
+        fail("bar_length", f"< line_length ({line_length} m)", bar_length)
+    zone_max = _values(params, "zone_max_power")
+    if zone_max.shape[-1] != config.n_zones:
+        raise ValueError(f"LineParams.zone_max_power must have {config.n_zones} entries, got {zone_max.shape[-1]}")
+    check("zone_max_power", lambda v: v >= 0, ">= 0 W")
+    if _values(params, "hold_turns").shape[-1] != config.n_hold_turns:
+        raise ValueError(
+            f"LineParams.hold_turns must have {config.n_hold_turns} entries (LineConfig.n_hold_turns), "
+            f"got {_values(params, 'hold_turns').shape[-1]}"
+        )
+    # Sub-stepping: a segment never moves more than its own length in one sub-step.
+    dx = bar_length / config.n_segments
+    speed = np.maximum(_values(params, "line_speed"), _values(params, "hold_speed"))
+    travel = speed * _values(params, "control_period") / config.n_substeps
+    if np.any(travel > dx * (1 + 1e-6)):
+        raise ValueError(
+            f"LineParams.control_period must be <= n_substeps * segment_length / speed "
+            f"= {np.min(config.n_substeps * dx / speed):.4g} s (a segment would move {np.max(travel):.4g} m "
+            f"per sub-step, more than its length {np.min(dx):.4g} m); raise LineConfig.n_substeps or shorten "
+            f"the control period"
+        )

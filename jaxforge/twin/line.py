@@ -1,0 +1,329 @@
+"""The digital twin of the heating line: state, the pure scan step, and whole-schedule simulation.
+
+``HeatingLine(config)`` is stateless (like a gymnax environment): it holds only the static
+:class:`LineConfig`.  Everything that changes lives in :class:`LineState`; every physical value in
+:class:`LineParams`.  ``step`` and ``simulate`` are pure and work unchanged under ``jit`` and ``vmap``.
+
+Model (paper 3.3-3.4, with the fixes of docs/physics.md): a 1-D bar of equal segments with uniform
+temperature and no conduction between them.  Coil power reaches a segment by overlap; the coil-bar
+efficiency switches at the Curie point of the segment; free convection and grey radiation cool every
+segment, with a reduced effective emissivity inside the refractory-lined coils.  The enthalpy is
+stepped, and ``T(h)`` read back from the EN 1993-1-2 table.
+
+This module must not know about rewards, observations or agents (that is the env layer).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxforge.physics import (
+    advance_across_curie,
+    coil_knots,
+    convective_loss,
+    efficiency_smooth,
+    enthalpy,
+    per_segment,
+    radiative_loss,
+    temperature,
+)
+from jaxforge.twin.config import LineConfig, LineParams, default_params, validate_params
+
+#: Movement modes of the movement manager.
+NORMAL, WARM_HOLD, STOPPED = 0, 1, 2
+MODE_NAMES = {NORMAL: "normal", WARM_HOLD: "warm hold", STOPPED: "stopped"}
+
+
+@struct.dataclass
+class EnergyAccount:
+    """Energy (J) integrated since the initial state, over the bar segments still in the line."""
+
+    electrical: jnp.ndarray  # coil power falling on the bar's footprint (what the converters deliver to it)
+    absorbed: jnp.ndarray  # k * electrical: heat induced in the bar
+    convection: jnp.ndarray  # lost by free convection
+    radiation: jnp.ndarray  # lost by radiation
+
+
+@struct.dataclass
+class LineState:
+    """Everything that changes along an episode.  Shapes: (n_bars,) and (n_bars, n_segments)."""
+
+    time: jnp.ndarray  # s since the start
+    mode: jnp.ndarray  # int32: NORMAL, WARM_HOLD or STOPPED
+    mode_time: jnp.ndarray  # s in the current mode
+    hold_done: jnp.ndarray  # bool: the automatic warm hold (params.hold_start) has happened
+    tail: jnp.ndarray  # (n_bars,) m, position of each bar's tail (rear end); head = tail + bar_length
+    enthalpy: jnp.ndarray  # (n_bars, n_segments) J/kg relative to 0 C
+    max_temperature: jnp.ndarray  # (n_bars, n_segments) C, highest temperature each segment reached
+    exit_temperature: jnp.ndarray  # (n_bars, n_segments) C, temperature at the shear (valid where sheared)
+    sheared: jnp.ndarray  # (n_bars, n_segments) bool: the piece has passed the shear and left the line
+    peak_temperature: jnp.ndarray  # C, highest temperature of any element so far
+    peak_position: jnp.ndarray  # m, where that peak occurred
+    initial_heat: jnp.ndarray  # J, enthalpy content of all segments at the initial state
+    energy: EnergyAccount
+    power_faults: jnp.ndarray  # int32, number of zone-power requests that were NaN or out of range
+
+
+class StepRecord(NamedTuple):
+    """What one control step reports (the rows of the history returned by ``simulate``)."""
+
+    time: jnp.ndarray  # s, at the end of the step
+    mode: jnp.ndarray  # mode at the end of the step
+    tail: jnp.ndarray  # (n_bars,) m
+    temperature: jnp.ndarray  # (n_bars, n_segments) C
+    zone_power: jnp.ndarray  # (n_zones,) W actually applied (after clipping)
+    power_fault: jnp.ndarray  # (n_zones,) bool, the request was NaN or outside [0, zone_max_power]
+
+
+def sanitize_zone_powers(zone_powers, zone_max_power):
+    """Documented handling of zone-power requests: NaN -> 0, then clipped to [0, zone_max_power].
+
+    Returns ``(applied, fault)``; ``fault`` marks every request that was NaN or out of range, so
+    callers can report it.  Bad requests never reach the temperatures.
+    """
+    zone_powers = jnp.asarray(zone_powers, dtype=zone_max_power.dtype)
+    nan = jnp.isnan(zone_powers)
+    fault = nan | (zone_powers < 0) | (zone_powers > zone_max_power)
+    applied = jnp.clip(jnp.where(nan, 0.0, zone_powers), 0.0, zone_max_power)
+    return applied, fault
+
+
+def warm_hold_travel(params: LineParams, mode_time):
+    """Displacement (m) of the bar after ``mode_time`` s of warm holding (exact, piecewise linear).
+
+    Strokes alternate direction, the first one backwards (into the coils, away from the shear).
+    After the last stroke the bar stands still.
+    """
+    turns = params.hold_turns
+    ends = jnp.cumsum(turns)
+    starts = ends - turns
+    direction = jnp.where(jnp.arange(turns.shape[-1]) % 2 == 0, -1.0, 1.0)
+    moved = jnp.clip(mode_time - starts, 0.0, turns)
+    return params.hold_speed * jnp.sum(direction * moved)
+
+
+class HeatingLine:
+    """The twin of the induction heating line for a given static configuration."""
+
+    def __init__(self, config: LineConfig = LineConfig()):
+        self.config = config
+        self._coil_zone = config.coil_zone  # numpy: static, never traced
+
+    # ----------------------------------------------------------------------------------------- setup
+    def default_params(self, **overrides) -> LineParams:
+        return default_params(self.config, **overrides)
+
+    def validate(self, params: LineParams) -> None:
+        validate_params(params, self.config)
+
+    def segment_length(self, params: LineParams):
+        return params.bar_length / self.config.n_segments
+
+    def segment_centres(self, params: LineParams, tail):
+        """(n_bars, n_segments) positions of the segment centres for bar tails ``tail`` (n_bars,)."""
+        dx = self.segment_length(params)
+        offsets = (jnp.arange(self.config.n_segments) + 0.5) * dx
+        return tail[..., :, None] + offsets
+
+    def pyrometer_positions(self, params: LineParams):
+        """One pyrometer after every coil: midway to the next coil, the last midway to the shear."""
+        next_start = jnp.concatenate([params.coil_start[1:], params.line_length[None]])
+        return 0.5 * (params.coil_end + next_start)
+
+    def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0) -> LineState:
+        """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.
+
+        The first bar's head is at ``head_position`` (0 = at the line entry); the following bars queue
+        behind it, ``params.bar_gap`` apart (continuous production).
+        """
+        cfg = self.config
+        dtype = params.bar_length.dtype
+        if temperature_c is None:
+            temperature_c = params.ambient_temperature
+        t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), (cfg.n_bars, cfg.n_segments))
+        pitch = params.bar_length + params.bar_gap
+        tail = head_position - params.bar_length - pitch * jnp.arange(cfg.n_bars, dtype=dtype)
+        h0 = enthalpy(t0, params.cp_scale)
+        segment_mass = params.mass_per_metre * self.segment_length(params)
+        zero = jnp.zeros((), dtype)
+        return LineState(
+            time=zero,
+            mode=jnp.asarray(NORMAL, jnp.int32),
+            mode_time=zero,
+            hold_done=jnp.asarray(False),
+            tail=tail,
+            enthalpy=h0,
+            max_temperature=t0,
+            exit_temperature=jnp.full_like(t0, jnp.nan),
+            sheared=jnp.zeros(t0.shape, bool),
+            peak_temperature=jnp.max(t0),
+            peak_position=zero + head_position,
+            initial_heat=jnp.sum(h0) * segment_mass,
+            energy=EnergyAccount(zero, zero, zero, zero),
+            power_faults=jnp.asarray(0, jnp.int32),
+        )
+
+    # ------------------------------------------------------------------------------------- dynamics
+    def temperature(self, params: LineParams, state: LineState):
+        """(n_bars, n_segments) segment temperatures, C."""
+        return temperature(state.enthalpy, params.cp_scale)
+
+    def coil_powers(self, params: LineParams, zone_power):
+        """Power of every coil (W): each zone's power shared among its coils in proportion to length."""
+        length = params.coil_end - params.coil_start
+        zone_length = jax.ops.segment_sum(length, self._coil_zone, num_segments=self.config.n_zones)
+        return zone_power[self._coil_zone] * length / zone_length[self._coil_zone]
+
+    def _displacement(self, params, mode, mode_time, dt):
+        hold = warm_hold_travel(params, mode_time + dt) - warm_hold_travel(params, mode_time)
+        return jnp.select([mode == NORMAL, mode == WARM_HOLD], [params.line_speed * dt, hold], 0.0)
+
+    def _substep(self, params: LineParams, state: LineState, zone_power, dt):
+        cfg = self.config
+        # Movement manager: automatic warm hold at params.hold_start, automatic restart at its end.
+        enter_hold = (state.mode == NORMAL) & ~state.hold_done & (state.time >= params.hold_start)
+        leave_hold = (state.mode == WARM_HOLD) & (state.mode_time >= params.hold_duration)
+        mode = jnp.where(enter_hold, WARM_HOLD, jnp.where(leave_hold, NORMAL, state.mode))
+        mode_time = jnp.where(enter_hold | leave_hold, 0.0, state.mode_time)
+        hold_done = state.hold_done | enter_hold
+
+        move = self._displacement(params, mode, mode_time, dt)
+        tail_new = state.tail + move
+        # Overlap with the coils at the mid-step position: exact while the overlap is linear in the
+        # position, i.e. whenever a segment does not pass a coil edge within the sub-step.
+        dx = self.segment_length(params)
+        edges = (state.tail + 0.5 * move)[:, None] + dx * jnp.arange(cfg.n_segments + 1)
+        power = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, self.coil_powers(params, zone_power)))
+        length = params.coil_end - params.coil_start
+        inside = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, length)) / dx
+
+        active = ~state.sheared
+        power = jnp.where(active, power, 0.0)
+        t_now = temperature(state.enthalpy, params.cp_scale)
+        area = math.pi * params.diameter * dx
+        mass = params.mass_per_metre * dx
+        eps = params.emissivity * (1.0 - inside) + params.liner_emissivity * inside
+        conv = convective_loss(
+            t_now, params.ambient_temperature, area, params.convection_coefficient, params.convection_exponent
+        )
+        rad = radiative_loss(t_now, params.ambient_temperature, area, eps)
+        loss = conv + rad
+
+        k_b, k_a = params.efficiency_below_curie, params.efficiency_above_curie
+        h_curie = enthalpy(params.curie_temperature, params.cp_scale)
+        h_sharp, t_below, t_above, t_held = advance_across_curie(
+            state.enthalpy, h_curie, (k_b * power - loss) / mass, (k_a * power - loss) / mass, dt
+        )
+        absorbed_sharp = power * (k_b * t_below + k_a * t_above) + loss * t_held
+        k_smooth = efficiency_smooth(t_now, k_b, k_a, params.curie_temperature, params.curie_width)
+        smooth = params.curie_width > 0
+        h_new = jnp.where(smooth, state.enthalpy + (k_smooth * power - loss) * dt / mass, h_sharp)
+        absorbed = jnp.where(smooth, k_smooth * power * dt, absorbed_sharp)
+        h_new = jnp.where(active, h_new, state.enthalpy)
+        t_new = temperature(h_new, params.cp_scale)
+
+        # The shear: a piece is cut when its centre passes the line end; its temperature there is
+        # interpolated within the sub-step.  Cut pieces leave the line and are no longer simulated.
+        centre_old = self.segment_centres(params, state.tail)
+        centre_new = self.segment_centres(params, tail_new)
+        cut = active & (centre_new >= params.line_length)
+        span = jnp.where(cut, centre_new - centre_old, 1.0)
+        frac = jnp.clip((params.line_length - centre_old) / span, 0.0, 1.0)
+        t_cut = t_now + frac * (t_new - t_now)
+        t_seen = jnp.where(cut, t_cut, t_new)
+        exit_temperature = jnp.where(cut, t_cut, state.exit_temperature)
+        max_temperature = jnp.where(active, jnp.maximum(state.max_temperature, t_seen), state.max_temperature)
+
+        flat = jnp.where(active, t_seen, -jnp.inf).reshape(-1)
+        i_peak = jnp.argmax(flat)
+        is_new_peak = flat[i_peak] > state.peak_temperature
+        centre_peak = jnp.where(cut, params.line_length, centre_new).reshape(-1)[i_peak]
+
+        active_f = active.astype(power.dtype)
+        energy = EnergyAccount(
+            electrical=state.energy.electrical + jnp.sum(power) * dt,
+            absorbed=state.energy.absorbed + jnp.sum(absorbed * active_f),
+            convection=state.energy.convection + jnp.sum(conv * active_f) * dt,
+            radiation=state.energy.radiation + jnp.sum(rad * active_f) * dt,
+        )
+        return state.replace(
+            time=state.time + dt,
+            mode=mode,
+            mode_time=mode_time + dt,
+            hold_done=hold_done,
+            tail=tail_new,
+            enthalpy=h_new,
+            max_temperature=max_temperature,
+            exit_temperature=exit_temperature,
+            sheared=state.sheared | cut,
+            peak_temperature=jnp.where(is_new_peak, flat[i_peak], state.peak_temperature),
+            peak_position=jnp.where(is_new_peak, centre_peak, state.peak_position),
+            energy=energy,
+        )
+
+    def step(self, params: LineParams, state: LineState, zone_powers) -> tuple[LineState, StepRecord]:
+        """Advance one control period with the requested zone powers (W, shape (n_zones,)).
+
+        Requests are sanitised as documented in :func:`sanitize_zone_powers`: NaN counts as 0, values
+        are clipped to ``[0, params.zone_max_power]``, and every bad request is counted in
+        ``state.power_faults`` and flagged in the record.  Pure and scan-able.
+        """
+        applied, fault = sanitize_zone_powers(zone_powers, params.zone_max_power)
+        dt = params.control_period / self.config.n_substeps
+
+        def body(s, _):
+            return self._substep(params, s, applied, dt), None
+
+        state, _ = jax.lax.scan(body, state, None, length=self.config.n_substeps, unroll=True)
+        state = state.replace(power_faults=state.power_faults + jnp.sum(fault).astype(jnp.int32))
+        record = StepRecord(
+            time=state.time,
+            mode=state.mode,
+            tail=state.tail,
+            temperature=self.temperature(params, state),
+            zone_power=applied,
+            power_fault=fault,
+        )
+        return state, record
+
+    def simulate(self, params: LineParams, state: LineState, power_schedule) -> tuple[LineState, StepRecord]:
+        """Run a whole schedule of zone powers (n_steps, n_zones) W with ``lax.scan``.
+
+        Returns the final state and the history (a :class:`StepRecord` with a leading time axis).
+        """
+        return jax.lax.scan(lambda s, p: self.step(params, s, p), state, power_schedule)
+
+    # ------------------------------------------------------------------------------------- analysis
+    def heat_content(self, params: LineParams, state: LineState):
+        """Enthalpy content (J) of every segment of every bar, relative to 0 C."""
+        return jnp.sum(state.enthalpy) * params.mass_per_metre * self.segment_length(params)
+
+    def energy_balance_residual(self, params: LineParams, state: LineState):
+        """(change of heat content - (absorbed - lost)) / absorbed: 0 for a conservative integration."""
+        e = state.energy
+        change = self.heat_content(params, state) - state.initial_heat
+        return (change - (e.absorbed - e.convection - e.radiation)) / jnp.maximum(e.absorbed, 1e-30)
+
+    def bar_done(self, state: LineState):
+        """True when every piece of every bar has passed the shear."""
+        return jnp.all(state.sheared)
+
+    def steps_to_clear(self, params: LineParams, head_position=0.0) -> int:
+        """Control steps for the last bar's tail to pass the shear at line speed (concrete params)."""
+        pitch = float(params.bar_length + params.bar_gap)
+        distance = float(params.line_length) - head_position + float(params.bar_length) + pitch * (
+            self.config.n_bars - 1
+        )
+        return int(np.ceil(distance / (float(params.line_speed) * float(params.control_period)))) + 1
+
+
+def constant_schedule(zone_power, n_steps: int):
+    """A schedule holding the zone powers (W) constant for ``n_steps`` control steps."""
+    zone_power = jnp.asarray(zone_power, dtype=jnp.result_type(float))
+    return jnp.broadcast_to(zone_power, (n_steps,) + zone_power.shape)

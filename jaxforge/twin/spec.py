@@ -1,0 +1,33 @@
+"""The process specification the line is judged by (paper 3.1 and 4.1), in C."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class ProcessSpec:
+    """Temperature windows for the pieces at the shear and the limit for every element at any time."""
+
+    desired_low: float = 1060.0
+    desired_high: float = 1080.0
+    required_low: float = 1010.0
+    required_high: float = 1090.0
+    max_temperature: float = 1100.0
+    target: float = 1070.0
+
+    def fractions(self, exit_temperatures) -> dict:
+        """Fractions of the (finite) pieces inside the desired and required windows."""
+        t = np.asarray(exit_temperatures, dtype=np.float64).reshape(-1)
+        t = t[np.isfinite(t)]
+        if t.size == 0:
+            return {"desired": float("nan"), "required": float("nan")}
+        return {
+            "desired": float(np.mean((t >= self.desired_low) & (t <= self.desired_high))),
+            "required": float(np.mean((t >= self.required_low) & (t <= self.required_high))),
+        }
+
+
+SPEC = ProcessSpec()

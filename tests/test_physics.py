@@ -1,0 +1,70 @@
+"""Physics layer: material tables and the Curie-crossing integrator."""
+
+import jax
+import numpy as np
+import pytest
+
+from jaxforge.physics import (
+    advance_across_curie,
+    coil_knots,
+    enthalpy,
+    enthalpy_numpy,
+    per_segment,
+    specific_heat_en1993,
+    temperature,
+)
+
+
+def test_specific_heat_matches_en1993_points():
+    c = specific_heat_en1993(np.array([20.0, 600.0, 735.0, 900.0, 1100.0]))
+    assert c[0] == pytest.approx(425 + 0.773 * 20 - 1.69e-3 * 400 + 2.22e-6 * 8000)
+    assert c[1] == pytest.approx(666 + 13002 / 138)
+    assert c[2] == pytest.approx(5000.0)  # the transformation peak
+    assert c[3] == pytest.approx(650.0) and c[4] == pytest.approx(650.0)
+
+
+def test_enthalpy_integrals_match_physics_notes():
+    h = enthalpy_numpy(np.array([20.0, 800.0, 1070.0]))
+    assert (h[1] - h[0]) / 1e3 == pytest.approx(562, abs=3)
+    assert (h[2] - h[0]) / 3.6e3 == pytest.approx(206, abs=1.5)  # kWh/t
+
+
+def test_temperature_inverts_enthalpy_across_the_peak():
+    t = np.linspace(-10.0, 1450.0, 3001)
+    with jax.enable_x64(True):
+        back = np.asarray(temperature(enthalpy(t, 1.1), 1.1))
+    assert np.max(np.abs(back - t)) < 0.02
+
+
+def test_overlap_is_resolution_independent():
+    start, end = np.array([1.0, 3.0]), np.array([2.5, 3.7])
+    power = np.array([1000.0, 500.0])
+    knots = coil_knots(start, end, power)
+    for n in (7, 40, 333):
+        edges = np.linspace(0.0, 5.0, n + 1)
+        p = np.asarray(per_segment(edges, *knots))
+        assert p.sum() == pytest.approx(1500.0, rel=1e-5)
+        # Reference: o_ij / L_j overlap formula of the physics notes.
+        o = np.maximum(0, np.minimum(edges[1:, None], end) - np.maximum(edges[:-1, None], start))
+        np.testing.assert_allclose(p, (o / (end - start) * power).sum(1), atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "h0, rate_below, rate_above",
+    [(0.0, 10.0, 2.0), (0.0, 10.0, -3.0), (120.0, 5.0, -8.0), (120.0, -4.0, -8.0), (50.0, 1.0, 1.0)],
+)
+def test_curie_crossing_matches_fine_euler(h0, rate_below, rate_above):
+    hc, dt = 100.0, 12.0
+    with jax.enable_x64(True):
+        h, t_below, t_above, t_held = (float(x) for x in advance_across_curie(h0, hc, rate_below, rate_above, dt))
+    # Fine explicit reference, with the sliding (held) regime at the switch.
+    x, n = h0, 200000
+    tau = dt / n
+    for _ in range(n):
+        r = rate_below if x < hc else rate_above
+        nxt = x + r * tau
+        if (x < hc <= nxt and rate_above <= 0) or (x >= hc > nxt and rate_below >= 0):
+            nxt = hc
+        x = nxt
+    assert h == pytest.approx(x, abs=1e-3)
+    assert t_below + t_above + t_held == pytest.approx(dt)
