@@ -69,7 +69,7 @@ def test_energy_balance_closes_in_float64(curie_width):
         assert abs(float(line.energy_balance_residual(p, final))) < 1e-4
         e = final.energy
         # k is between the two efficiencies, and the losses are a real part of the balance.
-        assert 0.28 * float(e.electrical) < float(e.absorbed) < 0.9 * float(e.electrical)
+        assert 0.25 * float(e.electrical) < float(e.absorbed) < 0.9 * float(e.electrical)
         assert float(e.convection + e.radiation) > 0.01 * float(e.absorbed)
 
 
@@ -96,7 +96,8 @@ def numpy_reference(p, n_segments, n_substeps, schedule, t0):
     a, b = g("coil_start"), g("coil_end")
     coil_len = b - a
     zone = np.repeat(np.arange(5), 4)
-    ta, kb, ka = float(g("ambient_temperature")), float(g("efficiency_below_curie")), float(g("efficiency_above_curie"))
+    ta, kb = float(g("ambient_temperature")), float(g("efficiency_below_curie"))
+    ka = g("efficiency_above_curie")[zone]  # per coil, from its zone
     hc = float(enthalpy_numpy(float(g("curie_temperature"))))
     line_end, v = float(g("line_length")), float(g("line_speed"))
     dt = float(g("control_period")) / n_substeps
@@ -117,13 +118,14 @@ def numpy_reference(p, n_segments, n_substeps, schedule, t0):
                 x0, x1 = mid + i * dx, mid + (i + 1) * dx
                 overlap = np.maximum(0.0, np.minimum(x1, b) - np.maximum(x0, a))
                 power = np.sum(coil_power * overlap / coil_len)
+                power_above = np.sum(ka * coil_power * overlap / coil_len)
                 inside = np.sum(overlap) / dx
                 t = float(temperature_numpy(h[i]))
                 eps = float(g("emissivity")) * (1 - inside) + float(g("liner_emissivity")) * inside
                 loss = area * float(g("convection_coefficient")) * np.sign(t - ta) * abs(t - ta) ** float(
                     g("convection_exponent")
                 ) + area * 5.670374419e-8 * eps * ((t + 273.15) ** 4 - (ta + 273.15) ** 4)
-                r_low, r_high = (kb * power - loss) / mass, (ka * power - loss) / mass
+                r_low, r_high = (kb * power - loss) / mass, (power_above - loss) / mass
                 if h[i] < hc:
                     new = h[i] + r_low * dt
                     if new > hc:

@@ -10,23 +10,25 @@ from jaxforge.physics.material import (
     temperature_numpy,
 )
 from jaxforge.physics.heat import (
+    above_curie_weight,
     advance_across_curie,
     coil_knots,
     convective_loss,
     cumulative_along_line,
-    efficiency_smooth,
+    above_curie_weight,
     per_segment,
     radiative_loss,
 )
 
 __all__ = [
     "KELVIN",
+    "above_curie_weight",
     "STEFAN_BOLTZMANN",
     "advance_across_curie",
     "coil_knots",
     "convective_loss",
     "cumulative_along_line",
-    "efficiency_smooth",
+    "above_curie_weight",
     "enthalpy",
     "enthalpy_numpy",
     "per_segment",

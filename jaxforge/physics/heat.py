@@ -57,11 +57,10 @@ def radiative_loss(temperature_c, ambient_c, area, emissivity):
     return area * STEFAN_BOLTZMANN * emissivity * (ts**4 - ta**4)
 
 
-def efficiency_smooth(temperature_c, k_below, k_above, curie_c, width_c):
-    """Coil-bar efficiency with a logistic transition of width ``width_c`` around the Curie point."""
+def above_curie_weight(temperature_c, curie_c, width_c):
+    """Logistic weight (0 below, 1 above) of the efficiency above the Curie point, width ``width_c``."""
     s = jnp.clip((temperature_c - curie_c) / jnp.maximum(width_c, 1e-6), -60.0, 60.0)
-    w = 1.0 / (1.0 + jnp.exp(-s))
-    return k_below + (k_above - k_below) * w
+    return 1.0 / (1.0 + jnp.exp(-s))
 
 
 def advance_across_curie(h, h_curie, rate_below, rate_above, dt):

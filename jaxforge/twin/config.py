@@ -82,7 +82,7 @@ class LineParams:
     convection_coefficient: jnp.ndarray  # W/m^2/K^n (1.86)
     convection_exponent: jnp.ndarray  # n (1.33)
     efficiency_below_curie: jnp.ndarray  # k below the Curie point
-    efficiency_above_curie: jnp.ndarray  # k above the Curie point
+    efficiency_above_curie: jnp.ndarray  # (n_zones,) k of each zone above the Curie point
     curie_temperature: jnp.ndarray  # C
     curie_width: jnp.ndarray  # C; 0 = sharp switch (integrated exactly), > 0 = logistic transition
     zone_max_power: jnp.ndarray  # (n_zones,) W; requested powers are clipped to [0, this]
@@ -144,6 +144,8 @@ DEFAULT_LINE_LENGTH = 30.0
 DEFAULT_EXIT_GAP = 0.2
 #: Zone powers of the training setup (paper 4.1), W: zone 1 = 2 MW, zone 2 = 4.2 MW, zones 3-5 controlled.
 DEFAULT_ZONE_POWER = (2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW)
+#: Coil-bar efficiency above the Curie point, per zone (calibrated, docs/physics.md).
+DEFAULT_EFFICIENCY_ABOVE_CURIE = (0.28, 0.25, 0.44, 0.44, 0.44)
 DEFAULT_ZONE_MAX_POWER = (2.0 * MW, 5.0 * MW, 0.4 * MW, 0.4 * MW, 0.4 * MW)
 
 
@@ -181,7 +183,7 @@ def default_params(config: LineConfig = LineConfig(), **overrides) -> LineParams
         convection_coefficient=1.86,
         convection_exponent=1.33,
         efficiency_below_curie=0.9,
-        efficiency_above_curie=0.28,
+        efficiency_above_curie=DEFAULT_EFFICIENCY_ABOVE_CURIE if (config.n_zones == 5) else (0.28,) * config.n_zones,
         curie_temperature=770.0,
         curie_width=0.0,
         zone_max_power=zone_max,
@@ -229,6 +231,9 @@ def validate_params(params: LineParams, config: LineConfig) -> None:
     for name in ("hold_speed", "bar_gap", "convection_coefficient", "curie_width"):
         check(name, lambda v: v >= 0, ">= 0")
     check("convection_exponent", lambda v: (v >= 1) & (v <= 2), "in [1, 2]")
+    if _values(params, "efficiency_above_curie").shape[-1:] != (config.n_zones,):
+        raise ValueError(f"LineParams.efficiency_above_curie must have {config.n_zones} entries (one per zone), "
+                         f"got shape {_values(params, 'efficiency_above_curie').shape}")
     for name in ("emissivity", "liner_emissivity", "efficiency_below_curie", "efficiency_above_curie"):
         check(name, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
     check("ambient_temperature", lambda v: (v >= -50) & (v <= 100), "in [-50, 100] C")

@@ -24,10 +24,11 @@ import numpy as np
 from flax import struct
 
 from jaxforge.physics import (
+    above_curie_weight,
     advance_across_curie,
     coil_knots,
     convective_loss,
-    efficiency_smooth,
+    above_curie_weight,
     enthalpy,
     per_segment,
     radiative_loss,
@@ -199,12 +200,17 @@ class HeatingLine:
         # position, i.e. whenever a segment does not pass a coil edge within the sub-step.
         dx = self.segment_length(params)
         edges = (state.tail + 0.5 * move)[:, None] + dx * jnp.arange(cfg.n_segments + 1)
-        power = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, self.coil_powers(params, zone_power)))
+        coil_power = self.coil_powers(params, zone_power)
+        power = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, coil_power))
+        # Above the Curie point each zone couples with its own efficiency: k-weighted power per segment.
+        k_above = params.efficiency_above_curie[self._coil_zone]
+        power_above = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, coil_power * k_above))
         length = params.coil_end - params.coil_start
         inside = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, length)) / dx
 
         active = ~state.sheared
         power = jnp.where(active, power, 0.0)
+        power_above = jnp.where(active, power_above, 0.0)
         t_now = temperature(state.enthalpy, params.cp_scale)
         area = math.pi * params.diameter * dx
         mass = params.mass_per_metre * dx
@@ -215,16 +221,17 @@ class HeatingLine:
         rad = radiative_loss(t_now, params.ambient_temperature, area, eps)
         loss = conv + rad
 
-        k_b, k_a = params.efficiency_below_curie, params.efficiency_above_curie
+        gain_below = params.efficiency_below_curie * power  # W absorbed below the Curie point
         h_curie = enthalpy(params.curie_temperature, params.cp_scale)
         h_sharp, t_below, t_above, t_held = advance_across_curie(
-            state.enthalpy, h_curie, (k_b * power - loss) / mass, (k_a * power - loss) / mass, dt
+            state.enthalpy, h_curie, (gain_below - loss) / mass, (power_above - loss) / mass, dt
         )
-        absorbed_sharp = power * (k_b * t_below + k_a * t_above) + loss * t_held
-        k_smooth = efficiency_smooth(t_now, k_b, k_a, params.curie_temperature, params.curie_width)
+        absorbed_sharp = gain_below * t_below + power_above * t_above + loss * t_held
+        w_above = above_curie_weight(t_now, params.curie_temperature, params.curie_width)
+        gain_smooth = gain_below + (power_above - gain_below) * w_above
         smooth = params.curie_width > 0
-        h_new = jnp.where(smooth, state.enthalpy + (k_smooth * power - loss) * dt / mass, h_sharp)
-        absorbed = jnp.where(smooth, k_smooth * power * dt, absorbed_sharp)
+        h_new = jnp.where(smooth, state.enthalpy + (gain_smooth - loss) * dt / mass, h_sharp)
+        absorbed = jnp.where(smooth, gain_smooth * dt, absorbed_sharp)
         h_new = jnp.where(active, h_new, state.enthalpy)
         t_new = temperature(h_new, params.cp_scale)
 

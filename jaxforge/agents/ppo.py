@@ -1,0 +1,282 @@
+"""PPO (clipped objective, GAE) compiled together with the vmapped environment.
+
+``make_train(config, env, env_params)`` returns pure functions ``init(key) -> TrainState`` and
+``train_chunk(state) -> (state, metrics)``; a chunk is ``config.updates_per_chunk`` PPO updates (rollout
+over ``num_envs`` environments, GAE, epochs of minibatch updates) inside one ``lax.scan``.  Both can be
+vmapped over seeds.  The host only sees the state between chunks (progress, checkpoints).
+
+Time-limit truncations are not endings: the value of the observation before the auto-reset
+(``info["final_obs"]``) is bootstrapped into GAE.
+
+The agent layer knows environments only through the gymnax-shaped interface.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from jaxforge.agents.networks import ActorCritic, ObsNormalizer, gaussian_entropy, gaussian_log_prob
+
+HISTORY = 100  # episodes in the running statistics ("mean of the last 100 episode returns")
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 2048
+    num_steps: int = 16
+    total_timesteps: int = 30_000_000
+    updates_per_chunk: int = 10
+    update_epochs: int = 4
+    num_minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    hidden: tuple = (64, 64)
+    activation: str = "tanh"
+    log_std_init: float = -0.5
+    normalize_obs: bool = True
+    normalize_advantages: bool = True
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_timesteps // self.batch_size)
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.num_updates // self.updates_per_chunk)
+
+    def validate(self) -> None:
+        """ValueError naming the field before anything compiles."""
+        for name in ("num_envs", "num_steps", "total_timesteps", "updates_per_chunk", "update_epochs",
+                     "num_minibatches"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.batch_size % self.num_minibatches:
+            raise ValueError(
+                f"num_envs * num_steps ({self.num_envs} * {self.num_steps} = {self.batch_size}) must be divisible "
+                f"by num_minibatches ({self.num_minibatches})"
+            )
+        for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip_eps", 1e-6, 1.0)):
+            v = getattr(self, name)
+            if not lo <= v <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {v}")
+        for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.lr < 1:
+            raise ValueError(f"lr must be in (0, 1), got {self.lr}")
+        if not self.hidden or any((not isinstance(h, int)) or h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must be a non-empty list of layer widths >= 1, got {self.hidden}")
+        if self.activation not in ("tanh", "relu", "elu"):
+            raise ValueError(f"activation must be one of tanh, relu, elu, got {self.activation!r}")
+
+
+class Transition(struct.PyTreeNode):
+    obs: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    reward: jnp.ndarray
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+    final_value: jnp.ndarray
+
+
+class EpisodeStats(struct.PyTreeNode):
+    """The last HISTORY finished episodes (stamp < 0: empty slot)."""
+
+    stamp: jnp.ndarray
+    episode_return: jnp.ndarray
+    pieces: jnp.ndarray
+    desired: jnp.ndarray
+    required: jnp.ndarray
+    overheated: jnp.ndarray
+
+    @staticmethod
+    def empty() -> "EpisodeStats":
+        z = jnp.zeros(HISTORY)
+        return EpisodeStats(jnp.full(HISTORY, -1, jnp.int32), z, z, z, z, z)
+
+
+class TrainState(struct.PyTreeNode):
+    params: dict
+    opt_state: optax.OptState
+    obs_norm: ObsNormalizer
+    env_state: object
+    obs: jnp.ndarray
+    rng: jnp.ndarray
+    update: jnp.ndarray  # PPO updates done
+    env_steps: jnp.ndarray  # environment steps done
+    episodes: jnp.ndarray  # episodes finished
+    stats: EpisodeStats
+
+
+def compute_gae(transitions: Transition, last_value, gamma: float, lam: float):
+    """GAE over a (time, env) batch.  A terminated step has no successor; a truncated step's successor
+    is the observation before the reset, whose value ``final_value`` is bootstrapped."""
+    next_values = jnp.concatenate([transitions.value[1:], last_value[None]], axis=0)
+    next_value = jnp.where(transitions.terminated, 0.0,
+                           jnp.where(transitions.truncated, transitions.final_value, next_values))
+    delta = transitions.reward + gamma * next_value - transitions.value
+    boundary = transitions.terminated | transitions.truncated
+
+    def body(adv_next, x):
+        d, end = x
+        adv = d + gamma * lam * jnp.where(end, 0.0, adv_next)
+        return adv, adv
+
+    _, advantages = jax.lax.scan(body, jnp.zeros_like(last_value), (delta, boundary), reverse=True)
+    return advantages, advantages + transitions.value
+
+
+def _merge_stats(stats: EpisodeStats, episodes, done, info) -> tuple[EpisodeStats, jnp.ndarray]:
+    done = done.reshape(-1)
+    order = jnp.cumsum(done) - 1
+    stamp = jnp.where(done, episodes + order, -1).astype(jnp.int32)
+    cols = ("episode_return", "pieces", "pieces_desired", "pieces_required", "episode_overheated")
+    new = [info[c].reshape(-1).astype(jnp.float32) for c in cols]
+    all_stamp = jnp.concatenate([stats.stamp, stamp])
+    _, idx = jax.lax.top_k(all_stamp, HISTORY)
+    old = (stats.episode_return, stats.pieces, stats.desired, stats.required, stats.overheated)
+    merged = [jnp.concatenate([o, n])[idx] for o, n in zip(old, new)]
+    return EpisodeStats(all_stamp[idx], *merged), episodes + jnp.sum(done)
+
+
+def summarize_stats(stats: EpisodeStats) -> dict:
+    valid = stats.stamp >= 0
+    n = jnp.maximum(jnp.sum(valid), 1)
+    pieces = jnp.maximum(jnp.sum(jnp.where(valid, stats.pieces, 0.0)), 1.0)
+    return {
+        "return_100": jnp.where(jnp.any(valid), jnp.sum(jnp.where(valid, stats.episode_return, 0.0)) / n, jnp.nan),
+        "desired_100": jnp.sum(jnp.where(valid, stats.desired, 0.0)) / pieces,
+        "required_100": jnp.sum(jnp.where(valid, stats.required, 0.0)) / pieces,
+        "overheated_100": jnp.sum(jnp.where(valid, stats.overheated, 0.0)) / n,
+    }
+
+
+def make_train(config: PPOConfig, env, env_params):
+    """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
+    config.validate()
+    network = ActorCritic(env.num_actions, tuple(config.hidden), config.activation, config.log_std_init)
+    n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
+    lr = optax.linear_schedule(config.lr, 0.0, n_opt_steps) if config.anneal_lr else config.lr
+    optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+    obs_size = env.observation_size()
+    v_reset = jax.vmap(env.reset, in_axes=(0, None))
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def norm(obs_norm, obs):
+        return obs_norm.normalize(obs) if config.normalize_obs else obs
+
+    def init(key) -> TrainState:
+        k_net, k_env, k_run = jax.random.split(key, 3)
+        params = network.init(k_net, jnp.zeros((1, obs_size)))
+        obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
+        obs_norm = ObsNormalizer.create(obs_size).update(obs) if config.normalize_obs else ObsNormalizer.create(obs_size)
+        zero = jnp.asarray(0, jnp.int32)
+        return TrainState(params, optimizer.init(params), obs_norm, env_state, obs, k_run, zero, zero, zero,
+                          EpisodeStats.empty())
+
+    def policy(params, obs_norm, obs, key=None):
+        """Actions for raw observations; deterministic (the mean) when ``key`` is None."""
+        mean, log_std, _ = network.apply(params, norm(obs_norm, obs))
+        if key is None:
+            return mean
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+    def _update(state: TrainState, _):
+        # ------------------------------------------------------------------ rollout
+        def _env_step(carry, _):
+            env_state, obs, rng = carry
+            rng, k_act, k_env = jax.random.split(rng, 3)
+            obs_n = norm(state.obs_norm, obs)
+            mean, log_std, value = network.apply(state.params, obs_n)
+            action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+            log_prob = gaussian_log_prob(action, mean, log_std)
+            next_obs, env_state, reward, term, trunc, info = v_step(
+                jax.random.split(k_env, config.num_envs), env_state, action, env_params)
+            final_value = network.apply(state.params, norm(state.obs_norm, info["final_obs"]))[2]
+            t = Transition(obs_n, action, log_prob, value, reward, term, trunc, final_value)
+            keep = {k: info[k] for k in ("done", "episode_return", "pieces", "pieces_desired", "pieces_required",
+                                         "episode_overheated", "shield_active")}
+            return (env_state, next_obs, rng), (t, keep, obs)
+
+        (env_state, last_obs, rng), (traj, infos, raw_obs) = jax.lax.scan(
+            _env_step, (state.env_state, state.obs, state.rng), None, config.num_steps)
+        last_value = network.apply(state.params, norm(state.obs_norm, last_obs))[2]
+        advantages, targets = compute_gae(traj, last_value, config.gamma, config.gae_lambda)
+
+        # ------------------------------------------------------------------ PPO epochs
+        def _loss(params, batch):
+            t, adv, target = batch
+            mean, log_std, value = network.apply(params, t.obs)
+            log_prob = gaussian_log_prob(t.action, mean, log_std)
+            ratio = jnp.exp(log_prob - t.log_prob)
+            if config.normalize_advantages:
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv))
+            v_loss = 0.5 * jnp.mean((value - target) ** 2)
+            entropy = jnp.mean(gaussian_entropy(log_std))
+            total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
+            aux = {"policy_loss": pg, "value_loss": v_loss, "entropy": entropy,
+                   "approx_kl": jnp.mean((ratio - 1) - jnp.log(ratio)),
+                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > config.clip_eps)}
+            return total, aux
+
+        def _epoch(carry, _):
+            params, opt_state, rng = carry
+            rng, k_perm = jax.random.split(rng)
+            flat = jax.tree.map(lambda x: x.reshape((config.batch_size,) + x.shape[2:]), (traj, advantages, targets))
+            perm = jax.random.permutation(k_perm, config.batch_size)
+            mini = jax.tree.map(
+                lambda x: x[perm].reshape((config.num_minibatches, config.minibatch_size) + x.shape[1:]), flat)
+
+            def _minibatch(carry, batch):
+                params, opt_state = carry
+                (loss, aux), grads = jax.value_and_grad(_loss, has_aux=True)(params, batch)
+                updates, opt_state = optimizer.update(grads, opt_state, params)
+                aux = dict(aux, loss=loss, grad_norm=optax.global_norm(grads))
+                return (optax.apply_updates(params, updates), opt_state), aux
+
+            (params, opt_state), aux = jax.lax.scan(_minibatch, (params, opt_state), mini)
+            return (params, opt_state, rng), aux
+
+        (params, opt_state, rng), aux = jax.lax.scan(
+            _epoch, (state.params, state.opt_state, rng), None, config.update_epochs)
+        aux = jax.tree.map(jnp.mean, aux)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)] +
+                                   [jnp.isfinite(aux["loss"])]))
+
+        obs_norm = state.obs_norm.update(raw_obs) if config.normalize_obs else state.obs_norm
+        stats, episodes = _merge_stats(state.stats, state.episodes, infos["done"], infos)
+        env_steps = state.env_steps + config.batch_size
+        new_state = TrainState(params, opt_state, obs_norm, env_state, last_obs, rng, state.update + 1,
+                               env_steps, episodes, stats)
+        metrics = dict(aux, finite=finite, env_steps=env_steps, episodes=episodes,
+                       reward_mean=jnp.mean(traj.reward), shield_rate=jnp.mean(infos["shield_active"]),
+                       log_std=jnp.mean(params["params"]["log_std"]), **summarize_stats(stats))
+        return new_state, metrics
+
+    def train_chunk(state: TrainState):
+        return jax.lax.scan(_update, state, None, config.updates_per_chunk)
+
+    return init, train_chunk, policy, network

@@ -1,0 +1,17 @@
+"""Env layer: the heating line as a functional MDP (observation, action mapping, reward, reset)."""
+
+from jaxforge.env.heating import EnvConfig, EnvParams, EnvState, HeatingEnv, RewardWeights
+from jaxforge.env.scenarios import SCENARIOS, Scenario, validate_scenario
+from jaxforge.env.spaces import Box
+
+__all__ = [
+    "SCENARIOS",
+    "Box",
+    "EnvConfig",
+    "EnvParams",
+    "EnvState",
+    "HeatingEnv",
+    "RewardWeights",
+    "Scenario",
+    "validate_scenario",
+]

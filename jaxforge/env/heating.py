@@ -1,0 +1,369 @@
+"""The heating line as a functional, gymnax-1.0 shaped MDP (paper 3.5).
+
+``env = HeatingEnv(EnvConfig(...))`` is stateless.  ``reset(key, params) -> (obs, state)`` and
+``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``; ``step``
+resets by itself when an episode ends, and puts the observation before the reset in
+``info["final_obs"]`` so a trainer can bootstrap from it at a time-limit truncation.
+
+* Action: zone 3-5 powers in ``[-1, 1]^3``, mapped linearly to ``[0, P_max]`` (0.4 MW).  Actions outside
+  ``[-1, 1]`` are clipped, NaN counts as 0 W; both are reported in ``info["power_fault"]``.
+  Zones 1-2 are fixed (2 and 4.2 MW in production; reduced holding powers during a warm hold).
+* Observation ``"full"`` (paper): segment temperatures, head and tail position, time, plus the warm-hold
+  flag and hold progress; ``"pyrometer"``: the pyrometer readings (what the real line measures) instead of
+  the segment temperatures.  All normalised to about [0, 1.2].
+* Reward (paper): ``R_even = clip(-log10(mean |T - T_target(zone)|), -2, 1)``, ``R_heat = -5`` when any
+  element is above 1100 C, ``R_move`` = head position scaled to [0, 3]; plus ``R_exit`` (same form as
+  R_even, over the pieces cut in the step), which the paper does not have (weight 0 in ``--preset paper``).
+* Safety shield (paper 3.5): cuts a zone's power while a segment inside it is within ``shield_margin``
+  of the maximum temperature; on by default for bars longer than 10 m.  Reported in ``info``.
+
+The env layer knows the twin, never the agents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from jaxforge.env import scenarios as scn
+from jaxforge.env.spaces import Box
+from jaxforge.twin import MW, WARM_HOLD, HeatingLine, LineConfig, LineParams, LineState, constant_schedule
+from jaxforge.twin.spec import SPEC
+
+MODES = ("normal", "warm-hold")
+OBSERVATIONS = ("full", "pyrometer")
+SHIELDS = ("auto", "on", "off")
+N_CONTROLLED = 3  # zones 3, 4, 5
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static configuration of the environment (changes the compiled graph)."""
+
+    line: LineConfig = LineConfig()
+    mode: str = "normal"
+    """"normal" (DRL_n) or "warm-hold" (DRL_wh: production, warm hold, restart)."""
+    observation: str = "full"
+    """"full" (segment temperatures, as in the paper) or "pyrometer" (pyrometer readings only)."""
+    shield: str = "auto"
+    """Safety shield: "auto" (on for bars longer than 10 m), "on" or "off"."""
+
+    def __post_init__(self):
+        for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.line.n_bars != 1:
+            raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode), got {self.line.n_bars}")
+        if self.line.n_zones != 5:
+            raise ValueError(f"EnvConfig.line.n_zones must be 5 (zones 3-5 are controlled), got {self.line.n_zones}")
+
+
+@struct.dataclass
+class RewardWeights:
+    even: jnp.ndarray  # weight of R_even
+    heat: jnp.ndarray  # weight of R_heat
+    move: jnp.ndarray  # weight of R_move
+    exit: jnp.ndarray  # weight of R_exit (not in the paper)
+    heat_penalty: jnp.ndarray  # R_heat when overheated (-5 in the paper, given here as 5)
+    move_scale: jnp.ndarray  # R_move at the line end (3)
+    zone_weights: jnp.ndarray  # (5,) weight of each zone's segments in the mean of R_even
+
+
+@struct.dataclass
+class EnvParams:
+    line: LineParams  # nominal line; the scenario perturbs it at every reset
+    scenario: scn.Scenario
+    reward: RewardWeights
+    zone_targets: jnp.ndarray  # (5,) C, target temperature of the bar in each zone (R_even)
+    target: jnp.ndarray  # C, target exit temperature (R_exit)
+    production_power: jnp.ndarray  # (2,) W, zones 1-2 in production
+    hold_power: jnp.ndarray  # (2,) W, zones 1-2 during a warm hold
+    max_steps: jnp.ndarray  # int32, time limit (truncation)
+    shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
+
+
+@struct.dataclass
+class EnvState:
+    line: LineState
+    params: LineParams  # this episode's line (randomised at reset)
+    step: jnp.ndarray  # int32 control steps in this episode
+    episode_return: jnp.ndarray
+
+
+def _zone_regions(line_params: LineParams, coils_per_zone: int):
+    """Start of each zone's region along the line (zone z runs to the start of zone z+1)."""
+    return line_params.coil_start[::coils_per_zone]
+
+
+class HeatingEnv:
+    """Functional environment over :class:`~jaxforge.twin.HeatingLine` with one bar per episode."""
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        self.config = config
+        self.line = HeatingLine(config.line)
+
+    # ------------------------------------------------------------------------------------ params
+    def default_params(self, scenario: str | scn.Scenario = "train", **overrides) -> EnvParams:
+        """Default parameters; ``overrides`` may name any EnvParams field or reward weight."""
+        line_params = overrides.pop("line", None) or self.line.default_params()
+        scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
+        if isinstance(scenario, str) and scenario not in scn.SCENARIOS:
+            raise ValueError(f"scenario must be one of {sorted(scn.SCENARIOS)}, got {scenario!r}")
+        scn.validate_scenario(scenario_v)
+        reward_fields = {f for f in RewardWeights.__dataclass_fields__}
+        reward = dict(even=1.0, heat=1.0, move=1.0, exit=1.0, heat_penalty=5.0, move_scale=3.0,
+                      zone_weights=(0.0, 0.0, 1.0, 1.0, 1.0))
+        for k in list(overrides):
+            if k in reward_fields:
+                reward[k] = overrides.pop(k)
+        steps = self.line.steps_to_clear(line_params, head_position=0.0) + 8
+        if self.config.mode == "warm-hold":
+            steps += int(math.ceil(float(line_params.hold_duration) / float(line_params.control_period)))
+        values = dict(
+            zone_targets=self.nominal_zone_targets(line_params),
+            target=SPEC.target,
+            production_power=(2.0 * MW, 4.2 * MW),
+            hold_power=(0.0, 0.5 * MW),
+            max_steps=steps,
+            shield_margin=10.0,
+        )
+        unknown = set(overrides) - set(values)
+        if unknown:
+            raise ValueError(f"unknown EnvParams field(s) {sorted(unknown)}; known: {sorted(values) + sorted(reward)}")
+        values.update(overrides)
+        self._validate_values(values, reward)
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return EnvParams(
+            line=line_params,
+            scenario=scenario_v,
+            reward=RewardWeights(**{k: f(v) for k, v in reward.items()}),
+            zone_targets=f(values["zone_targets"]),
+            target=f(values["target"]),
+            production_power=f(values["production_power"]),
+            hold_power=f(values["hold_power"]),
+            max_steps=jnp.asarray(values["max_steps"], jnp.int32),
+            shield_margin=f(values["shield_margin"]),
+        )
+
+    @staticmethod
+    def _validate_values(values, reward):
+        def bad(name, allowed, v):
+            raise ValueError(f"EnvParams.{name} must be {allowed}, got {v}")
+
+        for name in ("even", "heat", "move", "exit", "heat_penalty", "move_scale"):
+            v = np.asarray(reward[name], np.float64)
+            if not np.all(np.isfinite(v)) or np.any(v < 0):
+                bad(f"reward.{name}", "finite and >= 0", v)
+        zw = np.asarray(reward["zone_weights"], np.float64)
+        if zw.shape != (5,) or np.any(zw < 0) or not np.any(zw > 0):
+            bad("reward.zone_weights", "5 weights >= 0, not all 0", zw)
+        if int(values["max_steps"]) < 1:
+            bad("max_steps", ">= 1", values["max_steps"])
+        for name in ("production_power", "hold_power"):
+            v = np.asarray(values[name], np.float64)
+            if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+                bad(name, "two finite powers >= 0 W (zones 1 and 2)", v)
+        if not 0 <= float(values["shield_margin"]) <= 200:
+            bad("shield_margin", "in [0, 200] K", values["shield_margin"])
+
+    def nominal_zone_targets(self, line_params: LineParams) -> np.ndarray:
+        """Per-zone target temperatures: the nominal recipe's mean bar temperature in zones 1-2, 1070 C after.
+
+        Zones 1-2 are not controlled, so their targets only matter when their zone weight is not 0
+        (``--preset paper``); there the recipe's own profile is the natural reference.
+        """
+        n = self.line.steps_to_clear(line_params)
+        recipe = jnp.asarray([2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW])
+        _, hist = jax.jit(self.line.simulate)(line_params, self.line.initial_state(line_params),
+                                              constant_schedule(recipe, n))
+        centres = np.asarray(self.line.segment_centres(line_params, hist.tail)).reshape(-1)
+        temps = np.asarray(hist.temperature).reshape(-1)
+        edges = np.append(np.asarray(_zone_regions(line_params, self.config.line.coils_per_zone)),
+                          float(line_params.line_length))
+        targets = []
+        for z in range(5):
+            m = (centres >= edges[z]) & (centres < edges[z + 1])
+            targets.append(float(temps[m].mean()) if z < 2 else SPEC.target)
+        return np.asarray(targets)
+
+    # ------------------------------------------------------------------------------------ spaces
+    @property
+    def num_actions(self) -> int:
+        return N_CONTROLLED
+
+    def action_space(self, params: EnvParams | None = None) -> Box:
+        return Box.uniform(-1.0, 1.0, (N_CONTROLLED,))
+
+    def observation_size(self) -> int:
+        n = self.config.line.n_segments if self.config.observation == "full" else self.config.line.n_coils
+        return n + 5
+
+    def observation_space(self, params: EnvParams | None = None) -> Box:
+        n = self.observation_size()
+        high = np.full(n, 1.5, np.float32)
+        high[-5:] = (1.5, 1.5, 1.0, 1.0, 1.0)
+        low = np.zeros(n, np.float32)
+        low[-5:-3] = -1.0
+        return Box(low, high, (n,))
+
+    # ------------------------------------------------------------------------------------- reset
+    def _episode_line(self, key, params: EnvParams) -> tuple[LineParams, dict]:
+        d = scn.sample(key, params.scenario)
+        lp = params.line
+        lp = lp.replace(
+            diameter=lp.diameter * d["diameter_scale"],
+            cp_scale=lp.cp_scale * d["cp_scale"],
+            efficiency_above_curie=lp.efficiency_above_curie * d["efficiency_scale"],
+            emissivity=d["emissivity"],
+            ambient_temperature=d["ambient_temperature"],
+        )
+        if self.config.mode == "warm-hold":
+            period = lp.control_period
+            hold_start = jnp.round((d["hold_head_position"] - d["head_position"]) / lp.line_speed / period) * period
+            lp = lp.replace(hold_start=jnp.maximum(hold_start, period))
+        else:
+            lp = lp.replace(hold_start=jnp.asarray(jnp.inf, lp.hold_start.dtype))
+        return lp, d
+
+    def reset(self, key, params: EnvParams):
+        k_draw, k_phase = jax.random.split(key)
+        lp, d = self._episode_line(k_draw, params)
+        n = self.config.line.n_segments
+        u = (jnp.arange(n) + 0.5) / n  # 0 at the tail, 1 at the head
+        periods, phase = jax.random.uniform(k_phase, (2,), minval=jnp.array([0.5, 0.0]),
+                                            maxval=jnp.array([2.0, 2 * jnp.pi]))
+        profile = d["bar_temperature"] + d["profile_gradient"] * (u - 0.5) + d["profile_ripple"] * jnp.sin(
+            2 * jnp.pi * periods * u + phase)
+        line_state = self.line.initial_state(lp, temperature_c=profile[None, :], head_position=d["head_position"])
+        state = EnvState(line=line_state, params=lp, step=jnp.asarray(0, jnp.int32),
+                         episode_return=jnp.asarray(0.0, jnp.float32))
+        return self.observation(state, params), state
+
+    # ------------------------------------------------------------------------------ observation
+    def observation(self, state: EnvState, params: EnvParams):
+        lp, ls = state.params, state.line
+        temps = self.line.temperature(lp, ls)[0]
+        if self.config.observation == "pyrometer":
+            temps = self.pyrometer_readings(lp, ls)
+        tail = ls.tail[0]
+        horizon = params.max_steps.astype(jnp.float32) * lp.control_period
+        in_hold = (ls.mode == WARM_HOLD).astype(jnp.float32)
+        hold_progress = jnp.where(in_hold > 0, ls.mode_time / lp.hold_duration, 0.0)
+        return jnp.concatenate([
+            temps / 1000.0,
+            jnp.stack([(tail + lp.bar_length) / lp.line_length, tail / lp.line_length,
+                       ls.time / horizon, in_hold, hold_progress]),
+        ]).astype(jnp.float32)
+
+    def pyrometer_readings(self, lp: LineParams, ls: LineState):
+        """Temperature seen by each pyrometer (C): the segment under it, or ambient where there is no bar."""
+        n = self.config.line.n_segments
+        dx = lp.bar_length / n
+        temps = self.line.temperature(lp, ls)[0]
+        pos = self.line.pyrometer_positions(lp)
+        i = jnp.floor((pos - ls.tail[0]) / dx).astype(jnp.int32)
+        present = (i >= 0) & (i < n)
+        i = jnp.clip(i, 0, n - 1)
+        present = present & ~ls.sheared[0, i]
+        return jnp.where(present, temps[i], lp.ambient_temperature)
+
+    # -------------------------------------------------------------------------------------- step
+    def action_to_power(self, action, params: EnvParams):
+        """Map policy actions in [-1, 1] to zone 3-5 powers in [0, P_max] W; clip and flag bad actions."""
+        action = jnp.asarray(action, jnp.float32)
+        fault = jnp.isnan(action) | (action < -1.0) | (action > 1.0)
+        a = jnp.clip(jnp.where(jnp.isnan(action), -1.0, action), -1.0, 1.0)
+        p_max = params.line.zone_max_power[2:]
+        return 0.5 * (a + 1.0) * p_max, fault
+
+    def shield_mask(self, lp: LineParams, ls: LineState, margin):
+        """1 for zones 3-5 that may be powered, 0 where a segment inside the zone is near the limit."""
+        cpz = self.config.line.coils_per_zone
+        zone_lo = lp.coil_start[::cpz][2:]
+        zone_hi = lp.coil_end[cpz - 1::cpz][2:]
+        centres = self.line.segment_centres(lp, ls.tail)[0]
+        hot = (self.line.temperature(lp, ls)[0] >= SPEC.max_temperature - margin) & ~ls.sheared[0]
+        inside = (centres[None, :] >= zone_lo[:, None]) & (centres[None, :] <= zone_hi[:, None])
+        return ~jnp.any(inside & hot[None, :], axis=1)
+
+    def _shield_on(self, lp: LineParams):
+        if self.config.shield == "on":
+            return jnp.asarray(True)
+        if self.config.shield == "off":
+            return jnp.asarray(False)
+        return lp.bar_length > 10.0
+
+    def _zone_powers(self, state: EnvState, params: EnvParams, controlled):
+        ls, lp = state.line, state.params
+        holding = (ls.mode == WARM_HOLD) | ((ls.time >= lp.hold_start) & ~ls.hold_done)
+        upstream = jnp.where(holding, params.hold_power, params.production_power)
+        return jnp.concatenate([upstream, controlled])
+
+    def reward(self, state_old: EnvState, state: EnvState, params: EnvParams):
+        lp, ls = state.params, state.line
+        w = params.reward
+        temps = self.line.temperature(lp, ls)[0]
+        centres = self.line.segment_centres(lp, ls.tail)[0]
+        regions = _zone_regions(lp, self.config.line.coils_per_zone)
+        zone = jnp.clip(jnp.searchsorted(regions, centres, side="right") - 1, 0, 4)
+        in_line = ~ls.sheared[0] & (centres >= 0.0)
+        weight = jnp.where(in_line, w.zone_weights[zone], 0.0)
+        err = jnp.abs(temps - params.zone_targets[zone])
+        mean_err = jnp.sum(weight * err) / jnp.maximum(jnp.sum(weight), 1e-6)
+        r_even = jnp.where(jnp.sum(weight) > 0, jnp.clip(-jnp.log10(jnp.maximum(mean_err, 1e-6)), -2.0, 1.0), 0.0)
+        cut = ls.sheared[0] & ~state_old.line.sheared[0]
+        n_cut = jnp.sum(cut)
+        exit_err = jnp.sum(jnp.where(cut, jnp.abs(ls.exit_temperature[0] - params.target), 0.0)) / jnp.maximum(n_cut, 1)
+        r_exit = jnp.where(n_cut > 0, jnp.clip(-jnp.log10(jnp.maximum(exit_err, 1e-6)), -2.0, 1.0), 0.0)
+        overheated = jnp.max(jnp.where(~state_old.line.sheared[0], ls.max_temperature[0], -jnp.inf)) > SPEC.max_temperature
+        r_heat = jnp.where(overheated, -w.heat_penalty, 0.0)
+        head = ls.tail[0] + lp.bar_length
+        r_move = w.move_scale * jnp.clip(head / lp.line_length, 0.0, 1.0)
+        total = w.even * r_even + w.heat * r_heat + w.move * r_move + w.exit * r_exit
+        return total, {"r_even": r_even, "r_heat": r_heat, "r_move": r_move, "r_exit": r_exit,
+                       "overheated": overheated}
+
+    def step(self, key, state: EnvState, action, params: EnvParams):
+        controlled, fault = self.action_to_power(action, params)
+        mask = self.shield_mask(state.params, state.line, params.shield_margin)
+        shield_on = self._shield_on(state.params)
+        shielded = shield_on & ~mask
+        controlled = jnp.where(shielded, 0.0, controlled)
+        zone_power = self._zone_powers(state, params, controlled)
+        line_state, _ = self.line.step(state.params, state.line, zone_power)
+        stepped = state.replace(line=line_state, step=state.step + 1)
+        reward, parts = self.reward(state, stepped, params)
+        stepped = stepped.replace(episode_return=state.episode_return + reward)
+        terminated = self.line.bar_done(line_state)
+        truncated = (stepped.step >= params.max_steps) & ~terminated
+        done = terminated | truncated
+        obs_final = self.observation(stepped, params)
+
+        exit_t = line_state.exit_temperature[0]
+        cut = line_state.sheared[0]
+        info = dict(parts)
+        info.update(
+            final_obs=obs_final,
+            zone_power=zone_power,
+            power_fault=fault,
+            shield_active=shielded,
+            done=done,
+            episode_return=stepped.episode_return,
+            episode_length=stepped.step,
+            pieces=jnp.sum(cut),
+            pieces_desired=jnp.sum(cut & (exit_t >= SPEC.desired_low) & (exit_t <= SPEC.desired_high)),
+            pieces_required=jnp.sum(cut & (exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
+            episode_overheated=line_state.peak_temperature > SPEC.max_temperature,
+            exit_temperature=jnp.where(cut, exit_t, jnp.nan),
+            peak_temperature=line_state.peak_temperature,
+            energy_kwh_per_tonne=line_state.energy.electrical / 3.6e6 / (state.params.bar_mass / 1000.0),
+        )
+        obs_reset, state_reset = self.reset(key, params)
+        state_next = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, stepped)
+        obs = jnp.where(done, obs_reset, obs_final)
+        return obs, state_next, reward, terminated, truncated, info

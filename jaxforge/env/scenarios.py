@@ -1,0 +1,107 @@
+"""Scenario distributions: the randomised but realistic conditions an episode starts from.
+
+A scenario is a pytree of ``(low, high)`` ranges.  ``reset`` draws one episode's conditions from it
+and applies them to the nominal :class:`~jaxforge.twin.LineParams` (domain randomisation through the
+params pytree).  Training and evaluation can use different scenarios: ``SCENARIOS["held-out"]`` is
+wider than ``SCENARIOS["train"]`` in every range, so generalisation is measured.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class Scenario:
+    """Ranges ``(low, high)`` of everything randomised at reset (uniform draws)."""
+
+    bar_temperature: jnp.ndarray  # C, mean temperature of the bar entering the line (from the stock yard)
+    profile_gradient: jnp.ndarray  # K, head-to-tail difference of a linear initial profile
+    profile_ripple: jnp.ndarray  # K, amplitude of a sine ripple along the bar (one random period, phase)
+    head_position: jnp.ndarray  # m, where the bar's head is at the start (before the first coil)
+    diameter_scale: jnp.ndarray  # x nominal bar diameter (stock tolerance)
+    cp_scale: jnp.ndarray  # x the EN 1993-1-2 specific-heat curve (steel grade)
+    efficiency_scale: jnp.ndarray  # x nominal coil efficiency above the Curie point (coil wear, air gap)
+    emissivity: jnp.ndarray  # open-air emissivity (scale state)
+    ambient_temperature: jnp.ndarray  # C
+    zone2_power_scale: jnp.ndarray  # x zone 2 power actually delivered (converter drift)
+    hold_head_position: jnp.ndarray  # m, head position at which the downstream stop starts the warm hold
+
+    @staticmethod
+    def fixed(**values) -> "Scenario":
+        """A scenario with every range collapsed to one value (defaults: the nominal line)."""
+        nominal = dict(
+            bar_temperature=20.0, profile_gradient=0.0, profile_ripple=0.0, head_position=0.0,
+            diameter_scale=1.0, cp_scale=1.0, efficiency_scale=1.0, emissivity=0.8, ambient_temperature=20.0,
+            zone2_power_scale=1.0, hold_head_position=22.0,
+        )
+        nominal.update(values)
+        return Scenario(**{k: jnp.asarray([v, v], jnp.float32) for k, v in nominal.items()})
+
+    @staticmethod
+    def ranges(**ranges) -> "Scenario":
+        base = Scenario.fixed()
+        return base.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in ranges.items()})
+
+
+def validate_scenario(scenario: Scenario) -> None:
+    """ValueError naming the field if a range is not ``low <= high`` with finite values."""
+    for name in Scenario.__dataclass_fields__:
+        v = np.asarray(getattr(scenario, name), dtype=np.float64)
+        if v.shape[-1] != 2 or not np.all(np.isfinite(v)) or np.any(v[..., 0] > v[..., 1]):
+            raise ValueError(f"Scenario.{name} must be a finite (low, high) pair with low <= high, got {v}")
+    for name in ("diameter_scale", "cp_scale", "efficiency_scale"):
+        v = np.asarray(getattr(scenario, name))
+        if np.any(v <= 0):
+            raise ValueError(f"Scenario.{name} must be > 0, got {v}")
+    e = np.asarray(scenario.emissivity)
+    if np.any((e < 0) | (e > 1)):
+        raise ValueError(f"Scenario.emissivity must be within [0, 1], got {e}")
+
+
+SCENARIOS = {
+    # Training distribution: stock at shop temperature with modest profiles, small material and line drift.
+    "train": Scenario.ranges(
+        bar_temperature=(10.0, 40.0),
+        profile_gradient=(-20.0, 20.0),
+        profile_ripple=(0.0, 8.0),
+        head_position=(0.0, 4.0),
+        diameter_scale=(0.985, 1.015),
+        cp_scale=(0.98, 1.02),
+        efficiency_scale=(0.97, 1.03),
+        emissivity=(0.7, 0.9),
+        ambient_temperature=(10.0, 35.0),
+        zone2_power_scale=(0.99, 1.01),
+        hold_head_position=(16.0, 28.0),
+    ),
+    # Held out: wider everything (warmer and colder stock, stronger profiles, more drift).
+    "held-out": Scenario.ranges(
+        bar_temperature=(0.0, 60.0),
+        profile_gradient=(-30.0, 30.0),
+        profile_ripple=(0.0, 12.0),
+        head_position=(0.0, 4.4),
+        diameter_scale=(0.98, 1.02),
+        cp_scale=(0.97, 1.03),
+        efficiency_scale=(0.96, 1.04),
+        emissivity=(0.6, 0.95),
+        ambient_temperature=(0.0, 40.0),
+        zone2_power_scale=(0.985, 1.015),
+        hold_head_position=(14.0, 28.5),
+    ),
+    # The nominal line with no randomisation (the calibration case).
+    "nominal": Scenario.fixed(),
+}
+
+
+def sample(key, scenario: Scenario) -> dict:
+    """One draw of every range: a dict of scalars with the field names."""
+    names = list(Scenario.__dataclass_fields__)
+    u = jax.random.uniform(key, (len(names),))
+    out = {}
+    for i, name in enumerate(names):
+        lo, hi = getattr(scenario, name)[..., 0], getattr(scenario, name)[..., 1]
+        out[name] = lo + (hi - lo) * u[i]
+    return out
