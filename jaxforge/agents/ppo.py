@@ -43,7 +43,7 @@ class PPOConfig:
     anneal_lr: bool = True
     hidden: tuple = (64, 64)
     activation: str = "tanh"
-    log_std_init: float = -0.5
+    log_std_init: float = -1.0
     normalize_obs: bool = True
     normalize_advantages: bool = True
 
@@ -56,12 +56,13 @@ class PPOConfig:
         return self.batch_size // self.num_minibatches
 
     @property
-    def num_updates(self) -> int:
-        return max(1, self.total_timesteps // self.batch_size)
+    def num_chunks(self) -> int:
+        """Chunks of updates covering ``total_timesteps`` (rounded up to whole chunks)."""
+        return max(1, -(-self.total_timesteps // (self.batch_size * self.updates_per_chunk)))
 
     @property
-    def num_chunks(self) -> int:
-        return -(-self.num_updates // self.updates_per_chunk)
+    def num_updates(self) -> int:
+        return self.num_chunks * self.updates_per_chunk
 
     def validate(self) -> None:
         """ValueError naming the field before anything compiles."""

@@ -9,8 +9,10 @@ resets by itself when an episode ends, and puts the observation before the reset
   ``[-1, 1]`` are clipped, NaN counts as 0 W; both are reported in ``info["power_fault"]``.
   Zones 1-2 are fixed (2 and 4.2 MW in production; reduced holding powers during a warm hold).
 * Observation ``"full"`` (paper): segment temperatures, head and tail position, time, plus the warm-hold
-  flag and hold progress; ``"pyrometer"``: the pyrometer readings (what the real line measures) instead of
-  the segment temperatures.  All normalised to about [0, 1.2].
+  flag and hold progress; ``"pyrometer"``: the pyrometer readings and whether a bar is under each (what
+  the real line measures) instead of the segment temperatures.  Temperatures are normalised as their
+  deviation from the target profile at their position (20 K per unit), positions by the line length,
+  time by the time limit.
 * Reward (paper): ``R_even = clip(-log10(mean |T - T_target(zone)|), -2, 1)``, ``R_heat = -5`` when any
   element is above 1100 C, ``R_move`` = head position scaled to [0, 3]; plus ``R_exit`` (same form as
   R_even, over the pieces cut in the step), which the paper does not have (weight 0 in ``--preset paper``).
@@ -39,6 +41,9 @@ MODES = ("normal", "warm-hold")
 OBSERVATIONS = ("full", "pyrometer")
 SHIELDS = ("auto", "on", "off")
 N_CONTROLLED = 3  # zones 3, 4, 5
+PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
+OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
+OBS_CLIP = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +84,7 @@ class EnvParams:
     line: LineParams  # nominal line; the scenario perturbs it at every reset
     scenario: scn.Scenario
     reward: RewardWeights
-    zone_targets: jnp.ndarray  # (5,) C, target temperature of the bar in each zone (R_even)
+    target_profile: jnp.ndarray  # (n,) C, target temperature along the line (R_even), on a uniform grid 0..line_length
     target: jnp.ndarray  # C, target exit temperature (R_exit)
     production_power: jnp.ndarray  # (2,) W, zones 1-2 in production
     hold_power: jnp.ndarray  # (2,) W, zones 1-2 during a warm hold
@@ -91,6 +96,7 @@ class EnvParams:
 class EnvState:
     line: LineState
     params: LineParams  # this episode's line (randomised at reset)
+    upstream_scale: jnp.ndarray  # (2,) this episode's delivered fraction of the zone 1-2 power (converter drift)
     step: jnp.ndarray  # int32 control steps in this episode
     episode_return: jnp.ndarray
 
@@ -111,9 +117,9 @@ class HeatingEnv:
     def default_params(self, scenario: str | scn.Scenario = "train", **overrides) -> EnvParams:
         """Default parameters; ``overrides`` may name any EnvParams field or reward weight."""
         line_params = overrides.pop("line", None) or self.line.default_params()
-        scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
         if isinstance(scenario, str) and scenario not in scn.SCENARIOS:
             raise ValueError(f"scenario must be one of {sorted(scn.SCENARIOS)}, got {scenario!r}")
+        scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
         scn.validate_scenario(scenario_v)
         reward_fields = {f for f in RewardWeights.__dataclass_fields__}
         reward = dict(even=1.0, heat=1.0, move=1.0, exit=1.0, heat_penalty=5.0, move_scale=3.0,
@@ -125,7 +131,7 @@ class HeatingEnv:
         if self.config.mode == "warm-hold":
             steps += int(math.ceil(float(line_params.hold_duration) / float(line_params.control_period)))
         values = dict(
-            zone_targets=self.nominal_zone_targets(line_params),
+            target_profile=self.nominal_profile(line_params),
             target=SPEC.target,
             production_power=(2.0 * MW, 4.2 * MW),
             hold_power=(0.0, 0.5 * MW),
@@ -142,7 +148,7 @@ class HeatingEnv:
             line=line_params,
             scenario=scenario_v,
             reward=RewardWeights(**{k: f(v) for k, v in reward.items()}),
-            zone_targets=f(values["zone_targets"]),
+            target_profile=f(values["target_profile"]),
             target=f(values["target"]),
             production_power=f(values["production_power"]),
             hold_power=f(values["hold_power"]),
@@ -171,25 +177,26 @@ class HeatingEnv:
         if not 0 <= float(values["shield_margin"]) <= 200:
             bad("shield_margin", "in [0, 200] K", values["shield_margin"])
 
-    def nominal_zone_targets(self, line_params: LineParams) -> np.ndarray:
-        """Per-zone target temperatures: the nominal recipe's mean bar temperature in zones 1-2, 1070 C after.
+    def nominal_profile(self, line_params: LineParams, n_points: int = PROFILE_POINTS) -> np.ndarray:
+        """Target temperature along the line: the nominal recipe's trajectory, ending at 1070 C at the shear.
 
-        Zones 1-2 are not controlled, so their targets only matter when their zone weight is not 0
-        (``--preset paper``); there the recipe's own profile is the natural reference.
+        The paper's R_even compares each element with "the target temperature at each zone"; the
+        natural target inside a zone is where the nominal line (the recipe on the calibrated line) has the
+        bar at that position, so the target is that trajectory, shifted so that it ends at the 1070 C exit
+        target.  Zones with zero weight in ``reward.zone_weights`` are ignored.
         """
         n = self.line.steps_to_clear(line_params)
         recipe = jnp.asarray([2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW])
-        _, hist = jax.jit(self.line.simulate)(line_params, self.line.initial_state(line_params),
-                                              constant_schedule(recipe, n))
-        centres = np.asarray(self.line.segment_centres(line_params, hist.tail)).reshape(-1)
-        temps = np.asarray(hist.temperature).reshape(-1)
-        edges = np.append(np.asarray(_zone_regions(line_params, self.config.line.coils_per_zone)),
-                          float(line_params.line_length))
-        targets = []
-        for z in range(5):
-            m = (centres >= edges[z]) & (centres < edges[z + 1])
-            targets.append(float(temps[m].mean()) if z < 2 else SPEC.target)
-        return np.asarray(targets)
+        final, hist = jax.jit(self.line.simulate)(line_params, self.line.initial_state(line_params),
+                                                  constant_schedule(recipe, n))
+        mid = self.config.line.n_segments // 2
+        centres = np.asarray(self.line.segment_centres(line_params, hist.tail))[:, 0, mid]
+        temps = np.asarray(hist.temperature)[:, 0, mid]
+        keep = centres <= float(line_params.line_length)
+        grid = np.linspace(0.0, float(line_params.line_length), n_points)
+        profile = np.interp(grid, centres[keep], temps[keep])
+        offset = SPEC.target - float(np.asarray(final.exit_temperature)[0, mid])
+        return profile + offset
 
     # ------------------------------------------------------------------------------------ spaces
     @property
@@ -200,15 +207,18 @@ class HeatingEnv:
         return Box.uniform(-1.0, 1.0, (N_CONTROLLED,))
 
     def observation_size(self) -> int:
-        n = self.config.line.n_segments if self.config.observation == "full" else self.config.line.n_coils
+        n = self.config.line.n_segments if self.config.observation == "full" else 2 * self.config.line.n_coils
         return n + 5
 
     def observation_space(self, params: EnvParams | None = None) -> Box:
         n = self.observation_size()
-        high = np.full(n, 1.5, np.float32)
+        low = np.full(n, -OBS_CLIP, np.float32)
+        high = np.full(n, OBS_CLIP, np.float32)
+        if self.config.observation == "pyrometer":
+            low[self.config.line.n_coils:-5] = 0.0
+            high[self.config.line.n_coils:-5] = 1.0
+        low[-5:] = (-1.0, -1.0, 0.0, 0.0, 0.0)
         high[-5:] = (1.5, 1.5, 1.0, 1.0, 1.0)
-        low = np.zeros(n, np.float32)
-        low[-5:-3] = -1.0
         return Box(low, high, (n,))
 
     # ------------------------------------------------------------------------------------- reset
@@ -240,28 +250,41 @@ class HeatingEnv:
         profile = d["bar_temperature"] + d["profile_gradient"] * (u - 0.5) + d["profile_ripple"] * jnp.sin(
             2 * jnp.pi * periods * u + phase)
         line_state = self.line.initial_state(lp, temperature_c=profile[None, :], head_position=d["head_position"])
-        state = EnvState(line=line_state, params=lp, step=jnp.asarray(0, jnp.int32),
+        upstream_scale = jnp.stack([jnp.ones_like(d["zone2_power_scale"]), d["zone2_power_scale"]])
+        state = EnvState(line=line_state, params=lp, upstream_scale=upstream_scale, step=jnp.asarray(0, jnp.int32),
                          episode_return=jnp.asarray(0.0, jnp.float32))
         return self.observation(state, params), state
 
     # ------------------------------------------------------------------------------ observation
     def observation(self, state: EnvState, params: EnvParams):
+        """Normalised observation.  Temperatures enter as their deviation from the target profile at
+        their position, in units of ``OBS_TEMPERATURE_SCALE`` K (clipped to +-``OBS_CLIP``): a 1 K error
+        then is a visible input, where ``T / 1000`` would bury it under the 20-1100 C swing along the line.
+        """
         lp, ls = state.params, state.line
-        temps = self.line.temperature(lp, ls)[0]
+        grid = jnp.linspace(0.0, lp.line_length, params.target_profile.shape[-1])
         if self.config.observation == "pyrometer":
-            temps = self.pyrometer_readings(lp, ls)
+            pos = self.line.pyrometer_positions(lp)
+            reading, present = self.pyrometer_readings(lp, ls)
+            dev = jnp.where(present, reading - jnp.interp(pos, grid, params.target_profile), 0.0)
+            temps = jnp.concatenate([jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP),
+                                     present.astype(jnp.float32)])
+        else:
+            centres = self.line.segment_centres(lp, ls.tail)[0]
+            dev = self.line.temperature(lp, ls)[0] - jnp.interp(centres, grid, params.target_profile)
+            temps = jnp.where(ls.sheared[0], 0.0, jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP))
         tail = ls.tail[0]
         horizon = params.max_steps.astype(jnp.float32) * lp.control_period
         in_hold = (ls.mode == WARM_HOLD).astype(jnp.float32)
         hold_progress = jnp.where(in_hold > 0, ls.mode_time / lp.hold_duration, 0.0)
         return jnp.concatenate([
-            temps / 1000.0,
+            temps,
             jnp.stack([(tail + lp.bar_length) / lp.line_length, tail / lp.line_length,
                        ls.time / horizon, in_hold, hold_progress]),
         ]).astype(jnp.float32)
 
     def pyrometer_readings(self, lp: LineParams, ls: LineState):
-        """Temperature seen by each pyrometer (C): the segment under it, or ambient where there is no bar."""
+        """Temperature seen by each pyrometer (C) and whether a bar is under it (ambient where none is)."""
         n = self.config.line.n_segments
         dx = lp.bar_length / n
         temps = self.line.temperature(lp, ls)[0]
@@ -270,7 +293,7 @@ class HeatingEnv:
         present = (i >= 0) & (i < n)
         i = jnp.clip(i, 0, n - 1)
         present = present & ~ls.sheared[0, i]
-        return jnp.where(present, temps[i], lp.ambient_temperature)
+        return jnp.where(present, temps[i], lp.ambient_temperature), present
 
     # -------------------------------------------------------------------------------------- step
     def action_to_power(self, action, params: EnvParams):
@@ -301,7 +324,7 @@ class HeatingEnv:
     def _zone_powers(self, state: EnvState, params: EnvParams, controlled):
         ls, lp = state.line, state.params
         holding = (ls.mode == WARM_HOLD) | ((ls.time >= lp.hold_start) & ~ls.hold_done)
-        upstream = jnp.where(holding, params.hold_power, params.production_power)
+        upstream = jnp.where(holding, params.hold_power, params.production_power) * state.upstream_scale
         return jnp.concatenate([upstream, controlled])
 
     def reward(self, state_old: EnvState, state: EnvState, params: EnvParams):
@@ -313,7 +336,8 @@ class HeatingEnv:
         zone = jnp.clip(jnp.searchsorted(regions, centres, side="right") - 1, 0, 4)
         in_line = ~ls.sheared[0] & (centres >= 0.0)
         weight = jnp.where(in_line, w.zone_weights[zone], 0.0)
-        err = jnp.abs(temps - params.zone_targets[zone])
+        grid = jnp.linspace(0.0, lp.line_length, params.target_profile.shape[-1])
+        err = jnp.abs(temps - jnp.interp(centres, grid, params.target_profile))
         mean_err = jnp.sum(weight * err) / jnp.maximum(jnp.sum(weight), 1e-6)
         r_even = jnp.where(jnp.sum(weight) > 0, jnp.clip(-jnp.log10(jnp.maximum(mean_err, 1e-6)), -2.0, 1.0), 0.0)
         cut = ls.sheared[0] & ~state_old.line.sheared[0]

@@ -1,0 +1,405 @@
+"""The training application behind ``train.py``: configuration, run directory, chunks, checkpoints.
+
+``python train.py --num-envs 2048`` trains DRL_n on defaults; ``--mode warm-hold`` trains DRL_wh.
+Every :class:`TrainConfig` field is a command-line flag (``--num-envs``, ``--lr``, ...), documented by its
+``help``.  The whole training runs inside jit, chunk by chunk; between chunks the host reports
+progress, appends the CSV and writes an atomic checkpoint.  A non-finite loss stops the run and keeps
+the last good checkpoint; Ctrl-C saves one; ``--resume`` continues from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from jaxforge.agents.ppo import PPOConfig, make_train
+from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv
+from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
+from jaxforge.twin import LineConfig
+
+CHECKPOINT = "checkpoint.msgpack"
+
+
+def _f(default, help, **kw):
+    return dataclasses.field(default=default, metadata=dict(help=help, **kw))
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Everything a training run is made of.  Saved as config.json in the run directory."""
+
+    # --- run -----------------------------------------------------------------------------------
+    name: str = _f("", "run name: the run directory is RUNS_DIR/NAME (default: MODE-SEED)")
+    runs_dir: str = _f("runs", "folder holding the run directories")
+    seed: int = _f(0, "random seed (training); evaluation uses seeds held out from it")
+    num_seeds: int = _f(1, "independent runs vmapped over seeds in the same jitted call")
+    resume: bool = _f(False, "continue the run in RUNS_DIR/NAME from its checkpoint")
+    preset: str = _f("default", "'default' (tuned here) or 'paper' (Spinning Up PPO, clip 0.02, lr 1e-4)",
+                     choices=("default", "paper"))
+    # --- environment ---------------------------------------------------------------------------
+    mode: str = _f("normal", "'normal' trains DRL_n; 'warm-hold' trains DRL_wh (hold and restart)", choices=MODES)
+    observation: str = _f("full", "'full' (segment temperatures, paper) or 'pyrometer' (measurable only)",
+                          choices=OBSERVATIONS)
+    scenario: str = _f("train", "scenario distribution of the training episodes", choices=tuple(SCENARIOS))
+    shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
+    segments: int = _f(40, "segments per 4 m bar")
+    hold_pattern: str = _f("", "JSON file with the warm-hold pattern (hold_turns, hold_speed) from "
+                               "`python -m jaxforge.search`; default: the paper's 540 s pattern")
+    w_even: float = _f(1.0, "weight of R_even (unevenness against the zone targets)")
+    w_heat: float = _f(1.0, "weight of R_heat (-5 when any element exceeds 1100 C)")
+    w_move: float = _f(1.0, "weight of R_move (head position scaled to [0, 3])")
+    w_exit: float = _f(1.0, "weight of R_exit (error of the pieces cut in the step; not in the paper)")
+    # --- PPO -----------------------------------------------------------------------------------
+    num_envs: int = _f(2048, "environments stepped side by side (vmapped)")
+    num_steps: int = _f(16, "steps per environment in each rollout")
+    total_timesteps: int = _f(25_000_000, "environment steps of the whole run")
+    updates_per_chunk: int = _f(10, "PPO updates per jitted chunk (progress and checkpoints between chunks)")
+    update_epochs: int = _f(4, "passes over each rollout")
+    num_minibatches: int = _f(4, "minibatches per pass (num_envs * num_steps must be divisible by it)")
+    gamma: float = _f(0.99, "discount factor")
+    gae_lambda: float = _f(0.95, "GAE lambda")
+    clip_eps: float = _f(0.2, "PPO clip ratio")
+    ent_coef: float = _f(0.0, "entropy bonus coefficient")
+    vf_coef: float = _f(0.5, "value loss coefficient")
+    max_grad_norm: float = _f(0.5, "global gradient-norm clip")
+    lr: float = _f(3e-4, "Adam learning rate (annealed linearly to 0 unless --no-anneal-lr)")
+    anneal_lr: bool = _f(True, "anneal the learning rate linearly to 0")
+    hidden: tuple = _f((64, 64), "hidden layer widths of actor and critic", nargs="+", type=int)
+    activation: str = _f("tanh", "activation of the hidden layers", choices=("tanh", "relu", "elu"))
+    log_std_init: float = _f(-1.0, "initial log standard deviation of the Gaussian policy")
+    normalize_obs: bool = _f(True, "running observation normalisation (statistics saved in the checkpoint)")
+    # --- evaluation ----------------------------------------------------------------------------
+    eval_episodes: int = _f(1000, "stochastic evaluation episodes at the end (0: none)")
+    eval_scenarios: tuple = _f(("train", "held-out"), "scenarios evaluated at the end (held-out seeds)",
+                               nargs="+", choices=tuple(SCENARIOS))
+
+    # ------------------------------------------------------------------------------------------
+    PAPER_PRESET = dict(clip_eps=0.02, lr=1e-4, gae_lambda=0.97, update_epochs=80, num_minibatches=1,
+                        num_steps=2, anneal_lr=False, normalize_obs=False, max_grad_norm=1e6, w_exit=0.0,
+                        hidden=(64, 64), activation="tanh", log_std_init=-0.5, ent_coef=0.0)
+
+    def ppo(self) -> PPOConfig:
+        names = {f.name for f in dataclasses.fields(PPOConfig)}
+        return PPOConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(line=LineConfig(n_segments=self.segments), mode=self.mode,
+                         observation=self.observation, shield=self.shield)
+
+    @property
+    def run_name(self) -> str:
+        return self.name or f"{self.mode}-{self.seed}"
+
+    def validate(self) -> None:
+        """All checks that need no compilation; ValueError names the field."""
+        self.ppo().validate()
+        for name in ("num_seeds", "segments"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_episodes < 0:
+            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        for name in ("w_even", "w_heat", "w_move", "w_exit"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.hold_pattern and not Path(self.hold_pattern).is_file():
+            raise ValueError(f"hold_pattern file not found: {self.hold_pattern}")
+        self.env_config()
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["hidden"], d["eval_scenarios"] = list(self.hidden), list(self.eval_scenarios)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        d["hidden"], d["eval_scenarios"] = tuple(d["hidden"]), tuple(d["eval_scenarios"])
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="train.py", description="Train a PPO controller of zones 3-5 on the twin.",
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        meta = dict(f.metadata)
+        help_text = meta.pop("help")
+        if f.type in ("bool", bool):
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+                            help=f"{help_text} (default: {f.default})")
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
+            kind = meta.pop("type", kind)
+            ap.add_argument(flag, type=kind, default=argparse.SUPPRESS, help=f"{help_text} (default: {f.default})",
+                            **meta)
+    return ap
+
+
+def config_from_args(argv=None) -> TrainConfig:
+    """Defaults, then the preset, then the flags given explicitly (which always win)."""
+    given = vars(build_parser().parse_args(argv))
+    for key in ("hidden", "eval_scenarios"):
+        if key in given:
+            given[key] = tuple(given[key])
+    cfg = TrainConfig()
+    if given.get("preset", cfg.preset) == "paper":
+        cfg = dataclasses.replace(cfg, **TrainConfig.PAPER_PRESET)
+    return dataclasses.replace(cfg, **given)
+
+
+# ------------------------------------------------------------------------------------------- env
+def load_hold_pattern(path: str) -> dict:
+    data = json.loads(Path(path).read_text())
+    pattern = data.get("best", data)
+    out = {"hold_turns": [float(x) for x in pattern["hold_turns"]]}
+    for key in ("hold_speed", "hold_duration"):
+        if key in pattern:
+            out[key] = float(pattern[key])
+    return out
+
+
+def make_env(cfg: TrainConfig, scenario: str | None = None):
+    """The environment and its parameters for a config (validated, nothing compiled)."""
+    env_cfg = cfg.env_config()
+    if cfg.hold_pattern:
+        pattern = load_hold_pattern(cfg.hold_pattern)
+        env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(env_cfg.line,
+                                                                        n_hold_turns=len(pattern["hold_turns"])))
+    env = HeatingEnv(env_cfg)
+    line_params = env.line.default_params(**(load_hold_pattern(cfg.hold_pattern) if cfg.hold_pattern else {}))
+    overrides = dict(even=cfg.w_even, heat=cfg.w_heat, move=cfg.w_move, exit=cfg.w_exit)
+    if cfg.preset == "paper":
+        overrides["zone_weights"] = (1.0, 1.0, 1.0, 1.0, 1.0)
+    params = env.default_params(scenario or cfg.scenario, line=line_params, **overrides)
+    return env, params
+
+
+# ------------------------------------------------------------------------------------ checkpoints
+def save_checkpoint(run_dir: Path, state, cfg: TrainConfig, meta: dict) -> Path:
+    """Write the train state atomically: a crash mid-write leaves the previous checkpoint intact."""
+    path = run_dir / CHECKPOINT
+    tmp = path.with_suffix(".tmp")
+    payload = {"state": serialization.to_state_dict(jax.device_get(state)), "config": cfg.to_json(), "meta": meta}
+    with open(tmp, "wb") as fh:
+        fh.write(serialization.msgpack_serialize(payload))
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(run_dir: Path, template):
+    payload = serialization.msgpack_restore((Path(run_dir) / CHECKPOINT).read_bytes())
+    state = serialization.from_state_dict(template, payload["state"])
+    return state, TrainConfig.from_json(payload["config"]), payload["meta"]
+
+
+class Trainer:
+    """Holds the compiled functions of one configuration (vmapped over seeds)."""
+
+    def __init__(self, cfg: TrainConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.env, self.env_params = make_env(cfg)
+        self.ppo = cfg.ppo()
+        init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params)
+        self.policy = policy
+        self.init = jax.jit(jax.vmap(init))
+        self.chunk = jax.jit(jax.vmap(chunk))
+
+    def seed_keys(self):
+        return jax.random.split(jax.random.PRNGKey(self.cfg.seed), self.cfg.num_seeds)
+
+    def initial_state(self):
+        return self.init(self.seed_keys())
+
+
+# ------------------------------------------------------------------------------------- reporting
+CSV_FIELDS = ("seed", "update", "env_steps", "episodes", "return_100", "desired_100", "required_100",
+              "overheated_100", "reward_mean", "policy_loss", "value_loss", "entropy", "approx_kl",
+              "clip_fraction", "grad_norm", "log_std", "shield_rate", "steps_per_second", "wall_seconds")
+
+
+def _progress(done_steps, total, sps, row, elapsed):
+    width = 28
+    frac = min(1.0, done_steps / max(total, 1))
+    bar = "#" * int(width * frac) + "." * (width - int(width * frac))
+    eta = (total - done_steps) / sps if sps > 0 else float("nan")
+    ret = row["return_100"]
+    return (f"\r[{bar}] {done_steps / 1e6:6.2f}M/{total / 1e6:.1f}M steps  {sps / 1e3:6.1f}k steps/s  "
+            f"R100 {ret:7.1f}  desired {100 * row['desired_100']:5.1f}%  required {100 * row['required_100']:5.1f}%  "
+            f"{elapsed:5.0f}s  ETA {eta:5.0f}s")
+
+
+def plot_curve(csv_path: Path, out_png: Path):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    rows = list(csv.DictReader(open(csv_path)))
+    if not rows:
+        return None
+    seeds = sorted({int(r["seed"]) for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), layout="constrained")
+    for key, ax, label in (("return_100", axes[0], "mean return, last 100 episodes"),
+                           ("desired_100", axes[1], "pieces in 1060-1080 C, last 100 episodes")):
+        per_seed = []
+        for s in seeds:
+            rs = [r for r in rows if int(r["seed"]) == s]
+            x = np.array([float(r["env_steps"]) for r in rs])
+            y = np.array([float(r[key]) for r in rs])
+            per_seed.append((x, y))
+            ax.plot(x / 1e6, y, lw=0.8, alpha=0.5 if len(seeds) > 1 else 1.0)
+        if len(seeds) > 1:
+            n = min(len(x) for x, _ in per_seed)
+            ys = np.stack([y[:n] for _, y in per_seed])
+            x = per_seed[0][0][:n] / 1e6
+            ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), alpha=0.2, label="seeds min-max")
+            ax.plot(x, np.nanmedian(ys, 0), color="k", lw=1.5, label="median")
+            ax.legend()
+        ax.set_xlabel("environment steps (M)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[1].axhline(0.99, color="tab:blue", ls="--", lw=1)
+    fig.suptitle("Training curve")
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+# -------------------------------------------------------------------------------------- evaluation
+def evaluate_run(trainer: Trainer, state, episodes: int, scenarios) -> dict:
+    """Stochastic and deterministic evaluation of every seed on held-out episode seeds."""
+    from jaxforge.evaluate import metrics, run_episodes
+
+    results = {}
+    for scenario in scenarios:
+        env, env_params = make_env(trainer.cfg, scenario)
+        for s in range(trainer.cfg.num_seeds):
+            params = jax.tree.map(lambda x: x[s], state.params)
+            obs_norm = jax.tree.map(lambda x: x[s], state.obs_norm)
+            for kind in ("stochastic", "deterministic"):
+                def controller(obs, key, _kind=kind):
+                    if _kind == "deterministic":
+                        return trainer.policy(params, obs_norm, obs[None])[0]
+                    return trainer.policy(params, obs_norm, obs[None], key)[0]
+
+                key = jax.random.PRNGKey(1_000_003 + 7919 * trainer.cfg.seed + s)
+                rec = run_episodes(env, env_params, controller, key, episodes)
+                results.setdefault(scenario, {}).setdefault(f"seed{s}", {})[kind] = metrics(rec)
+    return results
+
+
+# -------------------------------------------------------------------------------------------- main
+def train(cfg: TrainConfig, out=sys.stderr) -> Path:
+    cfg.validate()
+    run_dir = Path(cfg.runs_dir) / cfg.run_name
+    if cfg.resume:
+        if not (run_dir / CHECKPOINT).is_file():
+            raise ValueError(f"--resume: no checkpoint in {run_dir}")
+        saved = TrainConfig.from_json(json.loads((run_dir / "config.json").read_text()))
+        # The saved run defines everything but how long it goes on.
+        cfg = dataclasses.replace(saved, total_timesteps=max(saved.total_timesteps, cfg.total_timesteps), resume=True)
+    elif (run_dir / CHECKPOINT).exists():
+        raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --name for a new one")
+    trainer = Trainer(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
+    csv_path = run_dir / "progress.csv"
+
+    state = trainer.initial_state()
+    if cfg.resume:
+        state, _, meta = load_checkpoint(run_dir, state)
+        print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps", file=out)
+    else:
+        with open(csv_path, "w", newline="") as fh:
+            csv.writer(fh).writerow(CSV_FIELDS)
+
+    ppo = trainer.ppo
+    total = ppo.num_updates * ppo.batch_size
+    start = time.time()
+    wall_before = 0.0
+    stopped = None
+    try:
+        while int(state.update[0]) < ppo.num_updates:
+            t0 = time.time()
+            new_state, m = trainer.chunk(state)
+            m = jax.device_get(m)
+            dt = time.time() - t0
+            if not np.all(m["finite"]):
+                bad = int(np.argmin(np.all(m["finite"], axis=0)))
+                stopped = (f"non-finite loss or parameters at update {int(state.update[0]) + bad + 1}: "
+                           f"run stopped, the last good checkpoint in {run_dir} is kept")
+                break
+            state = new_state
+            steps_chunk = ppo.updates_per_chunk * ppo.batch_size * cfg.num_seeds
+            sps = steps_chunk / dt
+            with open(csv_path, "a", newline="") as fh:
+                w = csv.writer(fh)
+                for s in range(cfg.num_seeds):
+                    for u in range(ppo.updates_per_chunk):
+                        row = {k: float(np.asarray(m[k])[s, u]) for k in CSV_FIELDS if k in m}
+                        w.writerow([s, int(m["env_steps"][s, u]) // ppo.batch_size, int(m["env_steps"][s, u]),
+                                    int(m["episodes"][s, u])] + [row.get(k, "") for k in CSV_FIELDS[4:-2]]
+                                   + [sps, wall_before + time.time() - start])
+            last = {k: float(np.nanmean(np.asarray(m[k])[:, -1])) for k in ("return_100", "desired_100",
+                                                                              "required_100")}
+            print(_progress(int(state.env_steps[0]), total, sps, last, time.time() - start), end="", file=out,
+                  flush=True)
+            save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0])})
+    except KeyboardInterrupt:
+        save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0]), "interrupted": True})
+        print(f"\ninterrupted: checkpoint saved in {run_dir} at {int(state.env_steps[0]):,} steps "
+              f"(continue with --resume --name {cfg.run_name})", file=out)
+        return run_dir
+    print("", file=out)
+    plot_curve(csv_path, run_dir / "training_curve.png")
+    if stopped:
+        print(stopped, file=out)
+        raise FloatingPointError(stopped)
+    print(f"trained {int(state.env_steps[0]):,} env steps x {cfg.num_seeds} seed(s) in {time.time() - start:.0f} s",
+          file=out)
+    if cfg.eval_episodes:
+        results = evaluate_run(trainer, state, cfg.eval_episodes, cfg.eval_scenarios)
+        (run_dir / "eval.json").write_text(json.dumps(results, indent=2))
+        for scenario, per_seed in results.items():
+            for seed, kinds in per_seed.items():
+                for kind, r in kinds.items():
+                    print(f"eval {scenario:9s} {seed} {kind:13s}: desired {100 * r['fraction_desired']:6.2f}%  "
+                          f"required {100 * r['fraction_required']:6.2f}%  overheated episodes "
+                          f"{r['episodes_overheated']}/{r['episodes']}  mean |T-1070| {r['mean_abs_error']:.2f} K",
+                          file=out)
+    return run_dir
+
+
+def main(argv=None) -> int:
+    try:
+        cfg = config_from_args(argv)
+        cfg.validate()
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        train(cfg)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except FloatingPointError:
+        return 3
+    return 0

@@ -1,0 +1,157 @@
+"""The environment: spaces, action mapping, reward parts, auto-reset and truncation, shield, scenarios."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv, Scenario
+from jaxforge.twin import MW, LineConfig
+
+CFG = EnvConfig(line=LineConfig(n_segments=20))
+
+
+def rollout(env, params, action, n_steps, n_envs=8, seed=0):
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_envs)
+    obs, state = jax.vmap(env.reset, (0, None))(keys, params)
+
+    def body(carry, k):
+        obs, state = carry
+        obs2, state, r, term, trunc, info = jax.vmap(env.step, (0, 0, None, None))(
+            jax.random.split(k, n_envs), state, action, params)
+        return (obs2, state), (obs2, r, term, trunc, info)
+
+    (_, final), out = jax.lax.scan(body, (obs, state), jax.random.split(jax.random.PRNGKey(seed + 1), n_steps))
+    return obs, final, out
+
+
+@pytest.mark.parametrize("observation", ["full", "pyrometer"])
+def test_spaces_state_their_bounds_and_hold_every_observation(observation):
+    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=20), observation=observation))
+    params = env.default_params()
+    a_space, o_space = env.action_space(params), env.observation_space(params)
+    assert a_space.shape == (3,) and np.all(a_space.low == -1) and np.all(a_space.high == 1)
+    assert o_space.shape == (env.observation_size(),)
+    assert o_space.shape[0] == (20 if observation == "full" else 2 * 20) + 5  # pyrometers: reading + presence
+    obs0, _, (obs, *_rest) = rollout(env, params, jnp.zeros(3), 200)
+    for o in np.concatenate([np.asarray(obs0)[None], np.asarray(obs)]).reshape(-1, o_space.shape[0])[::37]:
+        assert o_space.contains(o), o
+    assert a_space.contains(np.asarray(a_space.sample(jax.random.PRNGKey(0))))
+
+
+def test_actions_map_to_zone_powers_and_bad_actions_are_clipped_and_reported():
+    env = HeatingEnv(CFG)
+    params = env.default_params()
+    power, fault = env.action_to_power(jnp.array([-1.0, 0.0, 1.0]), params)
+    np.testing.assert_allclose(power, [0.0, 0.2 * MW, 0.4 * MW], rtol=1e-6)
+    assert not np.any(fault)
+    power, fault = env.action_to_power(jnp.array([jnp.nan, 3.0, -7.0]), params)
+    np.testing.assert_allclose(power, [0.0, 0.4 * MW, 0.0], atol=1e-3)
+    assert np.all(fault)
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    obs, state2, r, *_, info = env.step(jax.random.PRNGKey(1), state, jnp.array([jnp.nan, 2.0, 0.0]), params)
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    np.testing.assert_array_equal(info["power_fault"], [True, True, False])
+    np.testing.assert_allclose(info["zone_power"][2:], [0.0, 0.4 * MW, 0.2 * MW], rtol=1e-6)
+
+
+def test_episode_terminates_when_the_bar_has_left_and_resets_itself():
+    env = HeatingEnv(CFG)
+    params = env.default_params("nominal")
+    _, final, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 200, n_envs=2)
+    term, trunc = np.asarray(term), np.asarray(trunc)
+    t_end = int(np.argmax(term[:, 0]))
+    assert term[:, 0].sum() >= 1 and not trunc.any()
+    assert int(info["pieces"][t_end, 0]) == 20  # all pieces cut at termination
+    # Auto-reset: the next observation is a fresh episode (time 0), the final one is reported apart.
+    assert float(obs[t_end, 0, -3]) == 0.0
+    assert float(info["final_obs"][t_end, 0, -3]) > 0.5
+    assert int(info["episode_length"][t_end, 0]) == t_end + 1
+    # Recipe on the nominal line: every piece in the desired window.
+    assert int(info["pieces_desired"][t_end, 0]) == 20
+
+
+def test_time_limit_truncates_instead_of_terminating():
+    env = HeatingEnv(CFG)
+    params = env.default_params("nominal", max_steps=30)
+    _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 65, n_envs=2)
+    trunc = np.asarray(trunc)
+    assert trunc[29, 0] and trunc[59, 0] and trunc.sum() == 4
+    assert not np.asarray(term).any()
+    assert np.asarray(info["done"])[29, 0]
+
+
+def test_reward_parts_follow_the_paper():
+    env = HeatingEnv(CFG)
+    params = env.default_params("nominal")
+    _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 172, n_envs=1)
+    r_even, r_move, r_exit = (np.asarray(info[k])[:, 0] for k in ("r_even", "r_move", "r_exit"))
+    assert np.all((r_even >= -2) & (r_even <= 1)) and np.all((r_move >= 0) & (r_move <= 3))
+    assert np.all(np.diff(r_move[:150]) > 0)  # the head moves forward
+    cut_steps = np.asarray(info["pieces"])[:, 0] > np.concatenate([[0], np.asarray(info["pieces"])[:-1, 0]])
+    assert np.all(r_exit[~cut_steps] == 0) and np.all(r_exit[cut_steps] > -1.0)  # pieces near 1070 C
+    np.testing.assert_allclose(np.asarray(r)[:, 0], r_even + r_move + r_exit + np.asarray(info["r_heat"])[:, 0],
+                               rtol=1e-5, atol=1e-5)
+    # Full power overheats the bar: R_heat = -5 and the overheat is reported.
+    _, _, (_, r_hot, *_, info_hot) = rollout(env, params, jnp.ones(3), 172, n_envs=1)
+    assert np.asarray(info_hot["r_heat"]).min() == -5.0 and np.asarray(info_hot["episode_overheated"]).any()
+
+
+def test_shield_cuts_a_zone_near_the_limit_and_is_on_by_default_for_long_bars():
+    long_bar = HeatingEnv(EnvConfig(line=LineConfig(n_segments=60)))
+    line = long_bar.line.default_params(bar_length=12.0, line_length=30.0)
+    params = long_bar.default_params("nominal", line=line)
+    _, _, (_, r, term, trunc, info) = rollout(long_bar, params, jnp.ones(3), 200, n_envs=1)
+    shielded = np.asarray(info["shield_active"])[:, 0]
+    assert shielded.any()
+    # The shield holds the elements it sees below the limit for long bars (what reaches zone 5 at full power).
+    off = HeatingEnv(EnvConfig(line=LineConfig(n_segments=60), shield="off"))
+    _, _, (_, _, _, _, info_off) = rollout(off, params, jnp.ones(3), 200, n_envs=1)
+    assert not np.asarray(info_off["shield_active"]).any()
+    assert float(np.asarray(info["peak_temperature"]).max()) < float(np.asarray(info_off["peak_temperature"]).max())
+    # 4 m bars: off unless asked for
+    short = HeatingEnv(CFG)
+    _, _, (_, _, _, _, info_short) = rollout(short, short.default_params("nominal"), jnp.ones(3), 172, n_envs=1)
+    assert not np.asarray(info_short["shield_active"]).any()
+
+
+def test_scenarios_randomise_within_their_ranges_and_held_out_is_wider():
+    env = HeatingEnv(CFG)
+    params = env.default_params("train")
+    keys = jax.random.split(jax.random.PRNGKey(3), 256)
+    _, states = jax.vmap(env.reset, (0, None))(keys, params)
+    d = np.asarray(states.params.diameter)
+    lo, hi = np.asarray(SCENARIOS["train"].diameter_scale) * 0.13
+    assert d.min() >= lo - 1e-6 and d.max() <= hi + 1e-6 and d.std() > 0
+    head = np.asarray(states.line.tail[:, 0]) + 4.0
+    assert head.min() >= 0.0 and head.max() <= 4.0 + 1e-5
+    for name in Scenario.__dataclass_fields__:
+        tr, ho = np.asarray(getattr(SCENARIOS["train"], name)), np.asarray(getattr(SCENARIOS["held-out"], name))
+        assert ho[0] <= tr[0] and ho[1] >= tr[1], name
+
+
+def test_bad_env_configuration_is_rejected_with_the_field_named():
+    with pytest.raises(ValueError, match="mode"):
+        EnvConfig(mode="turbo")
+    with pytest.raises(ValueError, match="observation"):
+        EnvConfig(observation="camera")
+    env = HeatingEnv(CFG)
+    with pytest.raises(ValueError, match="scenario"):
+        env.default_params("nowhere")
+    with pytest.raises(ValueError, match="max_steps"):
+        env.default_params(max_steps=0)
+    with pytest.raises(ValueError, match="Scenario.diameter_scale"):
+        env.default_params(Scenario.ranges(diameter_scale=(1.1, 0.9)))
+    with pytest.raises(ValueError, match="reward.exit"):
+        env.default_params(exit=-1.0)
+
+
+def test_warm_hold_mode_holds_then_restarts_until_the_bar_has_left():
+    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=20), mode="warm-hold"))
+    params = env.default_params("nominal")
+    _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), int(params.max_steps), n_envs=1)
+    hold_flag = np.asarray(obs)[:, 0, -2]
+    assert hold_flag.sum() >= 100  # about 540 s / 5 s of warm hold
+    t_end = int(np.argmax(np.asarray(term)[:, 0]))
+    assert np.asarray(term)[:, 0].any() and int(info["pieces"][t_end, 0]) == 20
+    assert np.all(np.asarray(info["zone_power"])[hold_flag > 0, 0, 0] == 0.0)  # zone 1 off while holding

@@ -1,0 +1,160 @@
+"""The PPO trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures."""
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge import training
+from jaxforge.agents.ppo import PPOConfig, Transition, compute_gae
+from jaxforge.training import TrainConfig, Trainer, config_from_args, load_checkpoint, train
+
+
+def tiny(tmp_path, **kw):
+    base = dict(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8, num_minibatches=2,
+                update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_gae_bootstraps_at_a_truncation_and_not_at_a_termination():
+    f = lambda *x: jnp.asarray(x, jnp.float32)[:, None]  # noqa: E731  (time, 1 env)
+    t = Transition(obs=None, action=None, log_prob=None, value=f(0.5, 0.5, 0.5, 0.5), reward=f(1, 1, 1, 1),
+                   terminated=f(0, 0, 0, 1).astype(bool), truncated=f(0, 1, 0, 0).astype(bool),
+                   final_value=f(0, 2.0, 0, 0))
+    adv, ret = compute_gae(t, jnp.asarray([9.0]), gamma=0.9, lam=1.0)
+    np.testing.assert_allclose(np.asarray(adv)[:, 0], [0.95 + 0.9 * 2.3, 2.3, 0.95 + 0.9 * 0.5, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret), np.asarray(adv) + 0.5, rtol=1e-6)
+    # Treating the truncation as an ending would have lost the bootstrapped value.
+    t_end = t.replace(terminated=t.terminated | t.truncated, truncated=jnp.zeros_like(t.truncated))
+    adv_end, _ = compute_gae(t_end, jnp.asarray([9.0]), gamma=0.9, lam=1.0)
+    assert float(adv_end[1, 0]) == pytest.approx(0.5)
+
+
+def test_minibatch_divisibility_fails_clearly_before_compiling(tmp_path):
+    compiled = []
+    listener = lambda event, duration, **kw: compiled.append(event) if "compile" in event else None  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        with pytest.raises(ValueError, match="num_minibatches"):
+            Trainer(tiny(tmp_path, num_envs=10, num_steps=3, num_minibatches=4))
+        assert not compiled
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert training.main(["--num-envs", "10", "--num-steps", "3", "--num-minibatches", "4"]) == 2
+
+
+def test_every_config_field_is_a_flag_and_presets_yield_to_explicit_flags():
+    help_text = training.build_parser().format_help()
+    for name in TrainConfig.__dataclass_fields__:
+        assert "--" + name.replace("_", "-") in help_text
+    cfg = config_from_args(["--preset", "paper", "--lr", "5e-4", "--num-envs", "64"])
+    assert cfg.clip_eps == 0.02 and cfg.lr == 5e-4 and cfg.num_envs == 64 and cfg.w_exit == 0.0
+    assert config_from_args(["--no-anneal-lr"]).anneal_lr is False
+    assert config_from_args([]).num_envs == 2048
+
+
+def test_checkpoint_round_trip_gives_identical_actions_and_resume_continues(tmp_path):
+    cfg = tiny(tmp_path)
+    run_dir = train(cfg)
+    trainer = Trainer(cfg)
+    template = trainer.initial_state()
+    state, saved_cfg, meta = load_checkpoint(run_dir, template)
+    assert saved_cfg == cfg and meta["env_steps"] == 16 * 8 * 4
+    assert int(state.env_steps[0]) == 16 * 8 * 4
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, trainer.env.observation_size()))
+    p0 = jax.tree.map(lambda x: x[0], state.params)
+    n0 = jax.tree.map(lambda x: x[0], state.obs_norm)
+    a = trainer.policy(p0, n0, obs)
+    # The saved state differs from a fresh one (training happened), and reloading it is exact.
+    fresh = trainer.policy(jax.tree.map(lambda x: x[0], template.params), jax.tree.map(lambda x: x[0], template.obs_norm), obs)
+    assert not np.allclose(a, fresh)
+    state2, _, _ = load_checkpoint(run_dir, template)
+    np.testing.assert_array_equal(a, trainer.policy(jax.tree.map(lambda x: x[0], state2.params),
+                                                    jax.tree.map(lambda x: x[0], state2.obs_norm), obs))
+    assert float(jnp.sum(state.obs_norm.count)) > 16
+    # Resume with a longer budget: the step count goes on, the CSV grows.
+    rows_before = len(list(csv.DictReader(open(run_dir / "progress.csv"))))
+    train(tiny(tmp_path, total_timesteps=16 * 8 * 8, resume=True))
+    state3, _, meta3 = load_checkpoint(run_dir, template)
+    assert int(state3.env_steps[0]) == 16 * 8 * 8 == meta3["env_steps"]
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    assert len(rows) == rows_before + 4 and int(rows[-1]["env_steps"]) == 16 * 8 * 8
+    assert (run_dir / "training_curve.png").stat().st_size > 5000
+    with pytest.raises(ValueError, match="resume"):
+        train(tiny(tmp_path))  # the run exists: refuse to overwrite it
+
+
+def _failing_trainer(kind):
+    class Failing(Trainer):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            real, calls = self.chunk, []
+
+            def chunk(state):
+                calls.append(1)
+                new_state, m = real(state)
+                if len(calls) == 2:
+                    if kind == "nan":
+                        m = dict(m, finite=jnp.zeros_like(m["finite"]))
+                    else:
+                        raise KeyboardInterrupt
+                return new_state, m
+
+            self.chunk = chunk
+
+    return Failing
+
+
+@pytest.mark.parametrize("kind", ["nan", "ctrl-c"])
+def test_failures_keep_the_last_good_checkpoint(tmp_path, monkeypatch, kind):
+    monkeypatch.setattr(training, "Trainer", _failing_trainer(kind))
+    cfg = tiny(tmp_path, total_timesteps=16 * 8 * 6)
+    if kind == "nan":
+        with pytest.raises(FloatingPointError, match="non-finite"):
+            train(cfg)
+    else:
+        train(cfg)
+    template = Trainer(cfg).initial_state()
+    state, _, meta = load_checkpoint(tmp_path / "tiny", template)
+    assert int(state.env_steps[0]) == 16 * 8 * 2  # the first chunk, the last one that completed
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
+    assert meta.get("interrupted", False) == (kind == "ctrl-c")
+
+
+def test_seeds_are_vmapped_in_one_call(tmp_path):
+    cfg = tiny(tmp_path, num_seeds=3, eval_episodes=4, eval_scenarios=("train",))
+    run_dir = train(cfg)
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    assert {r["seed"] for r in rows} == {"0", "1", "2"}
+    ev = json.loads((run_dir / "eval.json").read_text())
+    assert set(ev["train"]) == {"seed0", "seed1", "seed2"}
+    assert ev["train"]["seed0"]["stochastic"]["episodes"] == 4
+    state = load_checkpoint(run_dir, Trainer(cfg).initial_state())[0]
+    w = np.asarray(jax.tree.leaves(state.params)[0])
+    assert w.shape[0] == 3 and not np.allclose(w[0], w[1])
+
+
+def test_short_training_on_a_tiny_config_improves_the_return():
+    """Zone 2 delivers too little power, so the recipe (the untrained policy's mean) leaves the bar cold;
+    a few dozen updates must learn to push zones 3-5 up."""
+    from jaxforge.agents.ppo import make_train
+    from jaxforge.env import EnvConfig, HeatingEnv
+    from jaxforge.twin import MW, LineConfig
+
+    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=10)))
+    params = env.default_params("nominal", production_power=(2.0 * MW, 3.95 * MW), move=0.0)
+    ppo = PPOConfig(num_envs=64, num_steps=16, total_timesteps=64 * 16 * 100, updates_per_chunk=20,
+                    hidden=(32, 32), lr=3e-3, log_std_init=-1.0)
+    init, chunk, _, _ = make_train(ppo, env, params)
+    state = jax.jit(init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(chunk)
+    returns = []
+    for _ in range(5):
+        state, m = chunk(state)
+        returns.append(float(m["return_100"][-1]))  # mean return of the last 100 finished episodes
+    first, last = returns[0], returns[-1]
+    assert np.isfinite(first) and last > first + 10.0, returns
