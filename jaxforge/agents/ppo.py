@@ -164,13 +164,14 @@ def _merge_stats(stats: EpisodeStats, episodes, done, info) -> tuple[EpisodeStat
 
 def summarize_stats(stats: EpisodeStats) -> dict:
     valid = stats.stamp >= 0
+    any_valid = jnp.any(valid)
     n = jnp.maximum(jnp.sum(valid), 1)
     pieces = jnp.maximum(jnp.sum(jnp.where(valid, stats.pieces, 0.0)), 1.0)
     return {
-        "return_100": jnp.where(jnp.any(valid), jnp.sum(jnp.where(valid, stats.episode_return, 0.0)) / n, jnp.nan),
-        "desired_100": jnp.sum(jnp.where(valid, stats.desired, 0.0)) / pieces,
-        "required_100": jnp.sum(jnp.where(valid, stats.required, 0.0)) / pieces,
-        "overheated_100": jnp.sum(jnp.where(valid, stats.overheated, 0.0)) / n,
+        "return_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.episode_return, 0.0)) / n, jnp.nan),
+        "desired_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.desired, 0.0)) / pieces, jnp.nan),
+        "required_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.required, 0.0)) / pieces, jnp.nan),
+        "overheated_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.overheated, 0.0)) / n, jnp.nan),
     }
 
 

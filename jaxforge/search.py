@@ -1,0 +1,374 @@
+"""``python -m jaxforge.search``: warm-hold movement patterns grid-searched in one jitted call.
+
+The paper fixed its warm-hold movement (540 s; strokes of 64 s in turns 1, 4, 5, 8 and 60 s in turns
+2, 3, 6, 7) by a grid search at constant power before training DRL_wh.  Here every pattern of the grid
+is simulated from the same starting states in one ``jax.jit`` of a ``lax.map`` over batches of
+patterns (vmapped inside a batch), so the whole grid is one compiled call.
+
+For each pattern and each stop position (the head position when production stops; the states come
+from the twin's normal-mode run at the recipe) the twin runs the warm hold at the pattern's powers and
+movement, then restarts production at the recipe until the bar has left.  Scored:
+
+* ``unevenness``: mean |T - T_target| over the bar at the end of the hold (T_target: the env's target
+  profile at each segment's position), and ``spread``: max - min of T - T_target;
+* ``exit_error``: mean |T_exit - 1070 C| of the pieces after the restart at the recipe, and the fraction
+  of pieces in the desired window;
+* ``hold_mean_temperature``: the mean bar temperature during the hold (the paper wants it low);
+* constraints: no element above 1100 C (hold and restart), the bar stays inside the line, the strokes fit
+  in the hold.  ``score = unevenness + exit_error`` (K, averaged over the stop positions), lower is better.
+
+Application layer: uses the twin and the env's target profile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.twin import MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, HeatingLine, LineConfig, constant_schedule
+from jaxforge.twin.spec import SPEC
+
+#: Where the best pattern is written by default, and read by ``train.py --mode warm-hold``.
+DEFAULT_PATTERN_FILE = Path(__file__).parent / "data" / "warm_hold_pattern.json"
+MAX_TURNS = 12
+
+AXES = ("base", "delta", "n_turns", "hold_speed", "hold_power", "zone2_hold_power")
+
+
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+    """The axes of the grid (every combination is one pattern)."""
+
+    base: tuple = tuple(float(x) for x in range(40, 84, 4))
+    """s, duration of the short strokes"""
+    delta: tuple = (-8.0, -4.0, 0.0, 4.0, 8.0, 12.0)
+    """s, added to the long strokes (turns 1, 4, 5, 8, ...: the paper's long-short-short-long shape)"""
+    n_turns: tuple = (4, 6, 8)
+    """strokes in the hold"""
+    hold_speed: tuple = (0.02, 0.03, 0.04, 0.05)
+    """m/s, speed of the strokes"""
+    hold_power: tuple = (0.0, 0.05, 0.1, 0.15, 0.2)
+    """MW, constant power of each of zones 3-5 during the hold"""
+    zone2_hold_power: tuple = (0.3, 0.5, 0.7)
+    """MW, zone 2 power during the hold (zone 1 is off)"""
+    stop_heads: tuple = (18.0, 22.0, 26.0)
+    """m, head positions at which production stops; scores are averaged over them"""
+    hold_duration: float = PAPER_HOLD_DURATION
+    """s, length of the warm hold"""
+
+    @property
+    def size(self) -> int:
+        return int(np.prod([len(getattr(self, a)) for a in AXES]))
+
+    def validate(self) -> None:
+        for a in AXES + ("stop_heads",):
+            v = getattr(self, a)
+            if len(v) == 0 or not all(math.isfinite(x) for x in v):
+                raise ValueError(f"grid axis {a} must hold at least one finite value, got {v}")
+        if any(n < 1 or n > MAX_TURNS or int(n) != n for n in self.n_turns):
+            raise ValueError(f"grid axis n_turns must be integers in [1, {MAX_TURNS}], got {self.n_turns}")
+        for a in ("base", "hold_speed", "hold_power", "zone2_hold_power"):
+            if any(x < 0 for x in getattr(self, a)):
+                raise ValueError(f"grid axis {a} must be >= 0, got {getattr(self, a)}")
+        if any(p > 0.4 for p in self.hold_power):
+            raise ValueError(f"grid axis hold_power must be within [0, 0.4] MW, got {self.hold_power}")
+        if any(p > 5.0 for p in self.zone2_hold_power):
+            raise ValueError(f"grid axis zone2_hold_power must be within [0, 5] MW, got {self.zone2_hold_power}")
+        if any(not 0.0 < h < 30.0 for h in self.stop_heads):
+            raise ValueError(f"grid axis stop_heads must be inside the line (0, 30) m, got {self.stop_heads}")
+        if not self.hold_duration > 0:
+            raise ValueError(f"hold_duration must be > 0 s, got {self.hold_duration}")
+
+
+def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
+    """``"base=40:80:4;n_turns=4,8;hold_power=0.1"``: per axis a comma list or ``lo:hi:step`` (inclusive)."""
+    values = {}
+    fields = {f.name for f in dataclasses.fields(GridSpec)}
+    for part in filter(None, (p.strip() for p in spec.split(";"))):
+        if "=" not in part:
+            raise ValueError(f"--grid: expected AXIS=VALUES, got {part!r}")
+        key, text = (s.strip() for s in part.split("=", 1))
+        if key not in fields:
+            raise ValueError(f"--grid: unknown axis {key!r}; axes: {sorted(fields)}")
+        try:
+            if ":" in text:
+                lo, hi, step = (float(x) for x in text.split(":"))
+                if step <= 0:
+                    raise ValueError
+                vals = tuple(float(x) for x in np.arange(lo, hi + step / 2, step))
+            else:
+                vals = tuple(float(x) for x in text.split(","))
+        except ValueError:
+            raise ValueError(f"--grid: axis {key} needs numbers as a,b,c or lo:hi:step, got {text!r}") from None
+        if key == "n_turns":
+            vals = tuple(int(v) for v in vals)
+        values[key] = vals[0] if key == "hold_duration" else vals
+    grid = dataclasses.replace(base, **values)
+    grid.validate()
+    return grid
+
+
+def stroke_durations(base, delta, n_turns, max_turns=MAX_TURNS):
+    """Durations (s) of the strokes: long (base + delta) in turns 1, 4, 5, 8, ..., short (base) between."""
+    i = np.arange(max_turns)
+    long = (i % 4 == 0) | (i % 4 == 3)
+    d = np.where(long, base + delta, base)
+    return np.where(i < n_turns, np.maximum(d, 0.0), 0.0)
+
+
+class WarmHoldSearch:
+    """Scores warm-hold patterns on the twin from fixed production-stop states."""
+
+    def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 256):
+        grid.validate()
+        self.grid = grid
+        self.batch_size = batch_size
+        self.line = HeatingLine(LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS))
+        params = self.line.default_params(hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
+        self.params = params
+        env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS)))
+        self.profile = jnp.asarray(env.nominal_profile(params))
+        self.recipe = jnp.asarray([2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW])
+        self.stops = self._stop_states(params)
+        period = float(params.control_period)
+        self.n_hold = int(math.ceil(grid.hold_duration / period))
+        head_min = min(grid.stop_heads)
+        self.n_restart = int(math.ceil((float(params.line_length) - head_min + float(params.bar_length))
+                                       / (float(params.line_speed) * period))) + 2
+
+    def _stop_states(self, params):
+        """States of the bar at each stop position, from a normal-mode run at the recipe."""
+        period, speed = float(params.control_period), float(params.line_speed)
+        states = []
+        for head in self.grid.stop_heads:
+            n = int(round(head / (speed * period)))
+            s, _ = jax.jit(self.line.simulate)(params, self.line.initial_state(params),
+                                               constant_schedule(self.recipe, n))
+            states.append(s)
+        return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+    # ---------------------------------------------------------------------------------- patterns
+    def patterns(self) -> dict:
+        """Every grid point as flat arrays (one entry per pattern)."""
+        g = self.grid
+        combos = np.array(list(itertools.product(*(getattr(g, a) for a in AXES))), dtype=np.float64)
+        out = {a: combos[:, i] for i, a in enumerate(AXES)}
+        out["hold_turns"] = np.stack([stroke_durations(b, d, n) for b, d, n in
+                                      zip(out["base"], out["delta"], out["n_turns"])])
+        return out
+
+    def paper_pattern(self, hold_power=0.1, zone2_hold_power=0.5) -> dict:
+        turns = np.zeros(MAX_TURNS)
+        turns[: len(PAPER_HOLD_TURNS)] = PAPER_HOLD_TURNS
+        return {"base": np.array([60.0]), "delta": np.array([4.0]), "n_turns": np.array([8.0]),
+                "hold_speed": np.array([0.04]), "hold_power": np.array([hold_power]),
+                "zone2_hold_power": np.array([zone2_hold_power]), "hold_turns": turns[None]}
+
+    # ---------------------------------------------------------------------------------- scoring
+    def score_one(self, hold_turns, hold_speed, hold_power, zone2_hold_power):
+        """Scores of one pattern, averaged over the stop positions (pure; vmappable)."""
+        lp = self.params
+        line_length = lp.line_length
+        grid = jnp.linspace(0.0, line_length, self.profile.shape[0])
+        hold_zone = jnp.stack([0.0, zone2_hold_power * MW, hold_power * MW, hold_power * MW, hold_power * MW])
+        schedule = jnp.concatenate([jnp.broadcast_to(hold_zone, (self.n_hold, 5)),
+                                    jnp.broadcast_to(self.recipe, (self.n_restart, 5))])
+
+        def from_stop(start):
+            p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time)
+            final, hist = self.line.simulate(p, start, schedule)
+            temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
+            centres = self.line.segment_centres(p, hist.tail)[:, 0]
+            live = jnp.isfinite(temps)
+            t_end, c_end = temps[self.n_hold - 1], centres[self.n_hold - 1]
+            dev = t_end - jnp.interp(c_end, grid, self.profile)
+            in_line_hold = jnp.all((tail[: self.n_hold] >= 0.0) & (tail[: self.n_hold] + p.bar_length <= line_length))
+            exit_t = final.exit_temperature[0]
+            return dict(
+                unevenness=jnp.mean(jnp.abs(dev)),
+                spread=jnp.max(dev) - jnp.min(dev),
+                exit_error=jnp.mean(jnp.abs(exit_t - SPEC.target)),
+                exit_desired=jnp.mean((exit_t >= SPEC.desired_low) & (exit_t <= SPEC.desired_high)),
+                exit_required=jnp.mean((exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
+                exit_min=jnp.min(exit_t),
+                exit_max=jnp.max(exit_t),
+                hold_mean_temperature=jnp.mean(jnp.where(live[: self.n_hold], temps[: self.n_hold], 0.0)),
+                peak_temperature=final.peak_temperature,
+                in_line=in_line_hold,
+                cleared=jnp.all(final.sheared),
+            )
+
+        r = jax.vmap(from_stop)(self.stops)
+        fits = jnp.sum(hold_turns) <= self.grid.hold_duration + 1e-6
+        feasible = (jnp.all(r["peak_temperature"] <= SPEC.max_temperature) & jnp.all(r["in_line"])
+                    & jnp.all(r["cleared"]) & fits)
+        out = {k: jnp.mean(v.astype(jnp.float32)) for k, v in r.items()
+               if k not in ("peak_temperature", "in_line", "cleared", "exit_min", "exit_max")}
+        out.update(peak_temperature=jnp.max(r["peak_temperature"]), exit_min=jnp.min(r["exit_min"]),
+                   exit_max=jnp.max(r["exit_max"]), overheats=jnp.any(r["peak_temperature"] > SPEC.max_temperature),
+                   leaves_line=~jnp.all(r["in_line"]), strokes_fit=fits, feasible=feasible)
+        out["score"] = out["unevenness"] + out["exit_error"]
+        return out
+
+    def score_all(self, patterns: dict):
+        """All patterns in one jitted call: lax.map over batches, vmap inside a batch."""
+        xs = (jnp.asarray(patterns["hold_turns"], jnp.float32), jnp.asarray(patterns["hold_speed"], jnp.float32),
+              jnp.asarray(patterns["hold_power"], jnp.float32), jnp.asarray(patterns["zone2_hold_power"], jnp.float32))
+        fn = jax.jit(lambda xs: jax.lax.map(lambda x: self.score_one(*x), xs,
+                                            batch_size=min(self.batch_size, xs[0].shape[0])))
+        return jax.tree.map(np.asarray, fn(xs))
+
+
+def _row(patterns, scores, i) -> dict:
+    n = int(patterns["n_turns"][i])
+    return {
+        "hold_turns": [round(float(x), 3) for x in patterns["hold_turns"][i][:n]],
+        "n_turns": n,
+        "base": float(patterns["base"][i]),
+        "delta": float(patterns["delta"][i]),
+        "hold_speed": float(patterns["hold_speed"][i]),
+        "hold_power_mw": float(patterns["hold_power"][i]),
+        "zone2_hold_power_mw": float(patterns["zone2_hold_power"][i]),
+        **{k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in scores.items()},
+    }
+
+
+def run(grid: GridSpec, top: int = 5, n_segments: int = 40) -> dict:
+    search = WarmHoldSearch(grid, n_segments=n_segments)
+    patterns = search.patterns()
+    t0 = time.time()
+    scores = search.score_all(patterns)
+    seconds = time.time() - t0
+    paper = search.score_all(search.paper_pattern())
+    feasible = np.flatnonzero(scores["feasible"])
+    order = feasible[np.argsort(scores["score"][feasible])]
+    result = {
+        "grid_size": int(patterns["base"].shape[0]),
+        "seconds": seconds,
+        "patterns_per_second": patterns["base"].shape[0] / seconds,
+        "feasible": int(feasible.size),
+        "best": _row(patterns, scores, order[0]) if order.size else None,
+        "top": [_row(patterns, scores, i) for i in order[:top]],
+        "paper": _row(search.paper_pattern(), paper, 0),
+        "stop_heads": list(grid.stop_heads),
+        "hold_duration": grid.hold_duration,
+    }
+    if not order.size:
+        reasons = {"overheats": int(np.sum(scores["overheats"])), "leaves the line": int(np.sum(scores["leaves_line"])),
+                   "strokes longer than the hold": int(np.sum(~scores["strokes_fit"]))}
+        result["infeasible_reasons"] = reasons
+    return result
+
+
+def write_pattern(result: dict, path: Path) -> Path:
+    best = result["best"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"hold_turns": best["hold_turns"], "hold_speed": best["hold_speed"],
+            "hold_duration": result["hold_duration"], "hold_power_mw": best["hold_power_mw"],
+            "zone2_hold_power_mw": best["zone2_hold_power_mw"], "score": best["score"],
+            "source": "python -m jaxforge.search", "grid_size": result["grid_size"]}
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path
+
+
+def plot_landscape(result_scores, patterns, x_axis: str, y_axis: str, path: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xs, ys = np.unique(patterns[x_axis]), np.unique(patterns[y_axis])
+    z = np.full((ys.size, xs.size), np.nan)
+    score = np.where(result_scores["feasible"], result_scores["score"], np.nan)
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            m = (patterns[x_axis] == x) & (patterns[y_axis] == y)
+            if np.any(np.isfinite(score[m])):
+                z[i, j] = np.nanmin(score[m])
+    fig, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+    im = ax.pcolormesh(xs, ys, z, shading="nearest", cmap="viridis_r")
+    fig.colorbar(im, ax=ax, label="best score over the other axes (K, lower is better; blank: infeasible)")
+    ax.set_xlabel(x_axis)
+    ax.set_ylabel(y_axis)
+    ax.set_title("Warm-hold pattern search")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jaxforge.search", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--grid", default="", help="axes to override, e.g. 'base=40:80:4;n_turns=4,8;hold_power=0.1' "
+                                               f"(axes: {', '.join(AXES)}, stop_heads, hold_duration)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--plot", metavar="FILE", help="draw the objective landscape over two axes (PNG)")
+    ap.add_argument("--plot-axes", nargs=2, default=("base", "hold_power"), choices=AXES, help="axes of --plot")
+    ap.add_argument("--out", default=str(DEFAULT_PATTERN_FILE), help="where to write the best pattern (JSON)")
+    ap.add_argument("--top", type=int, default=5, help="best patterns to list")
+    ap.add_argument("--segments", type=int, default=40, help="segments per bar")
+    args = ap.parse_args(argv)
+    try:
+        grid = parse_grid(args.grid)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    search = WarmHoldSearch(grid, n_segments=args.segments)
+    patterns = search.patterns()
+    t0 = time.time()
+    scores = search.score_all(patterns)
+    seconds = time.time() - t0
+    paper = search.score_all(search.paper_pattern())
+    feasible = np.flatnonzero(scores["feasible"])
+    order = feasible[np.argsort(scores["score"][feasible])]
+    result = {"grid_size": int(patterns["base"].shape[0]), "seconds": seconds,
+              "patterns_per_second": patterns["base"].shape[0] / seconds, "feasible": int(feasible.size),
+              "best": _row(patterns, scores, order[0]) if order.size else None,
+              "top": [_row(patterns, scores, i) for i in order[: args.top]],
+              "paper": _row(search.paper_pattern(), paper, 0), "stop_heads": list(grid.stop_heads),
+              "hold_duration": grid.hold_duration}
+    if not order.size:
+        result["infeasible_reasons"] = {
+            "overheats": int(np.sum(scores["overheats"])), "leaves the line": int(np.sum(scores["leaves_line"])),
+            "strokes longer than the hold": int(np.sum(~scores["strokes_fit"]))}
+    if order.size and args.out:
+        result["written"] = str(write_pattern(result, Path(args.out)))
+    if args.plot:
+        plot_landscape(scores, patterns, *args.plot_axes, args.plot)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"grid: {result['grid_size']} patterns x {len(grid.stop_heads)} stop positions in {seconds:.2f} s "
+              f"({result['patterns_per_second']:.0f} patterns/s, one jitted call incl. compile); "
+              f"{result['feasible']} feasible")
+        head = f"{'strokes (s)':42s} {'v m/s':>6s} {'P3-5':>5s} {'P2':>4s} {'score':>6s} {'uneven':>6s} " \
+               f"{'spread':>6s} {'exit err':>8s} {'desired':>7s} {'hold T':>7s} {'peak':>6s}"
+        print(head)
+        rows = [("paper", result["paper"])] + [(f"#{k + 1}", r) for k, r in enumerate(result["top"])]
+        for label, r in rows:
+            strokes = ",".join(f"{x:g}" for x in r["hold_turns"])
+            flag = "" if r["feasible"] else "  (infeasible)"
+            print(f"{label:>5s} {strokes:36s} {r['hold_speed']:6.3f} {r['hold_power_mw']:5.2f} "
+                  f"{r['zone2_hold_power_mw']:4.1f} {r['score']:6.2f} {r['unevenness']:6.2f} {r['spread']:6.1f} "
+                  f"{r['exit_error']:8.2f} {100 * r['exit_desired']:6.1f}% {r['hold_mean_temperature']:7.1f} "
+                  f"{r['peak_temperature']:6.1f}{flag}")
+        if not order.size:
+            print("no feasible pattern in this grid: " + ", ".join(f"{n} {why}" for why, n in
+                                                                   result["infeasible_reasons"].items()))
+        elif args.out:
+            print(f"best pattern written to {result['written']} "
+                  f"(train with: python train.py --mode warm-hold --hold-pattern {result['written']})")
+    return 0 if order.size else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
