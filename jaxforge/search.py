@@ -221,13 +221,18 @@ class WarmHoldSearch:
         out["score"] = out["unevenness"] + out["exit_error"]
         return out
 
-    def score_all(self, patterns: dict):
-        """All patterns in one jitted call: lax.map over batches, vmap inside a batch."""
+    def compile(self, patterns: dict):
+        """The compiled scorer of a grid of this size: all patterns in one call (lax.map over batches,
+        vmap inside a batch).  Returns ``(compiled, inputs)``."""
         xs = (jnp.asarray(patterns["hold_turns"], jnp.float32), jnp.asarray(patterns["hold_speed"], jnp.float32),
               jnp.asarray(patterns["hold_power"], jnp.float32), jnp.asarray(patterns["zone2_hold_power"], jnp.float32))
         fn = jax.jit(lambda xs: jax.lax.map(lambda x: self.score_one(*x), xs,
                                             batch_size=min(self.batch_size, xs[0].shape[0])))
-        return jax.tree.map(np.asarray, fn(xs))
+        return fn.lower(xs).compile(), xs
+
+    def score_all(self, patterns: dict):
+        compiled, xs = self.compile(patterns)
+        return jax.tree.map(np.asarray, compiled(xs))
 
 
 def _row(patterns, scores, i) -> dict:
@@ -244,18 +249,22 @@ def _row(patterns, scores, i) -> dict:
     }
 
 
-def run(grid: GridSpec, top: int = 5, n_segments: int = 40) -> dict:
+def run(grid: GridSpec, top: int = 5, n_segments: int = 40):
+    """Score the whole grid and the paper's pattern; returns ``(result, patterns, scores)``."""
     search = WarmHoldSearch(grid, n_segments=n_segments)
     patterns = search.patterns()
     t0 = time.time()
-    scores = search.score_all(patterns)
-    seconds = time.time() - t0
+    compiled, xs = search.compile(patterns)
+    t1 = time.time()
+    scores = jax.tree.map(np.asarray, jax.block_until_ready(compiled(xs)))
+    seconds = time.time() - t1
     paper = search.score_all(search.paper_pattern())
     feasible = np.flatnonzero(scores["feasible"])
-    order = feasible[np.argsort(scores["score"][feasible])]
+    order = feasible[np.argsort(scores["score"][feasible], kind="stable")]
     result = {
         "grid_size": int(patterns["base"].shape[0]),
         "seconds": seconds,
+        "compile_seconds": t1 - t0,
         "patterns_per_second": patterns["base"].shape[0] / seconds,
         "feasible": int(feasible.size),
         "best": _row(patterns, scores, order[0]) if order.size else None,
@@ -265,10 +274,12 @@ def run(grid: GridSpec, top: int = 5, n_segments: int = 40) -> dict:
         "hold_duration": grid.hold_duration,
     }
     if not order.size:
-        reasons = {"overheats": int(np.sum(scores["overheats"])), "leaves the line": int(np.sum(scores["leaves_line"])),
-                   "strokes longer than the hold": int(np.sum(~scores["strokes_fit"]))}
-        result["infeasible_reasons"] = reasons
-    return result
+        result["infeasible_reasons"] = {
+            "overheats": int(np.sum(scores["overheats"])),
+            "leaves the line": int(np.sum(scores["leaves_line"])),
+            "strokes longer than the hold": int(np.sum(~scores["strokes_fit"])),
+        }
+    return result, patterns, scores
 
 
 def write_pattern(result: dict, path: Path) -> Path:
@@ -322,25 +333,9 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    search = WarmHoldSearch(grid, n_segments=args.segments)
-    patterns = search.patterns()
-    t0 = time.time()
-    scores = search.score_all(patterns)
-    seconds = time.time() - t0
-    paper = search.score_all(search.paper_pattern())
-    feasible = np.flatnonzero(scores["feasible"])
-    order = feasible[np.argsort(scores["score"][feasible])]
-    result = {"grid_size": int(patterns["base"].shape[0]), "seconds": seconds,
-              "patterns_per_second": patterns["base"].shape[0] / seconds, "feasible": int(feasible.size),
-              "best": _row(patterns, scores, order[0]) if order.size else None,
-              "top": [_row(patterns, scores, i) for i in order[: args.top]],
-              "paper": _row(search.paper_pattern(), paper, 0), "stop_heads": list(grid.stop_heads),
-              "hold_duration": grid.hold_duration}
-    if not order.size:
-        result["infeasible_reasons"] = {
-            "overheats": int(np.sum(scores["overheats"])), "leaves the line": int(np.sum(scores["leaves_line"])),
-            "strokes longer than the hold": int(np.sum(~scores["strokes_fit"]))}
-    if order.size and args.out:
+    result, patterns, scores = run(grid, top=args.top, n_segments=args.segments)
+    seconds, found = result["seconds"], result["best"] is not None
+    if found and args.out:
         result["written"] = str(write_pattern(result, Path(args.out)))
     if args.plot:
         plot_landscape(scores, patterns, *args.plot_axes, args.plot)
@@ -348,7 +343,8 @@ def main(argv=None) -> int:
         print(json.dumps(result))
     else:
         print(f"grid: {result['grid_size']} patterns x {len(grid.stop_heads)} stop positions in {seconds:.2f} s "
-              f"({result['patterns_per_second']:.0f} patterns/s, one jitted call incl. compile); "
+              f"({result['patterns_per_second']:.0f} patterns/s in one jitted call; compile "
+              f"{result['compile_seconds']:.1f} s); "
               f"{result['feasible']} feasible")
         head = f"{'strokes (s)':42s} {'v m/s':>6s} {'P3-5':>5s} {'P2':>4s} {'score':>6s} {'uneven':>6s} " \
                f"{'spread':>6s} {'exit err':>8s} {'desired':>7s} {'hold T':>7s} {'peak':>6s}"
@@ -361,13 +357,13 @@ def main(argv=None) -> int:
                   f"{r['zone2_hold_power_mw']:4.1f} {r['score']:6.2f} {r['unevenness']:6.2f} {r['spread']:6.1f} "
                   f"{r['exit_error']:8.2f} {100 * r['exit_desired']:6.1f}% {r['hold_mean_temperature']:7.1f} "
                   f"{r['peak_temperature']:6.1f}{flag}")
-        if not order.size:
+        if not found:
             print("no feasible pattern in this grid: " + ", ".join(f"{n} {why}" for why, n in
                                                                    result["infeasible_reasons"].items()))
         elif args.out:
             print(f"best pattern written to {result['written']} "
                   f"(train with: python train.py --mode warm-hold --hold-pattern {result['written']})")
-    return 0 if order.size else 1
+    return 0 if found else 1
 
 
 if __name__ == "__main__":

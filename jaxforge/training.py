@@ -161,26 +161,30 @@ def config_from_args(argv=None) -> TrainConfig:
 
 
 # ------------------------------------------------------------------------------------------- env
-def load_hold_pattern(path: str) -> dict:
+def load_hold_pattern(path: str) -> tuple[dict, dict]:
+    """Line and env overrides from a pattern file written by ``python -m jaxforge.search``."""
     data = json.loads(Path(path).read_text())
-    pattern = data.get("best", data)
-    out = {"hold_turns": [float(x) for x in pattern["hold_turns"]]}
+    pattern = data.get("best") or data
+    line = {"hold_turns": [float(x) for x in pattern["hold_turns"]]}
     for key in ("hold_speed", "hold_duration"):
         if key in pattern:
-            out[key] = float(pattern[key])
-    return out
+            line[key] = float(pattern[key])
+    env = {}
+    if "zone2_hold_power_mw" in pattern:
+        env["hold_power"] = (0.0, float(pattern["zone2_hold_power_mw"]) * 1e6)
+    return line, env
 
 
 def make_env(cfg: TrainConfig, scenario: str | None = None):
     """The environment and its parameters for a config (validated, nothing compiled)."""
     env_cfg = cfg.env_config()
-    if cfg.hold_pattern:
-        pattern = load_hold_pattern(cfg.hold_pattern)
-        env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(env_cfg.line,
-                                                                        n_hold_turns=len(pattern["hold_turns"])))
+    line_overrides, overrides = load_hold_pattern(cfg.hold_pattern) if cfg.hold_pattern else ({}, {})
+    if line_overrides:
+        env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(
+            env_cfg.line, n_hold_turns=len(line_overrides["hold_turns"])))
     env = HeatingEnv(env_cfg)
-    line_params = env.line.default_params(**(load_hold_pattern(cfg.hold_pattern) if cfg.hold_pattern else {}))
-    overrides = dict(even=cfg.w_even, heat=cfg.w_heat, move=cfg.w_move, exit=cfg.w_exit)
+    line_params = env.line.default_params(**line_overrides)
+    overrides.update(even=cfg.w_even, heat=cfg.w_heat, move=cfg.w_move, exit=cfg.w_exit)
     if cfg.preset == "paper":
         overrides["zone_weights"] = (1.0, 1.0, 1.0, 1.0, 1.0)
     params = env.default_params(scenario or cfg.scenario, line=line_params, **overrides)
