@@ -119,6 +119,13 @@ def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
     return grid
 
 
+def substeps_for(speed: float, n_segments: int, bar_length: float = 4.0, control_period: float = 5.0,
+                 line_speed: float = 0.04) -> int:
+    """Sub-steps per control period so that no segment moves more than its length in one sub-step."""
+    dx = bar_length / n_segments
+    return max(2, int(math.ceil(max(speed, line_speed) * control_period / dx - 1e-9)))
+
+
 def stroke_durations(base, delta, n_turns, max_turns=MAX_TURNS):
     """Durations (s) of the strokes: long (base + delta) in turns 1, 4, 5, 8, ..., short (base) between."""
     i = np.arange(max_turns)
@@ -134,7 +141,8 @@ class WarmHoldSearch:
         grid.validate()
         self.grid = grid
         self.batch_size = batch_size
-        self.line = HeatingLine(LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS))
+        self.line = HeatingLine(LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS,
+                                           n_substeps=substeps_for(max(grid.hold_speed), n_segments)))
         params = self.line.default_params(hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
         self.params = params
         env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS)))

@@ -30,6 +30,7 @@ from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
 from jaxforge.twin import LineConfig
 
 CHECKPOINT = "checkpoint.msgpack"
+SEARCHED_PATTERN = str(Path(__file__).parent / "data" / "warm_hold_pattern.json")
 
 
 def _f(default, help, **kw):
@@ -55,8 +56,9 @@ class TrainConfig:
     scenario: str = _f("train", "scenario distribution of the training episodes", choices=tuple(SCENARIOS))
     shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
     segments: int = _f(40, "segments per 4 m bar")
-    hold_pattern: str = _f("", "JSON file with the warm-hold pattern (hold_turns, hold_speed) from "
-                               "`python -m jaxforge.search`; default: the paper's 540 s pattern")
+    hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
+                                       "jaxforge/data/warm_hold_pattern.json), 'paper' (the paper's 540 s pattern), "
+                                       "or a JSON file written by `python -m jaxforge.search`")
     w_even: float = _f(1.0, "weight of R_even (unevenness against the zone targets)")
     w_heat: float = _f(1.0, "weight of R_heat (-5 when any element exceeds 1100 C)")
     w_move: float = _f(1.0, "weight of R_move (head position scaled to [0, 3])")
@@ -114,8 +116,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
-        if self.hold_pattern and not Path(self.hold_pattern).is_file():
-            raise ValueError(f"hold_pattern file not found: {self.hold_pattern}")
+        if self.hold_pattern not in ("searched", "paper", "") and not Path(self.hold_pattern).is_file():
+            raise ValueError(f"hold_pattern must be 'searched', 'paper' or an existing JSON file, "
+                             f"got {self.hold_pattern!r}")
         self.env_config()
 
     def to_json(self) -> dict:
@@ -178,10 +181,17 @@ def load_hold_pattern(path: str) -> tuple[dict, dict]:
 def make_env(cfg: TrainConfig, scenario: str | None = None):
     """The environment and its parameters for a config (validated, nothing compiled)."""
     env_cfg = cfg.env_config()
-    line_overrides, overrides = load_hold_pattern(cfg.hold_pattern) if cfg.hold_pattern else ({}, {})
+    pattern_file = {"paper": None, "": None, "searched": SEARCHED_PATTERN}.get(cfg.hold_pattern, cfg.hold_pattern)
+    if cfg.mode != "warm-hold":
+        pattern_file = None  # normal production never holds
+    line_overrides, overrides = load_hold_pattern(pattern_file) if pattern_file else ({}, {})
     if line_overrides:
+        from jaxforge.search import substeps_for
+
+        # A faster warm-hold stroke than the roller speed needs more sub-steps (validated by the twin).
+        substeps = max(env_cfg.line.n_substeps, substeps_for(line_overrides.get("hold_speed", 0.0), cfg.segments))
         env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(
-            env_cfg.line, n_hold_turns=len(line_overrides["hold_turns"])))
+            env_cfg.line, n_hold_turns=len(line_overrides["hold_turns"]), n_substeps=substeps))
     env = HeatingEnv(env_cfg)
     line_params = env.line.default_params(**line_overrides)
     overrides.update(even=cfg.w_even, heat=cfg.w_heat, move=cfg.w_move, exit=cfg.w_exit)
@@ -274,9 +284,12 @@ def plot_curve(csv_path: Path, out_png: Path):
             n = min(len(x) for x, _ in per_seed)
             ys = np.stack([y[:n] for _, y in per_seed])
             x = per_seed[0][0][:n] / 1e6
-            ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), alpha=0.2, label="seeds min-max")
-            ax.plot(x, np.nanmedian(ys, 0), color="k", lw=1.5, label="median")
-            ax.legend()
+            seen = np.any(np.isfinite(ys), axis=0)  # updates before any episode ended have no statistics
+            if seen.any():
+                ys, x = ys[:, seen], x[seen]
+                ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), alpha=0.2, label="seeds min-max")
+                ax.plot(x, np.nanmedian(ys, 0), color="k", lw=1.5, label="median")
+                ax.legend()
         ax.set_xlabel("environment steps (M)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
