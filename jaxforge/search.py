@@ -198,7 +198,6 @@ class WarmHoldSearch:
             final, hist = self.line.simulate(p, start, schedule)
             temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
             centres = self.line.segment_centres(p, hist.tail)[:, 0]
-            live = jnp.isfinite(temps)
             t_end, c_end = temps[self.n_hold - 1], centres[self.n_hold - 1]
             dev = t_end - jnp.interp(c_end, grid, self.profile)
             in_line_hold = jnp.all((tail[: self.n_hold] >= 0.0) & (tail[: self.n_hold] + p.bar_length <= line_length))
@@ -211,7 +210,7 @@ class WarmHoldSearch:
                 exit_required=jnp.mean((exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
                 exit_min=jnp.min(exit_t),
                 exit_max=jnp.max(exit_t),
-                hold_mean_temperature=jnp.mean(jnp.where(live[: self.n_hold], temps[: self.n_hold], 0.0)),
+                hold_mean_temperature=jnp.mean(temps[: self.n_hold]),
                 peak_temperature=final.peak_temperature,
                 in_line=in_line_hold,
                 cleared=jnp.all(final.sheared),

@@ -27,10 +27,11 @@ from flax import serialization
 from jaxforge.agents.ppo import PPOConfig, make_train
 from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv
 from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
+from jaxforge.search import DEFAULT_PATTERN_FILE, substeps_for
 from jaxforge.twin import LineConfig
 
 CHECKPOINT = "checkpoint.msgpack"
-SEARCHED_PATTERN = str(Path(__file__).parent / "data" / "warm_hold_pattern.json")
+SEARCHED_PATTERN = str(DEFAULT_PATTERN_FILE)
 
 
 def _f(default, help, **kw):
@@ -186,8 +187,6 @@ def make_env(cfg: TrainConfig, scenario: str | None = None):
         pattern_file = None  # normal production never holds
     line_overrides, overrides = load_hold_pattern(pattern_file) if pattern_file else ({}, {})
     if line_overrides:
-        from jaxforge.search import substeps_for
-
         # A faster warm-hold stroke than the roller speed needs more sub-steps (validated by the twin).
         substeps = max(env_cfg.line.n_substeps, substeps_for(line_overrides.get("hold_speed", 0.0), cfg.segments))
         env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(
