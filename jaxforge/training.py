@@ -84,9 +84,11 @@ class TrainConfig:
     log_std_init: float = _f(-1.0, "initial log standard deviation of the Gaussian policy")
     normalize_obs: bool = _f(True, "running observation normalisation (statistics saved in the checkpoint)")
     # --- evaluation ----------------------------------------------------------------------------
-    eval_episodes: int = _f(1000, "stochastic evaluation episodes at the end (0: none)")
+    eval_episodes: int = _f(1000, "evaluation episodes at the end, per scenario and controller (0: none)")
     eval_scenarios: tuple = _f(("train", "held-out"), "scenarios evaluated at the end (held-out seeds)",
                                nargs="+", choices=tuple(SCENARIOS))
+    eval_optimum_episodes: int = _f(100, "first N evaluation episodes on which the gradient optimum is computed "
+                                         "(0: skip it)")
 
     # ------------------------------------------------------------------------------------------
     PAPER_PRESET = dict(clip_eps=0.02, lr=1e-4, gae_lambda=0.97, update_epochs=80, num_minibatches=1,
@@ -113,6 +115,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_episodes < 0:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        if self.eval_optimum_episodes < 0:
+            raise ValueError(f"eval_optimum_episodes must be >= 0, got {self.eval_optimum_episodes}")
         for name in ("w_even", "w_heat", "w_move", "w_exit"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -179,12 +183,17 @@ def load_hold_pattern(path: str) -> tuple[dict, dict]:
     return line, env
 
 
+def hold_pattern_file(cfg: TrainConfig) -> str | None:
+    """The pattern file of a warm-hold run (None: the paper's pattern, or normal mode)."""
+    if cfg.mode != "warm-hold":
+        return None  # normal production never holds
+    return {"paper": None, "": None, "searched": SEARCHED_PATTERN}.get(cfg.hold_pattern, cfg.hold_pattern)
+
+
 def make_env(cfg: TrainConfig, scenario: str | None = None):
     """The environment and its parameters for a config (validated, nothing compiled)."""
     env_cfg = cfg.env_config()
-    pattern_file = {"paper": None, "": None, "searched": SEARCHED_PATTERN}.get(cfg.hold_pattern, cfg.hold_pattern)
-    if cfg.mode != "warm-hold":
-        pattern_file = None  # normal production never holds
+    pattern_file = hold_pattern_file(cfg)
     line_overrides, overrides = load_hold_pattern(pattern_file) if pattern_file else ({}, {})
     if line_overrides:
         # A faster warm-hold stroke than the roller speed needs more sub-steps (validated by the twin).
@@ -257,69 +266,49 @@ def _progress(done_steps, total, sps, row, elapsed):
             f"{elapsed:5.0f}s  ETA {eta:5.0f}s")
 
 
-def plot_curve(csv_path: Path, out_png: Path):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    rows = list(csv.DictReader(open(csv_path)))
-    if not rows:
-        return None
-    seeds = sorted({int(r["seed"]) for r in rows})
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), layout="constrained")
-    for key, ax, label in (("return_100", axes[0], "mean return, last 100 episodes"),
-                           ("desired_100", axes[1], "pieces in 1060-1080 C, last 100 episodes")):
-        per_seed = []
-        for s in seeds:
-            rs = [r for r in rows if int(r["seed"]) == s]
-            x = np.array([float(r["env_steps"]) for r in rs])
-            y = np.array([float(r[key]) for r in rs])
-            per_seed.append((x, y))
-            ax.plot(x / 1e6, y, lw=0.8, alpha=0.5 if len(seeds) > 1 else 1.0)
-        if len(seeds) > 1:
-            n = min(len(x) for x, _ in per_seed)
-            ys = np.stack([y[:n] for _, y in per_seed])
-            x = per_seed[0][0][:n] / 1e6
-            seen = np.any(np.isfinite(ys), axis=0)  # updates before any episode ended have no statistics
-            if seen.any():
-                ys, x = ys[:, seen], x[seen]
-                ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), alpha=0.2, label="seeds min-max")
-                ax.plot(x, np.nanmedian(ys, 0), color="k", lw=1.5, label="median")
-                ax.legend()
-        ax.set_xlabel("environment steps (M)")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[1].axhline(0.99, color="tab:blue", ls="--", lw=1)
-    fig.suptitle("Training curve")
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
-
-
 # -------------------------------------------------------------------------------------- evaluation
-def evaluate_run(trainer: Trainer, state, episodes: int, scenarios) -> dict:
-    """Stochastic and deterministic evaluation of every seed on held-out episode seeds."""
-    from jaxforge.evaluate import metrics, run_episodes
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes come from seed + this: never the training stream
 
-    results = {}
-    for scenario in scenarios:
-        env, env_params = make_env(trainer.cfg, scenario)
-        for s in range(trainer.cfg.num_seeds):
-            params = jax.tree.map(lambda x: x[s], state.params)
-            obs_norm = jax.tree.map(lambda x: x[s], state.obs_norm)
-            for kind in ("stochastic", "deterministic"):
-                def controller(obs, key, _kind=kind):
-                    if _kind == "deterministic":
-                        return trainer.policy(params, obs_norm, obs[None])[0]
-                    return trainer.policy(params, obs_norm, obs[None], key)[0]
 
-                key = jax.random.PRNGKey(1_000_003 + 7919 * trainer.cfg.seed + s)
-                rec = run_episodes(env, env_params, controller, key, episodes)
-                results.setdefault(scenario, {}).setdefault(f"seed{s}", {})[kind] = metrics(rec)
-    return results
+def hold_recipe_power(cfg: TrainConfig) -> float:
+    """Zone 3-5 power (W) of the warm-hold recipe: the pattern file's ``hold_power_mw`` (the searched
+    pattern: 0.15 MW), 0.1 MW for the paper's pattern (the level the search scores it at), 0 in normal mode."""
+    if cfg.mode != "warm-hold":
+        return 0.0
+    pattern_file = hold_pattern_file(cfg)
+    if pattern_file is None:
+        return 0.1e6
+    data = json.loads(Path(pattern_file).read_text())
+    return float((data.get("best") or data).get("hold_power_mw", 0.1)) * 1e6
+
+
+def policy_controllers(trainer: Trainer, state) -> list:
+    """The trained policy of every seed, stochastic (as in the paper) and deterministic (mean action)."""
+    from jaxforge.evaluate.controllers import policy
+
+    out = []
+    for s in range(trainer.cfg.num_seeds):
+        params = jax.tree.map(lambda x: x[s], state.params)
+        obs_norm = jax.tree.map(lambda x: x[s], state.obs_norm)
+        tag = "drl" if s == 0 else f"drl_seed{s}"
+        out.append(policy(trainer.policy, params, obs_norm, deterministic=False, name=tag))
+        out.append(policy(trainer.policy, params, obs_norm, deterministic=True, name=f"{tag}_deterministic"))
+    return out
+
+
+def evaluate_run(trainer: Trainer, state, run_dir: Path, eval_cfg=None, log=print, out_dir=None) -> dict:
+    """The full evaluation (:mod:`jaxforge.evaluate`) of a trained state; writes eval.json and figures
+    to ``out_dir`` (default: the run directory)."""
+    from jaxforge.evaluate.suite import EvalConfig, evaluate
+
+    cfg = trainer.cfg
+    if eval_cfg is None:
+        scenarios = tuple(dict.fromkeys((cfg.scenario,) + tuple(cfg.eval_scenarios)))
+        eval_cfg = EvalConfig(episodes=cfg.eval_episodes, scenarios=scenarios, seed=cfg.seed + EVAL_SEED_OFFSET,
+                              optimum_episodes=min(cfg.eval_optimum_episodes, cfg.eval_episodes))
+    return evaluate(lambda scenario: make_env(cfg, scenario), policy_controllers(trainer, state), eval_cfg,
+                    out_dir=out_dir or run_dir, hold_w=hold_recipe_power(cfg), training_csv=Path(run_dir) / "progress.csv",
+                    log=log)
 
 
 # -------------------------------------------------------------------------------------------- main
@@ -385,22 +374,19 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
               f"(continue with --resume --name {cfg.run_name})", file=out)
         return run_dir
     print("", file=out)
-    plot_curve(csv_path, run_dir / "training_curve.png")
+    try:
+        from jaxforge.evaluate.figures import plot_training_curve
+
+        plot_training_curve(csv_path, run_dir / "training_curve.png")
+    except ImportError:  # matplotlib is the optional "plot" extra
+        pass
     if stopped:
         print(stopped, file=out)
         raise FloatingPointError(stopped)
     print(f"trained {int(state.env_steps[0]):,} env steps x {cfg.num_seeds} seed(s) in {time.time() - start:.0f} s",
           file=out)
     if cfg.eval_episodes:
-        results = evaluate_run(trainer, state, cfg.eval_episodes, cfg.eval_scenarios)
-        (run_dir / "eval.json").write_text(json.dumps(results, indent=2))
-        for scenario, per_seed in results.items():
-            for seed, kinds in per_seed.items():
-                for kind, r in kinds.items():
-                    print(f"eval {scenario:9s} {seed} {kind:13s}: desired {100 * r['fraction_desired']:6.2f}%  "
-                          f"required {100 * r['fraction_required']:6.2f}%  overheated episodes "
-                          f"{r['episodes_overheated']}/{r['episodes']}  mean |T-1070| {r['mean_abs_error']:.2f} K",
-                          file=out)
+        evaluate_run(trainer, state, run_dir, log=lambda msg: print(msg, file=out, flush=True))
     return run_dir
 
 

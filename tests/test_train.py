@@ -1,7 +1,6 @@
 """The PPO trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures."""
 
 import csv
-import json
 
 import jax
 import jax.numpy as jnp
@@ -126,16 +125,18 @@ def test_failures_keep_the_last_good_checkpoint(tmp_path, monkeypatch, kind):
 
 
 def test_seeds_are_vmapped_in_one_call(tmp_path):
-    cfg = tiny(tmp_path, num_seeds=3, eval_episodes=4, eval_scenarios=("train",))
+    cfg = tiny(tmp_path, num_seeds=3)
     run_dir = train(cfg)
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
     assert {r["seed"] for r in rows} == {"0", "1", "2"}
-    ev = json.loads((run_dir / "eval.json").read_text())
-    assert set(ev["train"]) == {"seed0", "seed1", "seed2"}
-    assert ev["train"]["seed0"]["stochastic"]["episodes"] == 4
-    state = load_checkpoint(run_dir, Trainer(cfg).initial_state())[0]
+    trainer = Trainer(cfg)
+    state = load_checkpoint(run_dir, trainer.initial_state())[0]
     w = np.asarray(jax.tree.leaves(state.params)[0])
     assert w.shape[0] == 3 and not np.allclose(w[0], w[1])
+    # The evaluation gets every seed's policy, stochastic and deterministic.
+    names = [c.name for c in training.policy_controllers(trainer, state)]
+    assert names == ["drl", "drl_deterministic", "drl_seed1", "drl_seed1_deterministic", "drl_seed2",
+                     "drl_seed2_deterministic"]
 
 
 def test_short_training_on_a_tiny_config_improves_the_return():

@@ -322,8 +322,7 @@ class HeatingEnv:
         return lp.bar_length > 10.0
 
     def _zone_powers(self, state: EnvState, params: EnvParams, controlled):
-        ls, lp = state.line, state.params
-        holding = (ls.mode == WARM_HOLD) | ((ls.time >= lp.hold_start) & ~ls.hold_done)
+        holding = self.is_holding(state)
         upstream = jnp.where(holding, params.hold_power, params.production_power) * state.upstream_scale
         return jnp.concatenate([upstream, controlled])
 
@@ -352,7 +351,24 @@ class HeatingEnv:
         return total, {"r_even": r_even, "r_heat": r_heat, "r_move": r_move, "r_exit": r_exit,
                        "overheated": overheated}
 
-    def step(self, key, state: EnvState, action, params: EnvParams):
+    def is_holding(self, state: EnvState):
+        """True while the line is in warm hold, or enters it within the coming control period."""
+        ls, lp = state.line, state.params
+        return (ls.mode == WARM_HOLD) | ((ls.time >= lp.hold_start) & ~ls.hold_done)
+
+    def power_to_action(self, zone_power, params: EnvParams):
+        """Inverse of :meth:`action_to_power`: zone 3-5 powers (W) as actions in [-1, 1]."""
+        p_max = params.line.zone_max_power[2:]
+        return jnp.clip(2.0 * jnp.asarray(zone_power, jnp.float32) / p_max - 1.0, -1.0, 1.0)
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        """One control period without the automatic reset (gymnax's ``step_env``).
+
+        Same outputs as :meth:`step`; after the episode's end the returned state simply goes on (the
+        bar is past the shear), which is what an evaluation or a gradient through a whole episode wants.
+        ``key`` is unused: the twin is deterministic once the episode is drawn.
+        """
+        del key
         controlled, fault = self.action_to_power(action, params)
         mask = self.shield_mask(state.params, state.line, params.shield_margin)
         shield_on = self._shield_on(state.params)
@@ -366,13 +382,13 @@ class HeatingEnv:
         terminated = self.line.bar_done(line_state)
         truncated = (stepped.step >= params.max_steps) & ~terminated
         done = terminated | truncated
-        obs_final = self.observation(stepped, params)
+        obs = self.observation(stepped, params)
 
         exit_t = line_state.exit_temperature[0]
         cut = line_state.sheared[0]
         info = dict(parts)
         info.update(
-            final_obs=obs_final,
+            final_obs=obs,
             zone_power=zone_power,
             power_fault=fault,
             shield_active=shielded,
@@ -387,6 +403,13 @@ class HeatingEnv:
             peak_temperature=line_state.peak_temperature,
             energy_kwh_per_tonne=line_state.energy.electrical / 3.6e6 / (state.params.bar_mass / 1000.0),
         )
+        return obs, stepped, reward, terminated, truncated, info
+
+    def step(self, key, state: EnvState, action, params: EnvParams):
+        """:meth:`step_env`, then a reset where the episode ended (``info["final_obs"]`` keeps the last
+        observation of the ended episode)."""
+        obs_final, stepped, reward, terminated, truncated, info = self.step_env(key, state, action, params)
+        done = info["done"]
         obs_reset, state_reset = self.reset(key, params)
         state_next = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, stepped)
         obs = jnp.where(done, obs_reset, obs_final)

@@ -1,0 +1,5 @@
+import sys
+
+from jaxforge.evaluate.cli import main
+
+sys.exit(main())

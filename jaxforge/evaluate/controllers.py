@@ -1,0 +1,177 @@
+"""The controllers a trained policy is compared with, and how their settings are found.
+
+* :func:`policy` - a trained PPO policy (stochastic as in the paper, or deterministic: the mean action).
+* :func:`recipe` - what the line does today: constant zone 3-5 powers in production, the warm-hold
+  recipe power during a hold.  :func:`search_recipe` finds the best constant on a grid.
+* :func:`pid` - a PID loop per zone on the pyrometer after the zone, feed-forward from the recipe,
+  output limits ``[0, P_max]`` and conditional-integration anti-windup.  :func:`tune_pid` grid-searches
+  the gains on training episodes.
+* :func:`schedule` - an open-loop power schedule per episode (the gradient optimum of
+  :mod:`jaxforge.evaluate.optimum`).
+
+All settings are in SI units (W, W/K, ...); every search scores with :func:`~.rollout.cost` on
+episodes drawn from keys that the evaluation itself never uses.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxforge.evaluate.rollout import Controller, cost, run_episodes_jax
+
+
+# ------------------------------------------------------------------------------------------ policy
+def policy(policy_fn, net_params, obs_norm, deterministic: bool, name: str | None = None) -> Controller:
+    """A trained policy ``policy_fn(params, obs_norm, obs[None], key)`` as a controller."""
+
+    def act(params, memory, obs, env_state, key):
+        net, norm = params
+        a = policy_fn(net, norm, obs[None]) if deterministic else policy_fn(net, norm, obs[None], key)
+        return a[0], memory
+
+    return Controller(name or ("drl_deterministic" if deterministic else "drl"), act, (net_params, obs_norm))
+
+
+# ------------------------------------------------------------------------------------------ recipe
+def recipe(env, env_params, production_w, hold_w=0.0, name: str = "recipe") -> Controller:
+    """Constant zone 3-5 powers (W): ``production_w`` in production, ``hold_w`` during a warm hold."""
+
+    def act(params, memory, obs, env_state, key):
+        power = jnp.where(env.is_holding(env_state), params["hold"], params["production"])
+        return env.power_to_action(power, env_params), memory
+
+    params = {"production": jnp.broadcast_to(jnp.asarray(production_w, jnp.float32), (3,)),
+              "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (3,))}
+    return Controller(name, act, params)
+
+
+def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batch: int = 64):
+    """Cost of every grid point (a dict of stacked params) on the episodes of ``keys``; one compiled call."""
+    episodes = run_episodes_jax(env, env_params, controller)
+
+    def score(params):
+        return cost(episodes(params, keys))
+
+    n = next(iter(jax.tree.leaves(grid))).shape[0]
+    costs = jax.jit(lambda g: jax.lax.map(score, g, batch_size=min(batch, n)))(grid)
+    return np.asarray(costs)
+
+
+def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements: int = 2):
+    """Best constant zone 3-5 powers (W), scored by :func:`~.rollout.cost` on the episodes of ``keys``.
+
+    First the grid ``levels_w`` ^ 3 (default 0 to P_max in 5 levels, 0.1 MW apart), then ``refinements``
+    times a 5 x 5 x 5 grid around the best so far with a quarter of the previous spacing (0.025 MW,
+    then 0.00625 MW).  Returns ``(best (3,) W, cost, constants evaluated)``.
+    """
+    p_max = float(np.max(np.asarray(env_params.line.zone_max_power[2:])))
+    levels = np.asarray(levels_w if levels_w is not None else np.linspace(0.0, p_max, 5), np.float64)
+    base = recipe(env, env_params, 0.0, hold_w)
+
+    def run(points):
+        grid = {"production": jnp.asarray(points, jnp.float32),
+                "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (len(points), 3))}
+        return _grid_search(env, env_params, base, grid, keys)
+
+    points = np.array(list(itertools.product(levels, repeat=3)))
+    costs = run(points)
+    n_eval = len(points)
+    best, best_cost = points[int(np.argmin(costs))], float(np.min(costs))
+    step = float(np.min(np.diff(np.sort(levels)))) if len(levels) > 1 else 0.0
+    offsets = np.array(list(itertools.product(range(-2, 3), repeat=3)), np.float64)
+    for _ in range(refinements if step > 0 else 0):
+        step /= 4.0
+        fine = np.clip(best[None, :] + step * offsets, 0.0, p_max)
+        fine_costs = run(fine)
+        n_eval += len(fine)
+        if float(np.min(fine_costs)) < best_cost:
+            best, best_cost = fine[int(np.argmin(fine_costs))], float(np.min(fine_costs))
+    return best, best_cost, n_eval
+
+
+# --------------------------------------------------------------------------------------------- PID
+PYROMETER_AFTER_ZONE = (11, 15, 19)  # pyrometer index after the last coil of zones 3, 4 and 5
+
+
+def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid") -> Controller:
+    """A PID loop per controlled zone on the pyrometer after it (parallel form, in SI units).
+
+    ``u = u_ff + kp e + ki integral(e) - kd d(T)/dt`` with ``e = T_set - T_pyrometer`` and ``T_set`` the
+    env's target profile at the pyrometer (the nominal trajectory: 1070 C at the shear).  The derivative
+    acts on the measurement (no kick when a new bar arrives).  Output limits ``[0, P_max]``; anti-windup by
+    conditional integration (the integral is frozen while the output is saturated in the direction of
+    the error).  While no bar is under a pyrometer the loop holds its integral and outputs
+    ``u_ff + ki integral``; during a warm hold it outputs ``hold_w`` (the movement pattern's power) and
+    holds its integral, as an operator would switch the loop to manual.
+    """
+    idx = jnp.asarray(PYROMETER_AFTER_ZONE)
+
+    def init(params, env_state):
+        z = jnp.zeros(3, jnp.float32)
+        return {"integral": z, "last": z, "have_last": jnp.zeros(3, bool)}
+
+    def act(params, memory, obs, env_state, key):
+        lp = env_state.params
+        dt = lp.control_period
+        p_max = env_params.line.zone_max_power[2:]
+        reading, present = env.pyrometer_readings(lp, env_state.line)
+        grid = jnp.linspace(0.0, lp.line_length, env_params.target_profile.shape[-1])
+        setpoint = jnp.interp(env.line.pyrometer_positions(lp)[idx], grid, env_params.target_profile)
+        y, seen = reading[idx], present[idx]
+        holding = env.is_holding(env_state)
+        active = seen & ~holding
+        e = setpoint - y
+        d = jnp.where(active & memory["have_last"], -(y - memory["last"]) / dt, 0.0)
+        base = params["feedforward"] + params["kd"] * d
+        u_try = base + params["kp"] * e + params["ki"] * memory["integral"]
+        wind_up = ((u_try >= p_max) & (e > 0)) | ((u_try <= 0.0) & (e < 0))
+        integral = jnp.where(active & ~wind_up, memory["integral"] + e * dt, memory["integral"])
+        u_loop = base + params["kp"] * e + params["ki"] * integral
+        u_idle = params["feedforward"] + params["ki"] * integral
+        u = jnp.where(holding, params["hold"], jnp.where(active, u_loop, u_idle))
+        u = jnp.clip(u, 0.0, p_max)
+        memory = {"integral": integral, "last": jnp.where(active, y, memory["last"]),
+                  "have_last": active}
+        return env.power_to_action(u, env_params), memory
+
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    params = {"kp": f(kp), "ki": f(ki), "kd": f(kd),
+              "feedforward": jnp.broadcast_to(f(feedforward_w), (3,)),
+              "hold": jnp.broadcast_to(f(hold_w), (3,))}
+    return Controller(name, act, params, init=init)
+
+
+#: Default gain grid of :func:`tune_pid` (W/K, W/(K s), W s/K).  The process gain of a zone is about
+#: 2.5e-4 K/W at the pyrometer after it (0.2 MW more in one zone: about 50 K), a bar spends about 60 s
+#: in a zone, so the grid spans loop gains of about 0.25-4 and integral times of 10-160 s.
+PID_GRID = {"kp": (0.0, 1e3, 2e3, 4e3, 8e3, 16e3), "ki": (0.0, 25.0, 50.0, 100.0, 200.0, 400.0),
+            "kd": (0.0, 1e4, 4e4, 1e5)}
+
+
+def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None = None):
+    """Grid search of (kp, ki, kd) on the episodes of ``keys``; returns ``(gains dict, cost, n)``."""
+    grid = grid or PID_GRID
+    points = np.array(list(itertools.product(grid["kp"], grid["ki"], grid["kd"])), np.float64)
+    base = pid(env, env_params, 0.0, 0.0, 0.0, feedforward_w, hold_w)
+    n = len(points)
+    stacked = {"kp": jnp.asarray(points[:, 0], jnp.float32), "ki": jnp.asarray(points[:, 1], jnp.float32),
+               "kd": jnp.asarray(points[:, 2], jnp.float32),
+               "feedforward": jnp.broadcast_to(base.params["feedforward"], (n, 3)),
+               "hold": jnp.broadcast_to(base.params["hold"], (n, 3))}
+    costs = _grid_search(env, env_params, base, stacked, keys)
+    i = int(np.argmin(costs))
+    return {"kp": float(points[i, 0]), "ki": float(points[i, 1]), "kd": float(points[i, 2])}, float(costs[i]), n
+
+
+# ---------------------------------------------------------------------------------------- schedule
+def schedule(actions, name: str = "optimum") -> Controller:
+    """Open-loop actions per episode: ``actions`` (episodes, steps, 3) in [-1, 1]."""
+
+    def act(params, memory, obs, env_state, key):
+        return params[env_state.step], memory
+
+    return Controller(name, act, jnp.asarray(actions, jnp.float32), per_episode=True)

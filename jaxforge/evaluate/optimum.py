@@ -1,0 +1,105 @@
+"""The gradient optimum: per episode, the open-loop zone 3-5 schedule found by gradient descent
+through the differentiable twin.
+
+It knows the episode (the randomised bar, material and line of that episode are drawn from the same
+key as every other controller's), so it bounds what a controller can reach on it, up to the local
+optimum that gradient descent finds.  ``jax.grad`` runs through the ``lax.scan`` of whole episodes of
+:meth:`~jaxforge.env.HeatingEnv.step_env`; Adam steps are projected back onto the power bounds
+(actions in [-1, 1], i.e. [0, P_max]); the best schedule seen per episode is kept.
+
+Loss per episode: ``mean(((T_exit - 1070) / 5 K)^2)`` over its pieces plus
+``overheat_weight * sum(relu(T_max - (1100 - margin))^2)`` over every element's running maximum, so the
+schedule keeps a margin below the limit that the discrete shear and the sub-step sampling cannot eat.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxforge.twin.spec import SPEC
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimumConfig:
+    iterations: int = 150
+    learning_rate: float = 0.05  # in action units (0.01 MW)
+    overheat_margin: float = 3.0  # K below 1100 C
+    overheat_weight: float = 10.0
+    batch_size: int = 250  # episodes per compiled batch (memory of the backward pass)
+
+    def validate(self):
+        if self.iterations < 0:
+            raise ValueError(f"optimum iterations must be >= 0, got {self.iterations}")
+        if not 0 < self.learning_rate <= 1:
+            raise ValueError(f"optimum learning_rate must be in (0, 1], got {self.learning_rate}")
+        if self.batch_size < 1:
+            raise ValueError(f"optimum batch_size must be >= 1, got {self.batch_size}")
+
+
+def episode_loss(env, env_params, cfg: OptimumConfig):
+    """``loss(actions (steps, 3), key) -> scalar`` for the episode drawn from ``key``."""
+
+    def loss(actions, key):
+        k_reset, _ = jax.random.split(key)
+        _, state = env.reset(k_reset, env_params)
+
+        def body(s, a):
+            _, s, _, _, _, _ = env.step_env(None, s, a, env_params)
+            return s, None
+
+        state, _ = jax.lax.scan(body, state, actions)
+        ls = state.line
+        t = ls.exit_temperature[0]
+        ok = jnp.isfinite(t) & ls.sheared[0]
+        t_safe = jnp.where(ok, t, SPEC.target)  # double where: no NaN in the gradient
+        tracking = jnp.sum(jnp.where(ok, ((t_safe - SPEC.target) / 5.0) ** 2, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+        over = jax.nn.relu(ls.max_temperature[0] - (SPEC.max_temperature - cfg.overheat_margin))
+        return tracking + cfg.overheat_weight * jnp.sum(over ** 2)
+
+    return loss
+
+
+def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = OptimumConfig()):
+    """Optimised schedules (episodes, steps, 3) in [-1, 1] for the episodes of ``keys``.
+
+    ``initial_actions`` is (steps, 3) (the same start for all, e.g. the recipe) or (episodes, steps, 3).
+    Returns ``(actions, {"initial_loss", "final_loss"})`` with per-episode losses.
+    """
+    cfg.validate()
+    n = keys.shape[0]
+    n_steps = int(env_params.max_steps)
+    init = jnp.asarray(initial_actions, jnp.float32)
+    if init.ndim == 2:
+        init = jnp.broadcast_to(init, (n,) + init.shape)
+    if init.shape != (n, n_steps, 3):
+        raise ValueError(f"initial_actions must be ({n_steps}, 3) or ({n}, {n_steps}, 3), got {init.shape}")
+    loss = episode_loss(env, env_params, cfg)
+    value_and_grad = jax.value_and_grad(loss)
+    opt = optax.adam(cfg.learning_rate)
+
+    def one(a0, key):
+        def body(carry, _):
+            a, opt_state, best_a, best_l = carry
+            l, g = value_and_grad(a, key)
+            better = l < best_l
+            best_a = jnp.where(better, a, best_a)
+            best_l = jnp.where(better, l, best_l)
+            upd, opt_state = opt.update(g, opt_state, a)
+            a = jnp.clip(optax.apply_updates(a, upd), -1.0, 1.0)  # projection onto the power bounds
+            return (a, opt_state, best_a, best_l), l
+
+        carry = (a0, opt.init(a0), a0, jnp.asarray(jnp.inf))
+        (a, _, best_a, best_l), hist = jax.lax.scan(body, carry, None, length=cfg.iterations)
+        final_l = loss(a, key)
+        best_a = jnp.where(final_l < best_l, a, best_a)
+        best_l = jnp.minimum(final_l, best_l)
+        return best_a, loss(a0, key), best_l
+
+    batched = jax.jit(lambda a, k: jax.lax.map(lambda x: one(*x), (a, k), batch_size=min(cfg.batch_size, n)))
+    actions, l0, l1 = batched(init, keys)
+    return np.asarray(actions), {"initial_loss": np.asarray(l0), "final_loss": np.asarray(l1)}

@@ -1,0 +1,153 @@
+"""Whole episodes of any controller, vmapped over episodes in one compiled call, and their metrics.
+
+A :class:`Controller` is a pair of pure functions over a parameter pytree and a memory pytree:
+
+* ``init(params, env_state) -> memory`` at the start of an episode;
+* ``act(params, memory, obs, env_state, key) -> (action, memory)`` every control period.
+
+The controller sees the env state as well as the observation because classical controllers read the
+plant's measurements (pyrometers, the warm-hold flag) directly, as they would on the line; a trained
+policy uses the observation only.  ``params`` is shared by all episodes, or, with ``per_episode=True``,
+has a leading episode axis (an open-loop schedule optimised for each episode).
+
+Every controller runs on the same episodes: the episode ``i`` of a call is drawn from ``keys[i]``, so
+two calls with the same keys start from identical randomised conditions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxforge.twin.spec import SPEC
+
+RECORD_FIELDS = ("exit_temperature", "episode_return", "peak_temperature", "truncated", "kwh_per_tonne",
+                 "length", "shield_steps", "power_faults", "finished")
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    name: str
+    act: Callable
+    params: Any = None
+    init: Callable = lambda params, env_state: ()  # noqa: E731  (stateless by default)
+    per_episode: bool = False
+    """``params`` has a leading episode axis"""
+
+    def with_params(self, params, per_episode: bool | None = None) -> "Controller":
+        return dataclasses.replace(self, params=params,
+                                   per_episode=self.per_episode if per_episode is None else per_episode)
+
+
+def episode_keys(key, n_episodes: int):
+    """The keys that define ``n_episodes`` episodes (reset draw, controller noise)."""
+    return jax.random.split(key, n_episodes)
+
+
+def _episode(env, env_params, controller: Controller, trajectory: bool):
+    n_steps = int(env_params.max_steps)
+    n_seg = env.config.line.n_segments
+
+    def one(ctrl_params, key):
+        k_reset, k_run = jax.random.split(key)
+        obs, state = env.reset(k_reset, env_params)
+        memory = controller.init(ctrl_params, state)
+
+        def body(carry, k):
+            obs, state, memory, done_before, record = carry
+            action, memory = controller.act(ctrl_params, memory, obs, state, k)
+            obs_next, stepped, reward, term, trunc, info = env.step_env(k, state, action, env_params)
+            live = ~done_before
+            first = (term | trunc) & live
+            new = dict(exit_temperature=info["exit_temperature"], episode_return=info["episode_return"],
+                       peak_temperature=info["peak_temperature"], truncated=trunc,
+                       kwh_per_tonne=info["energy_kwh_per_tonne"], length=info["episode_length"])
+            record = dict(record, **{k_: jnp.where(first, v, record[k_]) for k_, v in new.items()})
+            record["shield_steps"] = record["shield_steps"] + live * jnp.sum(info["shield_active"])
+            record["power_faults"] = record["power_faults"] + live * jnp.sum(info["power_fault"])
+            # Freeze everything once the episode is over (the twin would go on with an empty line).
+            state = jax.tree.map(lambda a, b: jnp.where(live, a, b), stepped, state)
+            out = None
+            if trajectory:
+                ls = state.line
+                out = dict(temperature=env.line.temperature(state.params, ls)[0],
+                           position=env.line.segment_centres(state.params, ls.tail)[0],
+                           sheared=ls.sheared[0], time=ls.time, mode=ls.mode, zone_power=info["zone_power"],
+                           live=live)
+            return (obs_next, state, memory, done_before | term | trunc, record), out
+
+        record = dict(exit_temperature=jnp.full(n_seg, jnp.nan), episode_return=jnp.asarray(0.0),
+                      peak_temperature=jnp.asarray(0.0), truncated=jnp.asarray(False),
+                      kwh_per_tonne=jnp.asarray(0.0), length=jnp.asarray(0, jnp.int32),
+                      shield_steps=jnp.asarray(0, jnp.int32), power_faults=jnp.asarray(0, jnp.int32))
+        carry = (obs, state, memory, jnp.asarray(False), record)
+        (_, _, _, done, record), traj = jax.lax.scan(body, carry, jax.random.split(k_run, n_steps))
+        record["finished"] = done
+        return (record, traj) if trajectory else record
+
+    return one
+
+
+def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool = False):
+    """Run one episode per key (vmapped, one compiled call); returns a dict of numpy arrays.
+
+    With ``trajectory=True`` also returns per-step arrays (segment temperatures and positions, time,
+    mode, zone powers) with axes (episode, step, ...), for plots of one or a few episodes.
+    """
+    one = _episode(env, env_params, controller, trajectory)
+    in_axes = (0 if controller.per_episode else None, 0)
+    out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
+    return jax.tree.map(np.asarray, out)
+
+
+def run_episodes_jax(env, env_params, controller: Controller):
+    """The unjitted vmapped episode function ``f(ctrl_params, keys) -> record`` (to vmap over a grid)."""
+    one = _episode(env, env_params, controller, False)
+    return jax.vmap(one, in_axes=(0 if controller.per_episode else None, 0))
+
+
+def cost(record) -> jnp.ndarray:
+    """One number to minimise when tuning a controller on training episodes (jnp, vmappable).
+
+    ``(1 - desired) + 2 (1 - required) + 10 overheated + mean |T_exit - 1070| / 100``: the fraction of
+    pieces in the desired window first, scrap (outside the required window) counted twice, an overheated
+    episode ten times, and the mean error only to break ties.
+    """
+    t = record["exit_temperature"]
+    ok = jnp.isfinite(t)
+    t0 = jnp.where(ok, t, 0.0)
+    n = jnp.maximum(jnp.sum(ok), 1)
+    desired = jnp.sum(ok & (t0 >= SPEC.desired_low) & (t0 <= SPEC.desired_high)) / n
+    required = jnp.sum(ok & (t0 >= SPEC.required_low) & (t0 <= SPEC.required_high)) / n
+    overheated = jnp.mean(record["peak_temperature"] > SPEC.max_temperature)
+    err = jnp.sum(jnp.where(ok, jnp.abs(t0 - SPEC.target), 0.0)) / n
+    return (1.0 - desired) + 2.0 * (1.0 - required) + 10.0 * overheated + err / 100.0
+
+
+def metrics(record: dict) -> dict:
+    """Process figures from :func:`run_episodes` output (temperatures in C)."""
+    exit_t = np.asarray(record["exit_temperature"], np.float64)
+    pieces = exit_t[np.isfinite(exit_t)]
+    err = np.abs(pieces - SPEC.target)
+    frac = SPEC.fractions(pieces)
+    n_missing = int(np.sum(~np.isfinite(exit_t)))
+    return {
+        "episodes": int(exit_t.shape[0]),
+        "pieces": int(pieces.size),
+        "pieces_not_sheared": n_missing,
+        "fraction_desired": frac["desired"],
+        "fraction_required": frac["required"],
+        "pieces_scrapped": int(np.sum((pieces < SPEC.required_low) | (pieces > SPEC.required_high))),
+        "episodes_overheated": int(np.sum(np.asarray(record["peak_temperature"]) > SPEC.max_temperature)),
+        "max_peak_temperature": float(np.max(record["peak_temperature"])),
+        "mean_abs_error": float(err.mean()) if err.size else float("nan"),
+        "worst_abs_error": float(err.max()) if err.size else float("nan"),
+        "kwh_per_tonne": float(np.mean(record["kwh_per_tonne"])),
+        "mean_return": float(np.mean(record["episode_return"])),
+        "episodes_truncated": int(np.sum(record["truncated"])),
+        "shield_steps": int(np.sum(record["shield_steps"])),
+    }

@@ -1,0 +1,181 @@
+"""The evaluation of a trained controller against the recipe, PID and the gradient optimum.
+
+:func:`evaluate` takes the environments (a function of the scenario name) and the trained policies
+as controllers, finds the recipe and the PID gains on training episodes, runs every controller on
+the same evaluation episodes of every scenario (one vmapped call per controller and scenario), the
+gradient optimum on the first ``optimum_episodes`` of them, and writes eval.json and the figures.
+
+It does not know how a run is stored: :mod:`jaxforge.evaluate.cli` loads a run directory and
+:mod:`jaxforge.training` calls this at the end of a run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from jaxforge.evaluate import controllers as ctl
+from jaxforge.evaluate.optimum import OptimumConfig, optimise
+from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
+from jaxforge.twin.spec import SPEC
+
+TABLE_METRICS = (("fraction_desired", "desired %", 100.0, "{:7.2f}"), ("fraction_required", "required %", 100.0,
+                 "{:7.2f}"), ("pieces_scrapped", "scrapped", 1, "{:6d}"), ("episodes_overheated", "overheated", 1,
+                 "{:6d}"), ("mean_abs_error", "mean|dT| K", 1, "{:6.2f}"), ("worst_abs_error", "worst|dT| K", 1,
+                 "{:6.1f}"), ("kwh_per_tonne", "kWh/t", 1, "{:6.1f}"), ("mean_return", "return", 1, "{:7.1f}"))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 1000
+    """evaluation episodes per scenario (every controller runs on the same ones)"""
+    scenarios: tuple = ("train", "held-out")
+    """scenarios to evaluate on; the first is the primary one (``controllers`` in eval.json)"""
+    seed: int = 0
+    """seed of the evaluation episodes (tuning episodes use a different stream)"""
+    tune_episodes: int = 16
+    """training-scenario episodes on which the recipe and the PID gains are searched"""
+    optimum_episodes: int = 100
+    """first N evaluation episodes on which the gradient optimum is computed (0: skip it)"""
+    optimum_iterations: int = 40
+    figures: bool = True
+
+    def validate(self):
+        checks = (("episodes", self.episodes >= 1, ">= 1"), ("tune_episodes", self.tune_episodes >= 1, ">= 1"),
+                  ("optimum_episodes", 0 <= self.optimum_episodes <= self.episodes, f"in [0, episodes={self.episodes}]"),
+                  ("optimum_iterations", self.optimum_iterations >= 1, ">= 1"),
+                  ("scenarios", len(self.scenarios) >= 1, "at least one scenario name"))
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(f"evaluation {name} must be {allowed}, got {getattr(self, name)!r}")
+
+
+def _table(controllers: dict, title: str) -> str:
+    head = f"{'controller':20s}" + "".join(f"{h:>12s}" for _, h, _, _ in TABLE_METRICS)
+    lines = [title, head, "-" * len(head)]
+    for name, m in controllers.items():
+        cells = []
+        for key, _, scale, fmt in TABLE_METRICS:
+            v = m[key] * scale
+            cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
+        lines.append(f"{name:20s}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, out_dir: Path | None = None,
+             hold_w: float = 0.0, training_csv: Path | None = None, log=print) -> dict:
+    """Run the comparison; returns the eval.json content (and writes it and the figures to ``out_dir``).
+
+    ``make_env(scenario) -> (env, env_params)``; ``policies``: trained policies as controllers;
+    ``hold_w``: the warm-hold recipe power of zones 3-5 (W) used by the recipe and PID during a hold.
+    """
+    cfg.validate()
+    t_start = time.time()
+    root = jax.random.PRNGKey(cfg.seed)
+    eval_keys = episode_keys(jax.random.fold_in(root, 0), cfg.episodes)
+    tune_keys = episode_keys(jax.random.fold_in(root, 1), cfg.tune_episodes)
+
+    primary = cfg.scenarios[0]
+    env, env_params = make_env(primary)
+    # Tuned on the run's training distribution, whatever the evaluation scenarios are.
+    tune_env, tune_params = make_env("train")
+    t0 = time.time()
+    recipe_w, recipe_cost, n_recipe = ctl.search_recipe(tune_env, tune_params, tune_keys, hold_w=hold_w)
+    log(f"recipe: best constant zone 3-5 powers {np.round(recipe_w / 1e6, 4).tolist()} MW "
+        f"({n_recipe} constants x {cfg.tune_episodes} training episodes, {time.time() - t0:.0f} s)")
+    t0 = time.time()
+    gains, pid_cost, n_pid = ctl.tune_pid(tune_env, tune_params, tune_keys, recipe_w, hold_w)
+    log(f"pid: gains kp {gains['kp']:g} W/K, ki {gains['ki']:g} W/(K s), kd {gains['kd']:g} W s/K "
+        f"({n_pid} gain sets, {time.time() - t0:.0f} s)")
+
+    def classical(env, env_params):
+        return [ctl.recipe(env, env_params, recipe_w, hold_w),
+                ctl.pid(env, env_params, gains["kp"], gains["ki"], gains["kd"], recipe_w, hold_w)]
+
+    result = {
+        "episodes": cfg.episodes, "seed": cfg.seed, "primary_scenario": primary,
+        "settings": {"recipe_w": recipe_w.tolist(), "recipe_tuning_cost": recipe_cost, "pid": gains,
+                     "pid_tuning_cost": pid_cost, "hold_w": hold_w, "tune_episodes": cfg.tune_episodes,
+                     "optimum_episodes": cfg.optimum_episodes, "optimum_iterations": cfg.optimum_iterations},
+        "scenarios": {},
+    }
+    exit_records = {}
+    for scenario in cfg.scenarios:
+        env, env_params = make_env(scenario)
+        per = {}
+        records = {}
+        for c in list(policies) + classical(env, env_params):
+            t0 = time.time()
+            records[c.name] = run_episodes(env, env_params, c, eval_keys)
+            per[c.name] = metrics(records[c.name])
+            log(f"{scenario}: {c.name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s)")
+        entry = {"controllers": per}
+        if cfg.optimum_episodes:
+            n = cfg.optimum_episodes
+            t0 = time.time()
+            recipe_traj = run_episodes(env, env_params, classical(env, env_params)[0], eval_keys[:n], trajectory=True)[1]
+            start = np.asarray(env.power_to_action(recipe_traj["zone_power"][..., 2:], env_params))
+            actions, losses = optimise(env, env_params, eval_keys[:n], start,
+                                       OptimumConfig(iterations=cfg.optimum_iterations))
+            rec = run_episodes(env, env_params, ctl.schedule(actions), eval_keys[:n])
+            records["optimum"] = rec
+            per["optimum"] = dict(metrics(rec), initial_loss=float(np.mean(losses["initial_loss"])),
+                                  final_loss=float(np.mean(losses["final_loss"])))
+            # Every controller on exactly the optimum's episodes, for a paired comparison.
+            entry["optimum_episodes"] = {name: metrics(jax.tree.map(lambda x: x[:n], r))
+                                         for name, r in records.items()}
+            log(f"{scenario}: optimum on the first {n} episodes, {cfg.optimum_iterations} Adam steps "
+                f"(loss {per['optimum']['initial_loss']:.3g} -> {per['optimum']['final_loss']:.3g}, "
+                f"{time.time() - t0:.0f} s)")
+        result["scenarios"][scenario] = entry
+        exit_records[scenario] = {name: r["exit_temperature"] for name, r in records.items()}
+        log(_table(per, f"\n{scenario} scenario, {cfg.episodes} episodes"
+                        + (f" (optimum: first {cfg.optimum_episodes})" if cfg.optimum_episodes else "")))
+    result["controllers"] = result["scenarios"][primary]["controllers"]
+    result["wall_seconds"] = time.time() - t_start
+
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.figures:
+            result["figures"] = _figures(out_dir, make_env, policies, primary, eval_keys, exit_records,
+                                         training_csv, log)
+        (out_dir / "eval.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, training_csv, log):
+    try:
+        from jaxforge.evaluate.figures import plot_exit_per_piece, plot_training_curve
+        from jaxforge.twin.plot import plot_position_time
+    except ImportError:
+        log("figures skipped: matplotlib is not installed (pip install 'jaxforge[plot]')")
+        return []
+    written = []
+    for scenario, recs in exit_records.items():
+        path = out_dir / f"exit_per_piece_{scenario}.png"
+        plot_exit_per_piece(recs, path, f"Exit temperature per piece, {scenario} scenario "
+                            f"(red: required {SPEC.required_low:.0f}-{SPEC.required_high:.0f} C, "
+                            f"blue: desired {SPEC.desired_low:.0f}-{SPEC.desired_high:.0f} C)")
+        written.append(path.name)
+    if training_csv is not None and Path(training_csv).is_file():
+        if plot_training_curve(training_csv, out_dir / "training_curve.png"):
+            written.append("training_curve.png")
+    if policies:
+        env, env_params = make_env(primary)
+        c = policies[0]
+        _, traj = run_episodes(env, env_params, c, eval_keys[:1], trajectory=True)
+        live = traj["live"][0]
+        lp = env_params.line
+        plot_position_time(out_dir / "position_time.png", traj["time"][0][live], traj["position"][0][live],
+                           np.where(traj["sheared"][0][live], np.nan, traj["temperature"][0][live]),
+                           np.asarray(lp.coil_start), np.asarray(lp.coil_end), float(lp.line_length),
+                           env.config.line.coils_per_zone, title=f"{c.name}: one {primary} episode")
+        written.append("position_time.png")
+    return written

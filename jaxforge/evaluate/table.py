@@ -1,0 +1,69 @@
+"""``python -m jaxforge.evaluate.table EVAL_JSON... [--readme README.md]``: the results table from
+eval.json files, as markdown, written between the ``<!-- results:begin -->`` and ``<!-- results:end -->``
+markers of the README (or printed).  The README's numbers are never typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+COLUMNS = (("fraction_desired", "1060-1080 C", lambda v: f"{100 * v:.2f} %"),
+           ("fraction_required", "1010-1090 C", lambda v: f"{100 * v:.2f} %"),
+           ("pieces_scrapped", "scrapped pieces", lambda v: f"{v:d}"),
+           ("episodes_overheated", "episodes > 1100 C", lambda v: f"{v:d}"),
+           ("mean_abs_error", "mean abs(T - 1070)", lambda v: f"{v:.2f} K"),
+           ("worst_abs_error", "worst", lambda v: f"{v:.1f} K"),
+           ("kwh_per_tonne", "kWh/t", lambda v: f"{v:.1f}"))
+
+
+def table(evals: list[tuple[str, dict]]) -> str:
+    """Markdown table: one row per (run, scenario, controller)."""
+    head = "| Run | Scenario | Controller | Episodes | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
+    lines = [head, "|" + " --- |" * (4 + len(COLUMNS))]
+    for label, ev in evals:
+        for scenario, entry in ev["scenarios"].items():
+            for name, m in entry["controllers"].items():
+                cells = [fmt(m[key]) for key, _, fmt in COLUMNS]
+                lines.append(f"| {label} | {scenario} | {name} | {m['episodes']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def block(paths: list[Path]) -> str:
+    evals = [(Path(p).parent.name, json.loads(Path(p).read_text())) for p in paths]
+    cmds = "\n".join(f"python -m jaxforge.evaluate {Path(p).parent}" for p in paths)
+    files = " ".join(str(p) for p in paths)
+    return (f"{BEGIN}\n{table(evals)}\n\nReproduce (after training the runs with train.py):\n\n```bash\n{cmds}\n"
+            f"python -m jaxforge.evaluate.table {files} --readme README.md\n```\n{END}")
+
+
+def write_readme(readme: Path, text: str) -> None:
+    s = readme.read_text()
+    if BEGIN not in s or END not in s:
+        raise ValueError(f"{readme} has no {BEGIN} ... {END} block to replace")
+    a, b = s.index(BEGIN), s.index(END) + len(END)
+    readme.write_text(s[:a] + text + s[b:])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m jaxforge.evaluate.table", description=__doc__.split("\n\n")[0])
+    p.add_argument("eval_json", nargs="+", type=Path, help="eval.json files (run directory name = row label)")
+    p.add_argument("--readme", type=Path, default=None, help="replace the results block of this file")
+    args = p.parse_args(argv)
+    try:
+        text = block(args.eval_json)
+        if args.readme:
+            write_readme(args.readme, text)
+        else:
+            print(text)
+    except (ValueError, OSError, KeyError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Evaluation: metrics, recipe search, PID limits, the gradient optimum, and the CLI on a tiny run."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.evaluate import controllers as ctl
+from jaxforge.evaluate.optimum import OptimumConfig, episode_loss, optimise
+from jaxforge.evaluate.rollout import cost, episode_keys, metrics, run_episodes
+from jaxforge.twin import MW, LineConfig
+
+ENV = HeatingEnv(EnvConfig(line=LineConfig(n_segments=10)))
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return ENV.default_params("nominal")
+
+
+def test_metrics_on_hand_made_exit_records():
+    exit_t = np.array([[1070.0, 1065.0, 1085.0, np.nan],  # desired, desired, required only, not cut
+                       [1000.0, 1095.0, 1070.0, 1079.0]])  # scrapped (cold), scrapped (hot), desired, desired
+    rec = dict(exit_temperature=exit_t, peak_temperature=np.array([1080.0, 1101.0]), kwh_per_tonne=np.array([450, 460]),
+               episode_return=np.array([10.0, 20.0]), truncated=np.array([False, True]), shield_steps=np.array([0, 3]))
+    m = metrics(rec)
+    assert m["pieces"] == 7 and m["pieces_not_sheared"] == 1 and m["episodes"] == 2
+    assert m["fraction_desired"] == pytest.approx(4 / 7) and m["fraction_required"] == pytest.approx(5 / 7)
+    assert m["pieces_scrapped"] == 2 and m["episodes_overheated"] == 1 and m["episodes_truncated"] == 1
+    assert m["mean_abs_error"] == pytest.approx((0 + 5 + 15 + 70 + 25 + 0 + 9) / 7)
+    assert m["worst_abs_error"] == 70.0 and m["kwh_per_tonne"] == 455.0 and m["shield_steps"] == 3
+    # The tuning cost: (1 - 4/7) + 2 (1 - 5/7) + 10 * 1/2 + mean error / 100
+    expected = (1 - 4 / 7) + 2 * (2 / 7) + 5.0 + m["mean_abs_error"] / 100
+    assert float(cost({k: jnp.asarray(v) for k, v in rec.items()})) == pytest.approx(expected, rel=1e-5)
+
+
+def test_recipe_search_finds_the_known_best_constant_on_a_tiny_grid(nominal):
+    """On the nominal line the calibrated recipe (0.2 MW in zones 3-5) puts every piece at 1070.6 C.
+    Zones 3-5 heat with the same efficiency, so what matters is the total: on the levels 0.1, 0.2 and
+    0.35 MW only 0.2 + 0.2 + 0.2 gives the calibrated 0.6 MW (the next are 0.55 and 0.65 MW, 8 K off)."""
+    keys = episode_keys(jax.random.PRNGKey(0), 2)
+    levels = np.array([0.1, 0.2, 0.35]) * MW
+    best, best_cost, n = ctl.search_recipe(ENV, nominal, keys, levels_w=levels, refinements=0)
+    assert n == 27
+    np.testing.assert_allclose(best, [0.2 * MW] * 3)
+    # Same as scoring each constant on its own.
+    loop = [float(cost(run_episodes(ENV, nominal, ctl.recipe(ENV, nominal, p), keys)))
+            for p in ([0.2 * MW] * 3, [0.35 * MW, 0.1 * MW, 0.1 * MW], [0.1 * MW] * 3)]
+    assert loop[0] == pytest.approx(best_cost, abs=1e-5) and loop[0] < min(loop[1:])
+
+
+def test_pid_output_stays_within_the_power_limits(nominal):
+    """Huge gains on a cold bar: the output saturates, never leaves [0, P_max], and is never a fault."""
+    params = ENV.default_params("train")
+    c = ctl.pid(ENV, params, kp=1e6, ki=1e5, kd=1e6, feedforward_w=[0.2 * MW] * 3)
+    rec, traj = run_episodes(ENV, params, c, episode_keys(jax.random.PRNGKey(1), 3), trajectory=True)
+    p = traj["zone_power"][..., 2:][traj["live"]]
+    assert p.min() >= 0.0 and p.max() <= 0.4 * MW * (1 + 1e-6)
+    assert np.any(p == 0.0) and np.any(np.isclose(p, 0.4 * MW))  # it did saturate both ways
+    assert int(rec["power_faults"].sum()) == 0 and bool(rec["finished"].all())
+
+
+def test_gradient_optimum_improves_on_its_start_and_respects_the_bounds(nominal):
+    keys = episode_keys(jax.random.PRNGKey(2), 2)
+    n_steps = int(nominal.max_steps)
+    start = np.full((n_steps, 3), -0.6, np.float32)  # 0.08 MW: far too cold
+    actions, losses = optimise(ENV, nominal, keys, start, OptimumConfig(iterations=6, learning_rate=0.1))
+    assert actions.shape == (2, n_steps, 3)
+    assert actions.min() >= -1.0 and actions.max() <= 1.0
+    assert np.all(losses["final_loss"] < 0.5 * losses["initial_loss"]), losses
+    loss = jax.jit(episode_loss(ENV, nominal, OptimumConfig()))
+    assert float(loss(jnp.asarray(actions[0]), keys[0])) == pytest.approx(float(losses["final_loss"][0]), rel=1e-4)
+    before = metrics(run_episodes(ENV, nominal, ctl.schedule(np.broadcast_to(start, actions.shape)), keys))
+    after = metrics(run_episodes(ENV, nominal, ctl.schedule(actions), keys))
+    assert after["mean_abs_error"] < before["mean_abs_error"]
+
+
+def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
+    from jaxforge import training
+    from jaxforge.evaluate.cli import main
+
+    cfg = training.TrainConfig(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8,
+                               num_minibatches=2, update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 2,
+                               hidden=(16,), eval_episodes=0)
+    run_dir = training.train(cfg)
+    out = tmp_path / "eval"
+    assert main([str(run_dir), "--episodes", "3", "--optimum-episodes", "2", "--optimum-iterations", "2",
+                 "--tune-episodes", "1", "--scenario", "train", "--out", str(out)]) == 0
+    ev = json.loads((out / "eval.json").read_text())
+    names = {"drl", "drl_deterministic", "recipe", "pid", "optimum"}
+    assert set(ev["controllers"]) == names
+    for name in names:
+        assert ev["controllers"][name]["episodes"] == (2 if name == "optimum" else 3)
+        assert 0.0 <= ev["controllers"][name]["fraction_required"] <= 1.0
+    assert set(ev["scenarios"]["train"]["optimum_episodes"]["recipe"]) >= {"fraction_desired", "kwh_per_tonne"}
+    for png in ("exit_per_piece_train.png", "position_time.png", "training_curve.png"):
+        assert (out / png).stat().st_size > 10_000, png
+    assert main([str(tmp_path / "missing")]) == 2
