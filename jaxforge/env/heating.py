@@ -262,25 +262,39 @@ class HeatingEnv:
         then is a visible input, where ``T / 1000`` would bury it under the 20-1100 C swing along the line.
         """
         lp, ls = state.params, state.line
+        if self.config.observation == "pyrometer":
+            temps, present = self.pyrometer_readings(lp, ls)
+        else:
+            temps, present = self.line.temperature(lp, ls)[0], ~ls.sheared[0]
+        return self.observation_from_measurements(params, lp, temps, present, ls.tail[0], ls.time,
+                                                  ls.mode == WARM_HOLD, ls.mode_time)
+
+    def observation_from_measurements(self, params: EnvParams, lp: LineParams, temperature, present, tail, time,
+                                      in_hold, hold_time):
+        """The observation from what is measured (the deployed controller builds it from OPC-UA values).
+
+        ``temperature``/``present``: the pyrometer readings (C) and whether a bar is under each
+        (``"pyrometer"``), or the segment temperatures and whether each segment is still on the line
+        (``"full"``); ``tail`` (m), ``time`` (s since the bar's episode began), ``in_hold`` and
+        ``hold_time`` (s into the warm hold).
+        """
         grid = jnp.linspace(0.0, lp.line_length, params.target_profile.shape[-1])
         if self.config.observation == "pyrometer":
             pos = self.line.pyrometer_positions(lp)
-            reading, present = self.pyrometer_readings(lp, ls)
-            dev = jnp.where(present, reading - jnp.interp(pos, grid, params.target_profile), 0.0)
+            dev = jnp.where(present, temperature - jnp.interp(pos, grid, params.target_profile), 0.0)
             temps = jnp.concatenate([jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP),
                                      present.astype(jnp.float32)])
         else:
-            centres = self.line.segment_centres(lp, ls.tail)[0]
-            dev = self.line.temperature(lp, ls)[0] - jnp.interp(centres, grid, params.target_profile)
-            temps = jnp.where(ls.sheared[0], 0.0, jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP))
-        tail = ls.tail[0]
+            centres = self.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
+            dev = temperature - jnp.interp(centres, grid, params.target_profile)
+            temps = jnp.where(present, jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP), 0.0)
         horizon = params.max_steps.astype(jnp.float32) * lp.control_period
-        in_hold = (ls.mode == WARM_HOLD).astype(jnp.float32)
-        hold_progress = jnp.where(in_hold > 0, ls.mode_time / lp.hold_duration, 0.0)
+        in_hold = jnp.asarray(in_hold).astype(jnp.float32)
+        hold_progress = jnp.where(in_hold > 0, hold_time / lp.hold_duration, 0.0)
         return jnp.concatenate([
             temps,
             jnp.stack([(tail + lp.bar_length) / lp.line_length, tail / lp.line_length,
-                       ls.time / horizon, in_hold, hold_progress]),
+                       time / horizon, in_hold, hold_progress]),
         ]).astype(jnp.float32)
 
     def pyrometer_readings(self, lp: LineParams, ls: LineState):

@@ -1,0 +1,5 @@
+import sys
+
+from jaxforge.deploy.cli import main
+
+sys.exit(main())

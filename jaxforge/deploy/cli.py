@@ -1,0 +1,136 @@
+"""``python -m jaxforge.deploy {serve-twin, control, plot}``: the twin as an OPC-UA PLC, the edge
+controller that drives a line (or the twin) with trained policies, and plots of its log."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import csv
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="python -m jaxforge.deploy", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("serve-twin", help="run the twin behind an OPC-UA server (the line's PLC)")
+    s.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    s.add_argument("--speedup", type=float, default=1.0, help="line seconds per wall second (default 1: real time)")
+    s.add_argument("--mode", choices=("normal", "warm-hold"), default="normal",
+                   help="'warm-hold': every bar goes through a downstream stop and warm hold")
+    s.add_argument("--scenario", default="train", help="distribution the bars are drawn from (default train)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the bar draws")
+    s.add_argument("--bars", type=int, default=None, help="stop after this many bars (default: run until Ctrl-C)")
+    s.add_argument("--recipe", type=float, nargs=3, default=(0.2, 0.2, 0.2), metavar=("P3", "P4", "P5"),
+                   help="recipe powers (MW) the PLC runs at start and when its watchdog trips")
+    c = sub.add_parser("control", help="drive the line's OPC-UA server with trained policies")
+    c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
+    c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
+    c.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    c.add_argument("--log", type=Path, default=Path("deploy_log.csv"), help="per-cycle CSV log")
+    c.add_argument("--bars", type=int, default=None, help="stop after this many finished bars (default: never)")
+    c.add_argument("--recipe", type=float, nargs=3, default=(0.2, 0.2, 0.2), metavar=("P3", "P4", "P5"),
+                   help="fallback recipe powers (MW) for stale data")
+    c.add_argument("--stale-periods", type=float, default=3.0, help="control periods without data before the fallback")
+    g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
+    g.add_argument("log", type=Path, help="CSV written by `control --log`")
+    g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
+    return p
+
+
+def _serve(args) -> int:
+    from jaxforge import training
+    from jaxforge.deploy.plc import TwinPLC
+
+    cfg = training.TrainConfig(mode=args.mode, scenario=args.scenario)
+    cfg.validate()
+    env, params = training.make_env(cfg)
+    plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
+                  recipe_w=np.asarray(args.recipe) * 1e6)
+
+    async def main():
+        await plc.start_server()
+        try:
+            await plc.run(bars=args.bars)
+        finally:
+            await plc.stop_server()
+
+    asyncio.run(main())
+    print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected}))
+    return 0
+
+
+def _control(args) -> int:
+    from jaxforge.deploy.edge import EdgeController, PolicyModel
+
+    normal = PolicyModel.load(args.run_dir)
+    hold = PolicyModel.load(args.hold_run) if args.hold_run else None
+    ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=np.asarray(args.recipe) * 1e6,
+                         log_csv=args.log, stale_periods=args.stale_periods)
+    try:
+        summary = asyncio.run(ctl.run(bars=args.bars))
+    except KeyboardInterrupt:
+        summary = ctl.summary()
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
+    from jaxforge.evaluate.figures import plot_exit_per_piece
+    from jaxforge.twin.plot import _pyplot
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    pieces_path = log_path.with_suffix(".pieces.csv")
+    if pieces_path.is_file():
+        rows = [(int(b), int(k), float(t)) for b, k, t in csv.reader(open(pieces_path))]
+        bars = sorted({b for b, _, _ in rows})
+        n = max(k for _, k, _ in rows) + 1
+        exit_t = np.full((len(bars), n), np.nan)
+        for b, k, t in rows:
+            exit_t[bars.index(b), k] = t
+        written.append(plot_exit_per_piece({"deployed controller": exit_t}, out_dir / "deploy_exit_per_piece.png"))
+    rows = [r for r in csv.DictReader(open(log_path)) if r["status"] == "ok"]
+    if rows:
+        plt = _pyplot()
+        t = np.array([float(r["wall_time"]) for r in rows])
+        t = t - t[0]
+        fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, layout="constrained")
+        for z in (3, 4, 5):
+            a0.plot(t, [float(r[f"power{z}_w"]) / 1e6 for r in rows], label=f"zone {z}")
+            a1.plot(t, [float(r[f"pyrometer_zone{z}"]) for r in rows], label=f"pyrometer after zone {z}")
+        a0.set_ylabel("setpoint (MW)")
+        a1.set_ylabel("temperature (C)")
+        a1.set_xlabel("wall time (s)")
+        a0.legend(fontsize=8)
+        a1.legend(fontsize=8)
+        fig.savefig(out_dir / "deploy_cycles.png", dpi=110)
+        plt.close(fig)
+        written.append(out_dir / "deploy_cycles.png")
+    return written
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("asyncua").setLevel(logging.WARNING)
+    try:
+        if args.command == "serve-twin":
+            return _serve(args)
+        if args.command == "control":
+            return _control(args)
+        for path in plot_log(args.log, args.out or args.log.parent):
+            print(f"wrote {path}")
+        return 0
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except ImportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2

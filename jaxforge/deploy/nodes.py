@@ -1,0 +1,47 @@
+"""The OPC-UA address space of the line, shared by the twin's server and the edge controller.
+
+Everything lives under ``Objects/HeatingLine`` in the namespace :data:`NAMESPACE_URI`.  Values are in
+the units the line's HMI shows: temperatures in C, positions in m, powers in W, times in s.
+
+=========================  ======================  =====  =================================================
+Name                       Type                    R/W    Meaning
+=========================  ======================  =====  =================================================
+Cycle                      Int64                   R      control cycle counter (one per control period)
+ControlPeriod              Double                  R      s of line time per cycle (5 s)
+Speedup                    Double                  R      line time / wall time (1 on a real line)
+SimTime                    Double                  R      s since the server started the line
+BarNumber                  Int64                   R      bar now in the oven (0, 1, ...)
+BarTime                    Double                  R      s since this bar entered the line
+Mode                       String                  R      "normal", "warm hold" or "stopped"
+HoldTime                   Double                  R      s into the current warm hold (0 outside one)
+HeadPosition, TailPosition Double                  R      m from the line entry
+PyrometerTemperature       Double[n_coils]         R      C, one pyrometer after every coil (ambient if no bar)
+PyrometerBarPresent        Boolean[n_coils]        R      a bar is under the pyrometer
+SegmentTemperature         Double[n_segments]      R      C, the twin's estimate of the bar (soft sensor)
+SegmentOnLine              Boolean[n_segments]     R      segment not yet sheared
+ZonePowerSetpoint3..5      Double                  R/W    W, in [0, P_max]; bad writes are rejected
+ZonePower                  Double[5]               R      W, power applied per zone (zones 1-2 fixed)
+PieceExitTemperature       Double[n_segments]      R      C, exit temperature of each piece of the last
+                                                          finished bar (NaN before the first)
+PiecesCut                  Int64                   R      pieces of the current bar past the shear
+AlarmOverTemperature       Boolean                 R      an element of the current bar is above 1100 C
+AlarmWatchdog              Boolean                 R      no setpoint written for ``watchdog`` s: the PLC
+                                                          runs the recipe powers
+AlarmText                  String                  R      the active alarms, human readable
+=========================  ======================  =====  =================================================
+"""
+
+from __future__ import annotations
+
+NAMESPACE_URI = "urn:jaxforge:forging-line"
+OBJECT = "HeatingLine"
+DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/jaxforge/"
+
+SETPOINTS = ("ZonePowerSetpoint3", "ZonePowerSetpoint4", "ZonePowerSetpoint5")
+
+MODE_NAMES = {0: "normal", 1: "warm hold", 2: "stopped"}  # the twin's NORMAL, WARM_HOLD, STOPPED
+
+#: What the controller reads every cycle, in one call.
+MEASUREMENTS = ("Cycle", "BarNumber", "BarTime", "Mode", "HoldTime", "HeadPosition", "TailPosition",
+                "PyrometerTemperature", "PyrometerBarPresent", "SegmentTemperature", "SegmentOnLine", "PiecesCut",
+                "PieceExitTemperature", "AlarmOverTemperature", "AlarmWatchdog")

@@ -1,0 +1,231 @@
+"""``python -m jaxforge.deploy serve-twin``: the twin as the line's PLC behind an OPC-UA server.
+
+The twin advances one control period per cycle, in (accelerated) real time, with the zone 3-5 powers
+last written to ``ZonePowerSetpoint3..5``, and publishes what the line's PLC would (see
+:mod:`jaxforge.deploy.nodes`).  Bars follow each other: when one has left the line the next one starts,
+drawn from the scenario.
+
+Writes to a setpoint are checked before they reach the address space: a value that is not a Double is
+rejected with ``BadTypeMismatch``, one that is NaN, infinite or outside ``[0, P_max]`` with
+``BadOutOfRange``; the setpoint keeps its value and the server goes on.  A PLC-side watchdog runs the
+recipe powers when no setpoint has been written for ``watchdog`` seconds (``AlarmWatchdog``).
+
+The twin keeps running while the OPC-UA server is stopped (:meth:`TwinPLC.stop_server`), as a line
+keeps running while its server restarts; :meth:`TwinPLC.start_server` brings the server back with
+the current values.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+
+import jax
+import numpy as np
+
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, SETPOINTS
+from jaxforge.twin import WARM_HOLD
+from jaxforge.twin.spec import SPEC
+
+log = logging.getLogger("jaxforge.deploy.plc")
+
+
+def _ua():
+    try:
+        from asyncua import Server, ua
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError("deployment needs asyncua: pip install 'jaxforge[deploy]'") from err
+    return Server, ua
+
+
+class TwinPLC:
+    """The twin behind an OPC-UA server.  ``await start_server()``, then ``await run(...)``."""
+
+    def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
+                 recipe_w=(0.2e6, 0.2e6, 0.2e6), watchdog_periods: float = 3.0):
+        if not (math.isfinite(speedup) and speedup > 0):
+            raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
+        if watchdog_periods <= 0:
+            raise ValueError(f"watchdog_periods must be > 0, got {watchdog_periods}")
+        self.env, self.params = env, env_params
+        self.endpoint, self.speedup = endpoint, float(speedup)
+        self.p_max = np.asarray(env_params.line.zone_max_power[2:], np.float64)
+        self.recipe_w = np.broadcast_to(np.asarray(recipe_w, np.float64), (3,)).copy()
+        if np.any(self.recipe_w < 0) or np.any(self.recipe_w > self.p_max):
+            raise ValueError(f"recipe_w must be within [0, {self.p_max.tolist()}] W, got {self.recipe_w.tolist()}")
+        self.period = float(env_params.line.control_period)
+        self.watchdog_s = watchdog_periods * self.period / self.speedup
+        self.setpoints = self.recipe_w.copy()
+        self._last_write = time.monotonic()
+        self._step = jax.jit(env.step_env)
+        self._reset = jax.jit(env.reset)
+        self._measure = jax.jit(self._measurements)
+        self._key = jax.random.PRNGKey(seed)
+        self.cycle, self.bar, self.sim_time = 0, 0, 0.0
+        self.finished = []  # exit temperatures (C) of every finished bar
+        self.rejected = 0
+        self._state = self._new_bar()
+        # Compile the step now, not in the first cycle.
+        jax.block_until_ready(self._step(None, self._state, np.zeros(3, np.float32), self.params)[1])
+        self.server = None
+        self.nodes = {}
+        self._last_exit = np.full(env.config.line.n_segments, np.nan)
+
+    # ------------------------------------------------------------------------------------- twin
+    def _new_bar(self):
+        self._key, k = jax.random.split(self._key)
+        return self._reset(k, self.params)[1]
+
+    @property
+    def watchdog_tripped(self) -> bool:
+        return time.monotonic() - self._last_write > self.watchdog_s
+
+    def step(self):
+        """One control period with the current setpoints (or the recipe, if the watchdog tripped)."""
+        powers = self.recipe_w if self.watchdog_tripped else self.setpoints
+        action = np.asarray(2.0 * powers / self.p_max - 1.0, np.float32)
+        _, state, _, term, trunc, info = self._step(None, self._state, action, self.params)
+        self.cycle += 1
+        self.sim_time += self.period
+        self._state = state
+        self._info = jax.device_get(info)
+        if bool(term) or bool(trunc):
+            self._last_exit = np.asarray(state.line.exit_temperature[0], np.float64)
+            self.finished.append(self._last_exit)
+            self.bar += 1
+            self._state = self._new_bar()
+
+    def _measurements(self, state):
+        lp, ls = state.params, state.line
+        readings, present = self.env.pyrometer_readings(lp, ls)
+        return dict(readings=readings, present=present, temperature=self.env.line.temperature(lp, ls)[0],
+                    max_temperature=jax.numpy.max(ls.max_temperature[0]), sheared=ls.sheared[0], tail=ls.tail[0],
+                    head=ls.tail[0] + lp.bar_length, time=ls.time, mode=ls.mode, mode_time=ls.mode_time)
+
+    def values(self) -> dict:
+        """The published values (name -> python value)."""
+        m = jax.device_get(self._measure(self._state))
+        readings, present, temps = m["readings"], m["present"], np.asarray(m["temperature"], np.float64)
+        mode = int(m["mode"])
+        over = bool(m["max_temperature"] > SPEC.max_temperature)
+        alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped))
+                  if on]
+        zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(5))
+        return {
+            "Cycle": self.cycle, "ControlPeriod": self.period, "Speedup": self.speedup, "SimTime": self.sim_time,
+            "BarNumber": self.bar, "BarTime": float(m["time"]), "Mode": MODE_NAMES.get(mode, str(mode)),
+            "HoldTime": float(m["mode_time"]) if mode == WARM_HOLD else 0.0,
+            "HeadPosition": float(m["head"]), "TailPosition": float(m["tail"]),
+            "PyrometerTemperature": np.asarray(readings, np.float64).tolist(),
+            "PyrometerBarPresent": [bool(x) for x in np.asarray(present)],
+            "SegmentTemperature": temps.tolist(), "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])],
+            "ZonePower": np.asarray(zone_power, np.float64).tolist(),
+            "PieceExitTemperature": self._last_exit.tolist(), "PiecesCut": int(np.sum(m["sheared"])),
+            "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
+            **{name: float(v) for name, v in zip(SETPOINTS, self.setpoints)},
+        }
+
+    # ----------------------------------------------------------------------------------- server
+    def _check_setpoint(self, i: int, datavalue):
+        """None if the written DataValue is acceptable for setpoint ``i``, else the bad StatusCode."""
+        _, ua = _ua()
+        variant = datavalue.Value
+        if variant is None or variant.VariantType != ua.VariantType.Double or variant.Value is None:
+            return ua.StatusCode(ua.StatusCodes.BadTypeMismatch)
+        v = float(variant.Value)
+        if not (math.isfinite(v) and 0.0 <= v <= self.p_max[i]):
+            return ua.StatusCode(ua.StatusCodes.BadOutOfRange)
+        return None
+
+    async def start_server(self):
+        Server, ua = _ua()
+        server = Server()
+        await server.init()
+        server.set_endpoint(self.endpoint)
+        server.set_server_name("jaxforge twin PLC")
+        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        idx = await server.register_namespace(NAMESPACE_URI)
+        obj = await server.nodes.objects.add_object(idx, OBJECT)
+        self._types = {}
+        self.nodes = {}
+        for name, value in self.values().items():
+            vtype = self._variant_type(value, ua)
+            self._types[name] = vtype
+            self.nodes[name] = await obj.add_variable(idx, name, ua.Variant(value, vtype))
+        self._setpoint_ids = {}
+        for i, name in enumerate(SETPOINTS):
+            await self.nodes[name].set_writable()
+            self._setpoint_ids[self.nodes[name].nodeid] = i
+        service = server.iserver.attribute_service
+        original = service.write
+
+        async def checked_write(params, user=None, **kw):
+            if user is not None:
+                kw["user"] = user
+            results = [None] * len(params.NodesToWrite)
+            forward = []
+            for k, wv in enumerate(params.NodesToWrite):
+                i = self._setpoint_ids.get(wv.NodeId)
+                if i is not None and wv.AttributeId == ua.AttributeIds.Value:
+                    bad = self._check_setpoint(i, wv.Value)
+                    if bad is not None:
+                        self.rejected += 1
+                        log.warning("rejected write to %s: %s (%s)", SETPOINTS[i], wv.Value.Value, bad.name)
+                        results[k] = bad
+                        continue
+                forward.append(k)
+            if forward:
+                sub = ua.WriteParameters()
+                sub.NodesToWrite = [params.NodesToWrite[k] for k in forward]
+                for k, status in zip(forward, await original(sub, **kw)):
+                    results[k] = status
+                    i = self._setpoint_ids.get(params.NodesToWrite[k].NodeId)
+                    if i is not None and status.is_good():
+                        self.setpoints[i] = float(params.NodesToWrite[k].Value.Value.Value)
+                        self._last_write = time.monotonic()
+            return results
+
+        service.write = checked_write
+        await server.start()
+        self.server = server
+        log.info("twin PLC serving on %s (speedup %g)", self.endpoint, self.speedup)
+
+    @staticmethod
+    def _variant_type(value, ua):
+        v = value[0] if isinstance(value, list) else value
+        if isinstance(v, bool):
+            return ua.VariantType.Boolean
+        if isinstance(v, int):
+            return ua.VariantType.Int64
+        if isinstance(v, str):
+            return ua.VariantType.String
+        return ua.VariantType.Double
+
+    async def stop_server(self):
+        if self.server is not None:
+            await self.server.stop()
+            self.server = None
+            log.info("twin PLC server stopped (the line runs on)")
+
+    async def publish(self):
+        if self.server is None:
+            return
+        _, ua = _ua()
+        for name, value in self.values().items():
+            if name in SETPOINTS:
+                continue  # written by clients; the server side never overwrites them
+            await self.server.write_attribute_value(self.nodes[name].nodeid,
+                                                    ua.DataValue(ua.Variant(value, self._types[name])))
+
+    async def run(self, cycles: int | None = None, bars: int | None = None):
+        """Advance in real time / speedup until ``cycles`` cycles or ``bars`` finished bars (None: forever)."""
+        period = self.period / self.speedup
+        deadline = time.monotonic()
+        start_cycle, start_bar = self.cycle, self.bar
+        while (cycles is None or self.cycle - start_cycle < cycles) and (bars is None or self.bar - start_bar < bars):
+            self.step()
+            await self.publish()
+            deadline += period
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))

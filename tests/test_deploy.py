@@ -1,0 +1,124 @@
+"""Deployment over OPC-UA on loopback: the twin PLC, bad writes, and the edge controller through a
+server restart.  Needs the deploy extra (asyncua)."""
+
+import asyncio
+import csv
+import math
+import socket
+
+import numpy as np
+import pytest
+
+pytest.importorskip("asyncua")
+
+from asyncua import Client, ua  # noqa: E402
+
+from jaxforge import training  # noqa: E402
+from jaxforge.deploy.edge import EdgeController, PolicyModel  # noqa: E402
+from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SETPOINTS  # noqa: E402
+from jaxforge.deploy.plc import TwinPLC  # noqa: E402
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW per zone,
+    which on the nominal line is the calibrated recipe.  The test is of the plumbing, not of learning."""
+    root = tmp_path_factory.mktemp("runs")
+    cfg = training.TrainConfig(name="tiny", runs_dir=str(root), segments=10, num_envs=16, num_steps=8,
+                               num_minibatches=2, hidden=(16,), scenario="nominal")
+    trainer = training.Trainer(cfg)
+    run_dir = root / "tiny"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(__import__("json").dumps(cfg.to_json()))
+    training.save_checkpoint(run_dir, trainer.initial_state(), cfg, {"env_steps": 0})
+    return run_dir, cfg
+
+
+def make_plc(cfg, endpoint, speedup=250.0):
+    env, params = training.make_env(cfg, "nominal")
+    return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0)
+
+
+def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
+    _, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)
+
+    async def main():
+        await plc.start_server()
+        loop = asyncio.create_task(plc.run())
+        try:
+            async with Client(endpoint, timeout=2) as client:
+                idx = await client.get_namespace_index(NAMESPACE_URI)
+                obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+                sp = [await obj.get_child(f"{idx}:{n}") for n in SETPOINTS]
+                cycle = await obj.get_child(f"{idx}:Cycle")
+                before = await client.read_values(sp)
+                bad = [ua.Variant(-1.0, ua.VariantType.Double), ua.Variant(1e9, ua.VariantType.Double),
+                       ua.Variant(math.nan, ua.VariantType.Double)]
+                res = await client.write_values(sp, bad, raise_on_partial_error=False)
+                assert [r.value for r in res] == [ua.StatusCodes.BadOutOfRange] * 3
+                for wrong in (ua.Variant("0.3", ua.VariantType.String), ua.Variant(3, ua.VariantType.Int64)):
+                    res = await client.write_values(sp[:1], [wrong], raise_on_partial_error=False)
+                    assert res[0].value == ua.StatusCodes.BadTypeMismatch
+                assert await client.read_values(sp) == before
+                np.testing.assert_allclose(plc.setpoints, before)
+                # The server keeps going and a good batch is taken.
+                c0 = await cycle.read_value()
+                await client.write_values(sp, [0.1e6, 0.25e6, 0.4e6])
+                await asyncio.sleep(0.2)
+                assert await cycle.read_value() > c0
+                np.testing.assert_allclose(plc.setpoints, [0.1e6, 0.25e6, 0.4e6])
+                assert plc.rejected == 5
+        finally:
+            loop.cancel()
+            await plc.stop_server()
+
+    asyncio.run(asyncio.wait_for(main(), 60))
+
+
+def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path):
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)  # 50 ms per 5 s cycle: about 9 s per bar
+    model = PolicyModel.load(run_dir)
+    log = tmp_path / "cycles.csv"
+    ctl = EdgeController(model, endpoint=endpoint, log_csv=log, stale_periods=3.0, request_timeout=1.0,
+                         max_backoff=0.2)
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        control = asyncio.create_task(ctl.run(bars=1, timeout=90))
+        try:
+            while plc.cycle < 20:  # mid-episode: the bar is at the line entry
+                await asyncio.sleep(0.01)
+            await plc.stop_server()
+            await asyncio.sleep(0.5)
+            await plc.start_server()
+            return await control
+        finally:
+            line.cancel()
+            control.cancel()
+            await plc.stop_server()
+
+    summary = asyncio.run(asyncio.wait_for(main(), 120))
+    assert summary["bars"] == 1 and summary["connections"] >= 2, summary
+    assert summary["fraction_required"] == 1.0, (summary, ctl.pieces)
+    assert any("lost" in text or "stale" in text for _, text in ctl.events)
+    assert any("reconnected" in text for _, text in ctl.events)
+    assert np.isfinite(summary["latency_ms_median"]) and summary["latency_ms_median"] < 500
+    rows = list(csv.DictReader(open(log)))
+    ok = [r for r in rows if r["status"] == "ok"]
+    assert len(ok) > 50 and any(r["status"] != "ok" for r in rows)
+    p = np.array([[float(r[f"power{z}_w"]) for z in (3, 4, 5)] for r in rows])
+    assert np.all((p >= 0) & (p <= 0.4e6))
+    print(f"control-cycle latency: median {summary['latency_ms_median']:.1f} ms, "
+          f"p95 {summary['latency_ms_p95']:.1f} ms over {summary['cycles']} cycles")
