@@ -99,3 +99,23 @@ def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
     for png in ("exit_per_piece_train.png", "position_time.png", "training_curve.png"):
         assert (out / png).stat().st_size > 10_000, png
     assert main([str(tmp_path / "missing")]) == 2
+
+
+def test_readme_table_is_generated_from_eval_json(tmp_path):
+    from jaxforge.evaluate import table
+
+    m = dict(episodes=10, fraction_desired=0.5, fraction_required=1.0, pieces_scrapped=0, episodes_overheated=1,
+             mean_abs_error=2.0, worst_abs_error=9.0, kwh_per_tonne=450.0)
+    run = tmp_path / "normal-0"
+    run.mkdir()
+    (run / "eval.json").write_text(json.dumps({"scenarios": {"train": {"controllers": {"pid": m}}}}))
+    (run / "config.json").write_text(json.dumps({"mode": "normal", "num_envs": 2048, "seed": 0}))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{table.BEGIN}\nold\n{table.END}\nafter\n")
+    assert table.main([str(run / "eval.json"), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")
+    assert "| normal-0 | train | pid | 10 | 50.00 % | 100.00 % | 0 | 1 | 2.00 K | 9.0 K | 450.0 |" in text
+    assert "python train.py --num-envs 2048 --name normal-0" in text
+    (tmp_path / "plain.md").write_text("no markers")
+    assert table.main([str(run / "eval.json"), "--readme", str(tmp_path / "plain.md")]) == 2

@@ -34,10 +34,25 @@ def table(evals: list[tuple[str, dict]]) -> str:
 
 def block(paths: list[Path]) -> str:
     evals = [(Path(p).parent.name, json.loads(Path(p).read_text())) for p in paths]
-    cmds = "\n".join(f"python -m jaxforge.evaluate {Path(p).parent}" for p in paths)
+    cmds = "\n".join(_train_command(Path(p).parent) + f"\npython -m jaxforge.evaluate {Path(p).parent}" for p in paths)
     files = " ".join(str(p) for p in paths)
-    return (f"{BEGIN}\n{table(evals)}\n\nReproduce (after training the runs with train.py):\n\n```bash\n{cmds}\n"
+    return (f"{BEGIN}\n{table(evals)}\n\nReproduce:\n\n```bash\n{cmds}\n"
             f"python -m jaxforge.evaluate.table {files} --readme README.md\n```\n{END}")
+
+
+def _train_command(run_dir: Path) -> str:
+    """The train.py command of a run, from its config.json (the flags that differ from the defaults)."""
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        return f"# {run_dir}: no config.json"
+    cfg = json.loads(cfg_path.read_text())
+    flags = [f"--name {run_dir.name}"]
+    for key in ("mode", "hold_pattern", "observation", "preset", "total_timesteps", "seed"):
+        defaults = {"mode": "normal", "hold_pattern": "searched", "observation": "full", "preset": "default",
+                    "total_timesteps": 25_000_000, "seed": 0}
+        if key in cfg and cfg[key] != defaults[key] and not (key == "hold_pattern" and cfg.get("mode") != "warm-hold"):
+            flags.append(f"--{key.replace('_', '-')} {cfg[key]}")
+    return f"python train.py --num-envs {cfg.get('num_envs', 2048)} " + " ".join(flags)
 
 
 def write_readme(readme: Path, text: str) -> None:
