@@ -48,6 +48,8 @@ class TrainConfig:
     seed: int = _f(0, "random seed (training); evaluation uses seeds held out from it")
     num_seeds: int = _f(1, "independent runs vmapped over seeds in the same jitted call")
     resume: bool = _f(False, "continue the run in RUNS_DIR/NAME from its checkpoint")
+    devices: int = _f(0, "local devices to shard the environments over (0: all; num_envs must divide evenly)")
+    distributed: bool = _f(False, "multi-host run: call jax.distributed.initialize() first (docs/training.md)")
     preset: str = _f("default", "'default' (tuned here) or 'paper' (Spinning Up PPO, clip 0.02, lr 1e-4)",
                      choices=("default", "paper"))
     # --- environment ---------------------------------------------------------------------------
@@ -110,6 +112,10 @@ class TrainConfig:
     def validate(self) -> None:
         """All checks that need no compilation; ValueError names the field."""
         self.ppo().validate()
+        if self.devices < 0:
+            raise ValueError(f"devices must be >= 0 (0: all local devices), got {self.devices}")
+        if self.devices and self.num_envs % self.devices:
+            raise ValueError(f"num_envs ({self.num_envs}) must be divisible by devices ({self.devices})")
         for name in ("num_seeds", "segments"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -230,7 +236,8 @@ def load_checkpoint(run_dir: Path, template):
 
 
 class Trainer:
-    """Holds the compiled functions of one configuration (vmapped over seeds)."""
+    """Holds the compiled functions of one configuration (vmapped over seeds, the environments
+    sharded over ``cfg.devices`` local devices)."""
 
     def __init__(self, cfg: TrainConfig):
         cfg.validate()
@@ -239,14 +246,45 @@ class Trainer:
         self.ppo = cfg.ppo()
         init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params)
         self.policy = policy
+        self.mesh = environment_mesh(cfg.devices, cfg.num_envs)
         self.init = jax.jit(jax.vmap(init))
         self.chunk = jax.jit(jax.vmap(chunk))
 
     def seed_keys(self):
         return jax.random.split(jax.random.PRNGKey(self.cfg.seed), self.cfg.num_seeds)
 
+    def place(self, state):
+        """Shard the environment axis of the in-flight environments over the mesh, replicate the rest.
+        The jitted chunk then runs SPMD: each device steps its share of the environments."""
+        if self.mesh is None:
+            return state
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        replicated = NamedSharding(self.mesh, PartitionSpec())
+        by_env = NamedSharding(self.mesh, PartitionSpec(None, "envs"))  # (seeds, envs, ...)
+        state = jax.device_put(state, jax.tree.map(lambda _: replicated, state))
+        return state.replace(env_state=jax.device_put(state.env_state, by_env), obs=jax.device_put(state.obs, by_env))
+
     def initial_state(self):
-        return self.init(self.seed_keys())
+        return self.place(self.init(self.seed_keys()))
+
+
+def environment_mesh(devices: int, num_envs: int):
+    """A 1-D mesh ("envs") over the first ``devices`` devices (0: all); None for one device.
+
+    In a multi-host run (``--distributed``) ``jax.devices()`` spans every host, and every process builds
+    the same initial state from the same seed, so the global mesh sees consistent shards."""
+    local = jax.devices()
+    n = devices or len(local)
+    if n > len(local):
+        raise ValueError(f"devices={n} but only {len(local)} local device(s) are visible")
+    if num_envs % n:
+        raise ValueError(f"num_envs ({num_envs}) must be divisible by the {n} devices")
+    if n == 1:
+        return None
+    from jax.sharding import Mesh
+
+    return Mesh(np.asarray(local[:n]), ("envs",))
 
 
 # ------------------------------------------------------------------------------------- reporting
@@ -331,6 +369,7 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
     state = trainer.initial_state()
     if cfg.resume:
         state, _, meta = load_checkpoint(run_dir, state)
+        state = trainer.place(state)
         print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps", file=out)
     else:
         with open(csv_path, "w", newline="") as fh:
@@ -394,6 +433,8 @@ def main(argv=None) -> int:
     try:
         cfg = config_from_args(argv)
         cfg.validate()
+        if cfg.distributed:
+            jax.distributed.initialize()  # coordinator, process count and id from the cluster environment
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -17,6 +17,7 @@ from jaxforge.physics.heat import (
     cumulative_along_line,
     above_curie_weight,
     per_segment,
+    segment_coil_overlap,
     radiative_loss,
 )
 
@@ -32,6 +33,7 @@ __all__ = [
     "enthalpy",
     "enthalpy_numpy",
     "per_segment",
+    "segment_coil_overlap",
     "radiative_loss",
     "specific_heat_en1993",
     "temperature",

@@ -44,6 +44,19 @@ def per_segment(edges, knot_positions, knot_values):
     return jnp.diff(cumulative, axis=-1)
 
 
+def segment_coil_overlap(edges, coil_start, coil_end):
+    """Length (m) of coil ``j`` covered by segment ``i``: ``(..., n_segments, n_coils)``.
+
+    ``edges`` are the ``n_segments + 1`` segment edges along the line.  Dense (every segment against every
+    coil) rather than a search over sorted knots: on a CPU the clip-and-subtract vectorises over segments,
+    coils and environments, where a binary search is a chain of gathers.  Gives the same amounts as
+    :func:`per_segment` with :func:`coil_knots` (``per_segment`` of a coil quantity ``q`` is
+    ``overlap @ (q / coil_length)``).
+    """
+    covered = jnp.clip(edges[..., :, None] - coil_start, 0.0, coil_end - coil_start)
+    return covered[..., 1:, :] - covered[..., :-1, :]
+
+
 def convective_loss(temperature_c, ambient_c, area, coefficient, exponent):
     """Free convection ``A * h * (Ts - Ta)^n`` in W (paper eq. 2; h = 1.86, n = 1.33 from Rudnev)."""
     dt = temperature_c - ambient_c

@@ -57,6 +57,7 @@ C_HIGH = float(specific_heat_en1993(TABLE_T_MAX))
 _H_UNIFORM = np.linspace(0.0, H_MAX, _N_H)
 _T_OF_H_UNIFORM = np.interp(_H_UNIFORM, _H_OF_T, _T_GRID)
 _DH_UNIFORM = H_MAX / (_N_H - 1)
+_DT_UNIFORM = (TABLE_T_MAX - TABLE_T_MIN) / (_N_T - 1)
 
 
 def enthalpy_numpy(temperature_c, cp_scale=1.0):
@@ -80,11 +81,17 @@ def enthalpy(temperature_c: jnp.ndarray, cp_scale=1.0) -> jnp.ndarray:
     """Specific enthalpy, J/kg relative to 0 C, of a temperature in C.
 
     ``cp_scale`` scales the whole specific-heat curve (a material parameter for domain randomisation).
-    Not in the hot path (used to build initial states), so a binary-search interpolation is fine.
+    The table is uniform in T, so the look-up is an index computation and two gathers (it runs at every
+    reset, which the env's auto-reset computes at every step).
     """
     t = jnp.asarray(temperature_c)
     dtype = jnp.result_type(t, float)
-    h = jnp.interp(t, jnp.asarray(_T_GRID, dtype), jnp.asarray(_H_OF_T, dtype))
+    t = t.astype(dtype)
+    table = jnp.asarray(_H_OF_T, dtype)
+    u = jnp.clip((t - TABLE_T_MIN) / _DT_UNIFORM, 0.0, _N_T - 1.000001)
+    i = jnp.floor(u).astype(jnp.int32)
+    frac = u - i
+    h = table[i] + frac * (table[i + 1] - table[i])
     h = jnp.where(t < TABLE_T_MIN, (t - TABLE_T_MIN) * C_LOW, h)
     h = jnp.where(t > TABLE_T_MAX, H_MAX + (t - TABLE_T_MAX) * C_HIGH, h)
     return cp_scale * h

@@ -26,12 +26,10 @@ from flax import struct
 from jaxforge.physics import (
     above_curie_weight,
     advance_across_curie,
-    coil_knots,
     convective_loss,
-    above_curie_weight,
     enthalpy,
-    per_segment,
     radiative_loss,
+    segment_coil_overlap,
     temperature,
 )
 from jaxforge.twin.config import LineConfig, LineParams, default_params, validate_params
@@ -201,12 +199,13 @@ class HeatingLine:
         dx = self.segment_length(params)
         edges = (state.tail + 0.5 * move)[:, None] + dx * jnp.arange(cfg.n_segments + 1)
         coil_power = self.coil_powers(params, zone_power)
-        power = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, coil_power))
+        length = params.coil_end - params.coil_start
+        overlap = segment_coil_overlap(edges, params.coil_start, params.coil_end)  # (bars, segments, coils) m
         # Above the Curie point each zone couples with its own efficiency: k-weighted power per segment.
         k_above = params.efficiency_above_curie[self._coil_zone]
-        power_above = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, coil_power * k_above))
-        length = params.coil_end - params.coil_start
-        inside = per_segment(edges, *coil_knots(params.coil_start, params.coil_end, length)) / dx
+        density = jnp.stack([coil_power / length, coil_power * k_above / length, jnp.ones_like(length)], -1)
+        per_seg = overlap @ density  # (bars, segments, 3): W, k-weighted W, m of coil
+        power, power_above, inside = per_seg[..., 0], per_seg[..., 1], per_seg[..., 2] / dx
 
         active = ~state.sheared
         power = jnp.where(active, power, 0.0)
