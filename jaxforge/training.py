@@ -49,6 +49,8 @@ class TrainConfig:
     num_seeds: int = _f(1, "independent runs vmapped over seeds in the same jitted call")
     resume: bool = _f(False, "continue the run in RUNS_DIR/NAME from its checkpoint")
     devices: int = _f(0, "local devices to shard the environments over (0: all; num_envs must divide evenly)")
+    tensorboard: bool = _f(False, "also write TensorBoard event files to RUN_DIR/tensorboard/seed<N> "
+                                  "(the CSV's scalars; needs the 'tensorboard' extra: tensorboardX)")
     distributed: bool = _f(False, "multi-host run: call jax.distributed.initialize() first (docs/training.md)")
     preset: str = _f("default", "'default' (tuned here) or 'paper' (Spinning Up PPO, clip 0.02, lr 1e-4)",
                      choices=("default", "paper"))
@@ -112,6 +114,11 @@ class TrainConfig:
     def validate(self) -> None:
         """All checks that need no compilation; ValueError names the field."""
         self.ppo().validate()
+        if self.tensorboard:
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboardX") is None:
+                raise ValueError("tensorboard: --tensorboard needs tensorboardX (pip install 'jaxforge[tensorboard]')")
         if self.devices < 0:
             raise ValueError(f"devices must be >= 0 (0: all local devices), got {self.devices}")
         if self.devices and self.num_envs % self.devices:
@@ -304,6 +311,15 @@ def _progress(done_steps, total, sps, row, elapsed):
             f"{elapsed:5.0f}s  ETA {eta:5.0f}s")
 
 
+def tensorboard_writers(run_dir: Path, cfg: TrainConfig) -> list:
+    """One tensorboardX SummaryWriter per seed (the optional 'tensorboard' extra)."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError as err:
+        raise ValueError("--tensorboard needs tensorboardX: pip install 'jaxforge[tensorboard]'") from err
+    return [SummaryWriter(str(run_dir / "tensorboard" / f"seed{s}")) for s in range(cfg.num_seeds)]
+
+
 # -------------------------------------------------------------------------------------- evaluation
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes come from seed + this: never the training stream
 
@@ -375,6 +391,11 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
         with open(csv_path, "w", newline="") as fh:
             csv.writer(fh).writerow(CSV_FIELDS)
 
+    if cfg.num_seeds > 2 and jax.default_backend() == "cpu":
+        print(f"warning: --num-seeds {cfg.num_seeds}: with jaxlib {jax.__version__} on the CPU, XLA was seen to hang "
+              "(all threads idle) with 3 or more vmapped seeds at 1024 envs and more; 2 seeds and small runs were "
+              "fine (bench/RESULTS.md). If no progress bar appears, use fewer seeds.", file=out)
+    writers = tensorboard_writers(run_dir, cfg) if cfg.tensorboard else []
     ppo = trainer.ppo
     total = ppo.num_updates * ppo.batch_size
     start = time.time()
@@ -402,17 +423,28 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
                         w.writerow([s, int(m["env_steps"][s, u]) // ppo.batch_size, int(m["env_steps"][s, u]),
                                     int(m["episodes"][s, u])] + [row.get(k, "") for k in CSV_FIELDS[4:-2]]
                                    + [sps, wall_before + time.time() - start])
+                        if writers:
+                            step = int(m["env_steps"][s, u])
+                            for k, v in dict(row, steps_per_second=sps).items():
+                                if k not in ("seed", "update", "env_steps"):
+                                    writers[s].add_scalar(f"train/{k}", v, step)
+            for wr in writers:
+                wr.flush()
             last = {k: float(np.nanmean(np.asarray(m[k])[:, -1])) for k in ("return_100", "desired_100",
                                                                               "required_100")}
             print(_progress(int(state.env_steps[0]), total, sps, last, time.time() - start), end="", file=out,
                   flush=True)
             save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0])})
     except KeyboardInterrupt:
+        for wr in writers:
+            wr.close()
         save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0]), "interrupted": True})
         print(f"\ninterrupted: checkpoint saved in {run_dir} at {int(state.env_steps[0]):,} steps "
               f"(continue with --resume --name {cfg.run_name})", file=out)
         return run_dir
     print("", file=out)
+    for wr in writers:
+        wr.close()
     try:
         from jaxforge.evaluate.figures import plot_training_curve
 

@@ -159,3 +159,27 @@ def test_short_training_on_a_tiny_config_improves_the_return():
         returns.append(float(m["return_100"][-1]))  # mean return of the last 100 finished episodes
     first, last = returns[0], returns[-1]
     assert np.isfinite(first) and last > first + 10.0, returns
+
+
+def test_tensorboard_event_files_hold_the_csv_scalars(tmp_path):
+    pytest.importorskip("tensorboardX")
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    run_dir = train(tiny(tmp_path, tensorboard=True))
+    scalars = {}
+    for path in (run_dir / "tensorboard" / "seed0").iterdir():  # TFRecord: length, crc, event, crc
+        data = path.read_bytes()
+        i = 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            event = Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            for v in event.summary.value:
+                scalars.setdefault(v.tag, []).append((event.step, v.simple_value))
+    assert {"train/value_loss", "train/steps_per_second", "train/desired_100", "train/required_100"} <= set(scalars)
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    events = scalars["train/value_loss"]
+    assert [step for step, _ in events] == [int(r["env_steps"]) for r in rows]
+    np.testing.assert_allclose([v for _, v in events], [float(r["value_loss"]) for r in rows], rtol=1e-6)
