@@ -91,8 +91,8 @@ class TrainConfig:
     eval_episodes: int = _f(1000, "evaluation episodes at the end, per scenario and controller (0: none)")
     eval_scenarios: tuple = _f(("train", "held-out"), "scenarios evaluated at the end (held-out seeds)",
                                nargs="+", choices=tuple(SCENARIOS))
-    eval_optimum_episodes: int = _f(100, "first N evaluation episodes on which the gradient optimum is computed "
-                                         "(0: skip it)")
+    eval_optimum_episodes: int = _f(32, "first N evaluation episodes on which the gradient optimum is computed "
+                                        "(0: skip it; `python -m jaxforge.evaluate` does 100)")
 
     # ------------------------------------------------------------------------------------------
     PAPER_PRESET = dict(clip_eps=0.02, lr=1e-4, gae_lambda=0.97, update_epochs=80, num_minibatches=1,

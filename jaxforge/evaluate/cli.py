@@ -25,7 +25,7 @@ def build_parser():
                    help="seed of the evaluation episodes (default: the run's seed + 1000003, never its training stream)")
     p.add_argument("--optimum-episodes", type=int, default=100,
                    help="first N episodes on which the gradient optimum is computed (0: skip; default 100)")
-    p.add_argument("--optimum-iterations", type=int, default=40, help="Adam steps of the optimum (default 40)")
+    p.add_argument("--optimum-iterations", type=int, default=160, help="Adam steps of the optimum (default 160)")
     p.add_argument("--tune-episodes", type=int, default=16,
                    help="training episodes for the recipe and PID searches (default 16)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

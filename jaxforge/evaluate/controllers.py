@@ -146,8 +146,8 @@ def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid
 
 
 #: Default gain grid of :func:`tune_pid` (W/K, W/(K s), W s/K).  The process gain of a zone is about
-#: 2.5e-4 K/W at the pyrometer after it (0.2 MW more in one zone: about 50 K), a bar spends about 60 s
-#: in a zone, so the grid spans loop gains of about 0.25-4 and integral times of 10-160 s.
+#: 2.5e-4 K/W at the pyrometer after it (0.2 MW more in one zone: about 50 K), so kp spans loop gains
+#: of 0.25 to 4; ki and kd span integral and derivative actions from none to strong.
 PID_GRID = {"kp": (0.0, 1e3, 2e3, 4e3, 8e3, 16e3), "ki": (0.0, 25.0, 50.0, 100.0, 200.0, 400.0),
             "kd": (0.0, 1e4, 4e4, 1e5)}
 

@@ -5,7 +5,9 @@ It knows the episode (the randomised bar, material and line of that episode are 
 key as every other controller's), so it bounds what a controller can reach on it, up to the local
 optimum that gradient descent finds.  ``jax.grad`` runs through the ``lax.scan`` of whole episodes of
 :meth:`~jaxforge.env.HeatingEnv.step_env`; Adam steps are projected back onto the power bounds
-(actions in [-1, 1], i.e. [0, P_max]); the best schedule seen per episode is kept.
+(actions in [-1, 1], i.e. [0, P_max]); the best schedule seen per episode is kept.  160 steps are the
+default because fewer are not enough after a warm hold: on 32 warm-hold episodes 40 steps reached 87.6 %
+of pieces in 1060-1080 C, 160 steps 100 % (normal production: 100 % after 40).
 
 Loss per episode: ``mean(((T_exit - 1070) / 5 K)^2)`` over its pieces plus
 ``overheat_weight * sum(relu(T_max - (1100 - margin))^2)`` over every element's running maximum, so the
@@ -26,8 +28,8 @@ from jaxforge.twin.spec import SPEC
 
 @dataclasses.dataclass(frozen=True)
 class OptimumConfig:
-    iterations: int = 150
-    learning_rate: float = 0.05  # in action units (0.01 MW)
+    iterations: int = 160
+    learning_rate: float = 0.05  # in action units (0.01 MW), cosine-decayed to a fifth over the iterations
     overheat_margin: float = 3.0  # K below 1100 C
     overheat_weight: float = 10.0
     batch_size: int = 250  # episodes per compiled batch (memory of the backward pass)
@@ -80,7 +82,7 @@ def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = Optimu
         raise ValueError(f"initial_actions must be ({n_steps}, 3) or ({n}, {n_steps}, 3), got {init.shape}")
     loss = episode_loss(env, env_params, cfg)
     value_and_grad = jax.value_and_grad(loss)
-    opt = optax.adam(cfg.learning_rate)
+    opt = optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, max(cfg.iterations, 1), alpha=0.2))
 
     def one(a0, key):
         def body(carry, _):

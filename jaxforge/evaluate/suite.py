@@ -43,7 +43,7 @@ class EvalConfig:
     """training-scenario episodes on which the recipe and the PID gains are searched"""
     optimum_episodes: int = 100
     """first N evaluation episodes on which the gradient optimum is computed (0: skip it)"""
-    optimum_iterations: int = 40
+    optimum_iterations: int = 160
     figures: bool = True
 
     def validate(self):
