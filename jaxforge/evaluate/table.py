@@ -34,10 +34,24 @@ def table(evals: list[tuple[str, dict]]) -> str:
 
 def block(paths: list[Path]) -> str:
     evals = [(Path(p).parent.name, json.loads(Path(p).read_text())) for p in paths]
-    cmds = "\n".join(_train_command(Path(p).parent) + f"\npython -m jaxforge.evaluate {Path(p).parent}" for p in paths)
+    cmds = "\n".join(_train_command(Path(p).parent) + f"\npython -m jaxforge.evaluate {Path(p).parent}"
+                     + _eval_flags(ev) for p, (_, ev) in zip(paths, evals))
     files = " ".join(str(p) for p in paths)
     return (f"{BEGIN}\n{table(evals)}\n\nReproduce:\n\n```bash\n{cmds}\n"
             f"python -m jaxforge.evaluate.table {files} --readme README.md\n```\n{END}")
+
+
+def _eval_flags(ev: dict) -> str:
+    """The evaluation flags that differ from the CLI's defaults, from eval.json's settings."""
+    settings = ev.get("settings", {})
+    flags = ""
+    if ev.get("episodes", 1000) != 1000:
+        flags += f" --episodes {ev['episodes']}"
+    if settings.get("optimum_episodes", 100) != 100:
+        flags += f" --optimum-episodes {settings['optimum_episodes']}"
+    if settings.get("optimum_iterations", 160) != 160:
+        flags += f" --optimum-iterations {settings['optimum_iterations']}"
+    return flags
 
 
 def _train_command(run_dir: Path) -> str:
