@@ -22,7 +22,10 @@ Observations and actions are numpy ``float32`` arrays inside the declared Box bo
 
 from __future__ import annotations
 
-import gymnasium as gym
+try:
+    import gymnasium as gym
+except ImportError as err:  # pragma: no cover - depends on the install
+    raise ImportError("jaxforge.gym needs gymnasium: pip install 'jaxforge[gym]'") from err
 import jax
 import jax.numpy as jnp
 import numpy as np
