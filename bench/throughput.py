@@ -136,6 +136,19 @@ def profile_step(num_envs: int, steps: int, repeats: int) -> dict:
     return {"num_envs": num_envs, "ns_per_env_step": out}
 
 
+def _rows(runs: list, n_keys: int, cells) -> list:
+    """Markdown rows: ``cells(r)`` then compile time and peak memory; a run that failed twice says so
+    under its first ``n_keys`` arguments."""
+    out = []
+    for r in runs:
+        if r.get("failed"):
+            out.append("| " + " | ".join(str(a) for a in r["args"][:n_keys]) + " | failed or hung twice | | |")
+        else:
+            values = cells(r) + [f"{r['compile_seconds']:.1f}", f"{r['peak_rss_mb']:.0f}"]
+            out.append("| " + " | ".join(str(v) for v in values) + " |")
+    return out
+
+
 def write_results(results: dict, path: Path) -> None:
     lines = ["# Benchmark results", "",
              f"Machine: {results['machine']['cpu']}, {results['machine']['cores']} cores, "
@@ -144,22 +157,14 @@ def write_results(results: dict, path: Path) -> None:
              "", "## Environment only (full env step: twin, reward, observation, auto-reset)", "",
              "| num_envs | env steps/s | segment updates/s | compile (s) | peak memory (MB) |",
              "| --- | --- | --- | --- | --- |"]
-    for r in results["env_only"]:
-        if r.get("failed"):
-            lines.append(f"| {r['args'][0]} | failed or hung twice | | | |")
-            continue
-        lines.append(f"| {r['num_envs']} | {r['env_steps_per_second']:,.0f} | {r['segment_updates_per_second']:,.0f} "
-                     f"| {r['compile_seconds']:.1f} | {r['peak_rss_mb']:.0f} |")
+    lines += _rows(results["env_only"], 1, lambda r: [r["num_envs"], f"{r['env_steps_per_second']:,.0f}",
+                                                      f"{r['segment_updates_per_second']:,.0f}"])
     lines += ["", "A segment update is one segment through one sub-step (40 segments x 2 sub-steps per env step).", ""]
     if results.get("end_to_end"):
         lines += ["## End to end (jitted PPO: rollout, GAE, 4 epochs x 4 minibatches, 64x64 MLPs)", "",
                   "| num_envs | seeds | env steps/s | compile (s) | peak memory (MB) |", "| --- | --- | --- | --- | --- |"]
-        for r in results["end_to_end"]:
-            if r.get("failed"):
-                lines.append(f"| {r['args'][0]} | {r['args'][1]} | failed or hung twice | | |")
-                continue
-            lines.append(f"| {r['num_envs']} | {r['num_seeds']} | {r['env_steps_per_second']:,.0f} | "
-                         f"{r['compile_seconds']:.1f} | {r['peak_rss_mb']:.0f} |")
+        lines += _rows(results["end_to_end"], 2,
+                       lambda r: [r["num_envs"], r["num_seeds"], f"{r['env_steps_per_second']:,.0f}"])
         lines.append("")
     if results.get("profile") and not results["profile"].get("failed"):
         prof = results["profile"]

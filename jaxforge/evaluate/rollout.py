@@ -25,10 +25,6 @@ import numpy as np
 
 from jaxforge.twin.spec import SPEC
 
-RECORD_FIELDS = ("exit_temperature", "episode_return", "peak_temperature", "truncated", "kwh_per_tonne",
-                 "length", "shield_steps", "power_faults", "finished")
-
-
 @dataclasses.dataclass(frozen=True)
 class Controller:
     name: str
@@ -37,10 +33,6 @@ class Controller:
     init: Callable = lambda params, env_state: ()  # noqa: E731  (stateless by default)
     per_episode: bool = False
     """``params`` has a leading episode axis"""
-
-    def with_params(self, params, per_episode: bool | None = None) -> "Controller":
-        return dataclasses.replace(self, params=params,
-                                   per_episode=self.per_episode if per_episode is None else per_episode)
 
 
 def episode_keys(key, n_episodes: int):
