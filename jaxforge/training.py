@@ -23,13 +23,17 @@ import jax
 import numpy as np
 from flax import serialization
 
-from jaxforge.agents.ppo import PPOConfig, make_train
+from jaxforge.agents.finetune import FinetuneConfig, make_finetune
+from jaxforge.agents.ppo import PPOConfig, make_train, normalizer
 from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv
 from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
 from jaxforge.search import DEFAULT_PATTERN_FILE, substeps_for
 from jaxforge.twin import LineConfig
 
 CHECKPOINT = "checkpoint.msgpack"
+FINETUNE_CSV = "finetune.csv"
+#: Gradient fine-tuning steps of ``--finetune-steps -1`` (the default) in warm-hold mode.
+WARM_HOLD_FINETUNE_STEPS = 800
 SEARCHED_PATTERN = str(DEFAULT_PATTERN_FILE)
 
 
@@ -86,6 +90,12 @@ class TrainConfig:
     activation: str = _f("tanh", "activation of the hidden layers", choices=("tanh", "relu", "elu"))
     log_std_init: float = _f(-1.0, "initial log standard deviation of the Gaussian policy")
     normalize_obs: bool = _f(True, "running observation normalisation (statistics saved in the checkpoint)")
+    # --- gradient fine-tuning through the twin (after PPO) -------------------------------------
+    finetune_steps: int = _f(-1, "gradient steps that fine-tune the policy through the differentiable twin after "
+                                 f"PPO (docs/training.md); -1: {WARM_HOLD_FINETUNE_STEPS} in warm-hold mode, "
+                                 "0 (none) in normal mode")
+    finetune_episodes: int = _f(64, "episodes per fine-tuning step")
+    finetune_lr: float = _f(1e-4, "Adam learning rate of the fine-tuning (cosine-decayed to a tenth)")
     # --- evaluation ----------------------------------------------------------------------------
     eval_episodes: int = _f(1000, "evaluation episodes at the end, per scenario and controller (0: none)")
     eval_scenarios: tuple = _f(("train", "held-out"), "scenarios evaluated at the end (held-out seeds)",
@@ -96,11 +106,19 @@ class TrainConfig:
     # ------------------------------------------------------------------------------------------
     PAPER_PRESET = dict(clip_eps=0.02, lr=1e-4, gae_lambda=0.97, update_epochs=80, num_minibatches=1,
                         num_steps=2, anneal_lr=False, normalize_obs=False, max_grad_norm=1e6, w_exit=0.0,
-                        hidden=(64, 64), activation="tanh", log_std_init=-0.5, ent_coef=0.0)
+                        hidden=(64, 64), activation="tanh", log_std_init=-0.5, ent_coef=0.0, finetune_steps=0)
 
     def ppo(self) -> PPOConfig:
         names = {f.name for f in dataclasses.fields(PPOConfig)}
         return PPOConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+    def finetune(self) -> FinetuneConfig:
+        """The fine-tuning settings, ``finetune_steps = -1`` resolved by the mode."""
+        steps = self.finetune_steps
+        if steps == -1:
+            steps = WARM_HOLD_FINETUNE_STEPS if self.mode == "warm-hold" else 0
+        return FinetuneConfig(steps=steps, episodes=self.finetune_episodes, lr=self.finetune_lr,
+                              steps_per_chunk=max(1, min(10, steps)))
 
     def env_config(self) -> EnvConfig:
         return EnvConfig(line=LineConfig(n_segments=self.segments), mode=self.mode,
@@ -113,6 +131,9 @@ class TrainConfig:
     def validate(self) -> None:
         """All checks that need no compilation; ValueError names the field."""
         self.ppo().validate()
+        if not isinstance(self.finetune_steps, int) or self.finetune_steps < -1:
+            raise ValueError(f"finetune_steps must be an integer >= 0, or -1 (by mode), got {self.finetune_steps!r}")
+        self.finetune().validate()
         if self.tensorboard:
             import importlib.util
 
@@ -222,11 +243,14 @@ def make_env(cfg: TrainConfig, scenario: str | None = None):
 
 
 # ------------------------------------------------------------------------------------ checkpoints
-def save_checkpoint(run_dir: Path, state, cfg: TrainConfig, meta: dict) -> Path:
-    """Write the train state atomically: a crash mid-write leaves the previous checkpoint intact."""
+def save_checkpoint(run_dir: Path, state, cfg: TrainConfig, meta: dict, finetune=None) -> Path:
+    """Write the train state (and the fine-tuning state, once it runs) atomically: a crash mid-write
+    leaves the previous checkpoint intact."""
     path = run_dir / CHECKPOINT
     tmp = path.with_suffix(".tmp")
     payload = {"state": serialization.to_state_dict(jax.device_get(state)), "config": cfg.to_json(), "meta": meta}
+    if finetune is not None:
+        payload["finetune"] = serialization.to_state_dict(jax.device_get(finetune))
     with open(tmp, "wb") as fh:
         fh.write(serialization.msgpack_serialize(payload))
         fh.flush()
@@ -239,6 +263,14 @@ def load_checkpoint(run_dir: Path, template):
     payload = serialization.msgpack_restore((Path(run_dir) / CHECKPOINT).read_bytes())
     state = serialization.from_state_dict(template, payload["state"])
     return state, TrainConfig.from_json(payload["config"]), payload["meta"]
+
+
+def load_finetune(run_dir: Path, template):
+    """The fine-tuning state saved with the checkpoint, or None if the run has not been fine-tuned."""
+    payload = serialization.msgpack_restore((Path(run_dir) / CHECKPOINT).read_bytes())
+    if "finetune" not in payload:
+        return None
+    return serialization.from_state_dict(template, payload["finetune"])
 
 
 class Trainer:
@@ -255,6 +287,16 @@ class Trainer:
         self.mesh = environment_mesh(cfg.devices, cfg.num_envs)
         self.init = jax.jit(jax.vmap(init))
         self.chunk = jax.jit(jax.vmap(chunk))
+        self.finetune_cfg = cfg.finetune()
+        ft_init, ft_chunk = make_finetune(self.finetune_cfg, self.env, self.env_params, self.network,
+                                          normalizer(self.ppo.normalize_obs))
+        self.finetune_init = jax.jit(jax.vmap(ft_init))
+        self.finetune_chunk = jax.jit(jax.vmap(ft_chunk))
+
+    def initial_finetune(self, state):
+        """A fresh fine-tuning state that starts from the PPO policy of every seed."""
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(self.seed_keys())
+        return self.finetune_init(jax.device_get(state.params), keys)
 
     def seed_keys(self):
         return jax.random.split(jax.random.PRNGKey(self.cfg.seed), self.cfg.num_seeds)
@@ -273,6 +315,14 @@ class Trainer:
 
     def initial_state(self):
         return self.place(self.init(self.seed_keys()))
+
+    def place_params(self, params):
+        """Network parameters as the chunk expects them (replicated over the mesh, if any)."""
+        if self.mesh is None:
+            return params
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        return jax.device_put(params, jax.tree.map(lambda _: NamedSharding(self.mesh, PartitionSpec()), params))
 
 
 def environment_mesh(devices: int, num_envs: int):
@@ -372,23 +422,33 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
         if not (run_dir / CHECKPOINT).is_file():
             raise ValueError(f"--resume: no checkpoint in {run_dir}")
         saved = TrainConfig.from_json(json.loads((run_dir / "config.json").read_text()))
-        # The saved run defines everything but how long it goes on.
-        cfg = dataclasses.replace(saved, total_timesteps=max(saved.total_timesteps, cfg.total_timesteps), resume=True)
+        # The saved run defines everything but how long it goes on (PPO steps, fine-tuning steps).
+        cfg = dataclasses.replace(saved, total_timesteps=max(saved.total_timesteps, cfg.total_timesteps), resume=True,
+                                  finetune_steps=max(saved.finetune().steps, cfg.finetune().steps))
     elif (run_dir / CHECKPOINT).exists():
         raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --name for a new one")
     trainer = Trainer(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
     csv_path = run_dir / "progress.csv"
+    ft_csv = run_dir / FINETUNE_CSV
 
     state = trainer.initial_state()
+    ft_state = None
     if cfg.resume:
         state, _, meta = load_checkpoint(run_dir, state)
         state = trainer.place(state)
-        print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps", file=out)
+        ft_state = load_finetune(run_dir, trainer.finetune_init(jax.device_get(state.params),
+                                                                  jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)))
+        if ft_state is not None and int(state.update[0]) < trainer.ppo.num_updates:
+            raise ValueError(f"--resume: {run_dir} has been fine-tuned through the twin; PPO cannot go on after that "
+                             f"(--total-timesteps {cfg.total_timesteps:,} > the {int(state.env_steps[0]):,} done): "
+                             "start a new run")
+        print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps"
+              + (f", {int(ft_state.step[0])} fine-tuning steps" if ft_state is not None else ""), file=out)
     else:
         with open(csv_path, "w", newline="") as fh:
             csv.writer(fh).writerow(CSV_FIELDS)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
     if cfg.num_seeds > 2 and jax.default_backend() == "cpu":
         print(f"warning: --num-seeds {cfg.num_seeds}: with jaxlib {jax.__version__} on the CPU, XLA was seen to hang "
@@ -434,10 +494,18 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
             print(_progress(int(state.env_steps[0]), total, sps, last, time.time() - start), end="", file=out,
                   flush=True)
             save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0])})
-    except KeyboardInterrupt:
+        if stopped is None and trainer.finetune_cfg.steps:
+            print("", file=out)
+            state, ft_state, stopped = _finetune(trainer, state, ft_state, run_dir, writers, out)
+    except (KeyboardInterrupt, _Interrupted) as err:
+        if isinstance(err, _Interrupted):
+            state, ft_state = err.state, err.ft_state
         for wr in writers:
             wr.close()
-        save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0]), "interrupted": True})
+        meta = {"env_steps": int(state.env_steps[0]), "interrupted": True}
+        if ft_state is not None:
+            meta["finetune_steps"] = int(ft_state.step[0])
+        save_checkpoint(run_dir, state, cfg, meta, finetune=ft_state)
         print(f"\ninterrupted: checkpoint saved in {run_dir} at {int(state.env_steps[0]):,} steps "
               f"(continue with --resume --name {cfg.run_name})", file=out)
         return run_dir
@@ -445,19 +513,76 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
     for wr in writers:
         wr.close()
     try:
-        from jaxforge.evaluate.figures import plot_training_curve
+        from jaxforge.evaluate.figures import plot_finetune_curve, plot_training_curve
 
         plot_training_curve(csv_path, run_dir / "training_curve.png")
+        if ft_csv.is_file():
+            plot_finetune_curve(ft_csv, run_dir / "finetune_curve.png")
     except ImportError:  # matplotlib is the optional "plot" extra
         pass
     if stopped:
         print(stopped, file=out)
         raise FloatingPointError(stopped)
-    print(f"trained {int(state.env_steps[0]):,} env steps x {cfg.num_seeds} seed(s) in {time.time() - start:.0f} s",
-          file=out)
+    print(f"trained {int(state.env_steps[0]):,} env steps x {cfg.num_seeds} seed(s)"
+          + (f" and {int(ft_state.step[0])} fine-tuning steps" if ft_state is not None else "")
+          + f" in {time.time() - start:.0f} s", file=out)
     if cfg.eval_episodes:
         evaluate_run(trainer, state, run_dir, log=lambda msg: print(msg, file=out, flush=True))
     return run_dir
+
+
+class _Interrupted(Exception):
+    """Ctrl-C during the fine-tuning, carrying the states to save."""
+
+    def __init__(self, state, ft_state):
+        super().__init__("interrupted")
+        self.state, self.ft_state = state, ft_state
+
+
+FINETUNE_FIELDS = ("seed", "step", "loss", "desired", "overheated", "grad_norm", "lr", "wall_seconds")
+
+
+def _finetune(trainer: Trainer, state, ft_state, run_dir: Path, writers, out):
+    """The gradient fine-tuning phase, chunk by chunk (progress, CSV and checkpoint between chunks).
+    Returns the train state with the fine-tuned policy, the fine-tuning state and a stop message (or None)."""
+    cfg, ft = trainer.cfg, trainer.finetune_cfg
+    ft_csv = run_dir / FINETUNE_CSV
+    if ft_state is None:
+        ft_state = trainer.initial_finetune(state)
+        with open(ft_csv, "w", newline="") as fh:
+            csv.writer(fh).writerow(FINETUNE_FIELDS)
+    total = ft.steps
+    start = time.time()
+    try:
+        while int(ft_state.step[0]) < total:
+            new, m = trainer.finetune_chunk(ft_state, jax.device_get(state.obs_norm))
+            m = jax.device_get(m)
+            if not np.all(m["finite"]):
+                bad = int(np.argmin(np.all(m["finite"], axis=0)))
+                return state, ft_state, (f"non-finite loss or parameters at fine-tuning step "
+                                         f"{int(ft_state.step[0]) + bad + 1}: run stopped, the last good checkpoint "
+                                         f"in {run_dir} is kept")
+            ft_state = new
+            state = state.replace(params=trainer.place_params(ft_state.params))
+            with open(ft_csv, "a", newline="") as fh:
+                w = csv.writer(fh)
+                for s in range(cfg.num_seeds):
+                    for u in np.flatnonzero(m["active"][s]):
+                        row = [s, int(m["step"][s, u])] + [float(m[k][s, u]) for k in FINETUNE_FIELDS[2:-1]]
+                        w.writerow(row + [time.time() - start])
+                        for k, v in zip(FINETUNE_FIELDS[2:-1], row[2:]) if writers else ():
+                            writers[s].add_scalar(f"finetune/{k}", v, row[1])
+            done = int(ft_state.step[0])
+            last = int(np.flatnonzero(m["active"][0])[-1])
+            bar = "#" * int(28 * done / total) + "." * (28 - int(28 * done / total))
+            print(f"\rfine-tuning through the twin [{bar}] {done}/{total} steps  loss {np.mean(m['loss'][:, last]):7.3f}  "
+                  f"desired {100 * np.mean(m['desired'][:, last]):5.1f}% (batch of {ft.episodes})  "
+                  f"{time.time() - start:5.0f}s", end="", file=out, flush=True)
+            save_checkpoint(run_dir, state, cfg, {"env_steps": int(state.env_steps[0]), "finetune_steps": done},
+                            finetune=ft_state)
+    except KeyboardInterrupt:
+        raise _Interrupted(state, ft_state) from None  # the last good states, for the caller to save
+    return state, ft_state, None
 
 
 def main(argv=None) -> int:

@@ -97,6 +97,31 @@ def test_reward_parts_follow_the_paper():
     assert np.asarray(info_hot["r_heat"]).min() == -5.0 and np.asarray(info_hot["episode_overheated"]).any()
 
 
+def test_objective_terms_sum_to_the_episode_exit_error_and_overheat():
+    from jaxforge.env import episode_objective
+
+    env = HeatingEnv(CFG)
+    params = env.default_params("nominal")
+    for action, hot in ((jnp.zeros(3), False), (jnp.full(3, 0.8), True)):
+        keys = jax.random.split(jax.random.PRNGKey(3), 1)
+        _, state = jax.vmap(env.reset, (0, None))(keys, params)
+
+        def body(s, _):
+            _, s, _, _, _, info = jax.vmap(env.step_env, (None, 0, None, None))(None, s, action, params)
+            return s, {k: info[k] for k in ("exit_sq_error", "pieces_cut", "overheat_sq", "exit_temperature")}
+
+        final, info = jax.lax.scan(body, state, None, int(params.max_steps))
+        exit_t = np.asarray(final.line.exit_temperature)[0]
+        assert float(np.sum(info["pieces_cut"])) == 20.0
+        np.testing.assert_allclose(float(np.sum(info["exit_sq_error"])), np.sum(((exit_t - 1070.0) / 5.0) ** 2),
+                                   rtol=1e-4)
+        excess = np.sum(np.maximum(np.asarray(final.line.max_temperature)[0] - 1097.0, 0.0) ** 2)
+        np.testing.assert_allclose(float(np.sum(info["overheat_sq"])), excess, rtol=1e-3, atol=1e-3)
+        assert (excess > 0) == hot
+        total = episode_objective(*(np.sum(info[k]) for k in ("exit_sq_error", "pieces_cut", "overheat_sq")))
+        assert float(total) == pytest.approx(np.mean(((exit_t - 1070.0) / 5.0) ** 2) + 10.0 * excess, rel=1e-3)
+
+
 def test_shield_cuts_a_zone_near_the_limit_and_is_on_by_default_for_long_bars():
     long_bar = HeatingEnv(EnvConfig(line=LineConfig(n_segments=60)))
     line = long_bar.line.default_params(bar_length=12.0, line_length=30.0)

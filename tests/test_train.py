@@ -1,4 +1,4 @@
-"""The PPO trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures."""
+"""The trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures, fine-tuning."""
 
 import csv
 
@@ -183,3 +183,79 @@ def test_tensorboard_event_files_hold_the_csv_scalars(tmp_path):
     events = scalars["train/value_loss"]
     assert [step for step, _ in events] == [int(r["env_steps"]) for r in rows]
     np.testing.assert_allclose([v for _, v in events], [float(r["value_loss"]) for r in rows], rtol=1e-6)
+
+
+def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tmp_path):
+    from jaxforge.agents.finetune import FinetuneConfig, make_finetune
+    from jaxforge.agents.ppo import normalizer
+
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
+    assert cfg.finetune().steps == 4 and tiny(tmp_path).finetune().steps == 0  # normal mode: off by default
+    assert tiny(tmp_path, mode="warm-hold").finetune().steps == training.WARM_HOLD_FINETUNE_STEPS
+    run_dir = train(cfg)
+    trainer = Trainer(cfg)
+    template = trainer.initial_state()
+    state, _, meta = load_checkpoint(run_dir, template)
+    ft_state = training.load_finetune(run_dir, trainer.initial_finetune(template))
+    assert meta["finetune_steps"] == 4 and int(ft_state.step[0]) == 4
+    rows = list(csv.DictReader(open(run_dir / "finetune.csv")))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(np.isfinite(float(r["loss"])) for r in rows)
+    # Only the actor moved: the critic and the log-std are PPO's.
+    leaves = lambda p, part: [x for path, x in jax.tree_util.tree_leaves_with_path(p)  # noqa: E731
+                              if part in jax.tree_util.keystr(path)]
+    for a, b in zip(leaves(state.params, "critic"), leaves(ft_state.params, "critic")):
+        np.testing.assert_array_equal(a, b)
+    # Resume with more fine-tuning steps: the step count goes on from 4.
+    train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, resume=True))
+    assert training.load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
+    with pytest.raises(ValueError, match="fine-tuned"):  # PPO cannot go on after the fine-tuning
+        train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, resume=True))
+
+    # On a fixed batch of episodes the gradient steps lower the objective (the gradient is real).
+    env, params = trainer.env, trainer.env_params
+    ft = FinetuneConfig(steps=6, episodes=3, lr=1e-2, steps_per_chunk=1)
+    init, chunk = make_finetune(ft, env, params, trainer.network, normalizer(True))
+    p0 = jax.tree.map(lambda x: x[0], template.params)
+    n0 = jax.tree.map(lambda x: x[0], template.obs_norm)
+    s = init(p0, jax.random.PRNGKey(5))
+    step = jax.jit(lambda st: chunk(st.replace(rng=jax.random.PRNGKey(5)), n0))  # same episodes every step
+    losses = []
+    for _ in range(6):
+        s, m = step(s)
+        losses.append(float(m["loss"][0]))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
+    class Interrupted(Trainer):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            real, calls = self.finetune_chunk, []
+
+            def finetune_chunk(ft_state, obs_norm):
+                calls.append(1)
+                if len(calls) == 2:
+                    raise KeyboardInterrupt
+                return real(ft_state, obs_norm)
+
+            self.finetune_chunk = finetune_chunk
+
+    monkeypatch.setattr(training, "Trainer", Interrupted)
+    cfg = tiny(tmp_path, finetune_steps=20, finetune_episodes=2)
+    run_dir = train(cfg)
+    trainer = Trainer(cfg)
+    template = trainer.initial_state()
+    state, _, meta = load_checkpoint(run_dir, template)
+    ft_state = training.load_finetune(run_dir, trainer.initial_finetune(template))
+    assert meta["interrupted"] and meta["finetune_steps"] == 10 == int(ft_state.step[0])
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
+        np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
+
+
+def test_finetuning_config_errors_name_the_field(tmp_path):
+    for kw, field in ((dict(finetune_steps=-2), "finetune_steps"), (dict(finetune_episodes=0), "finetune_episodes"),
+                      (dict(finetune_lr=0.0), "finetune_lr")):
+        with pytest.raises(ValueError, match=field):
+            tiny(tmp_path, **kw).validate()
+    assert training.main(["--finetune-episodes", "0"]) == 2
+    assert config_from_args(["--preset", "paper", "--mode", "warm-hold"]).finetune().steps == 0

@@ -175,6 +175,14 @@ def summarize_stats(stats: EpisodeStats) -> dict:
     }
 
 
+def normalizer(normalize_obs: bool):
+    """``norm(obs_norm, obs)``: the running normalisation, or the identity when it is off."""
+    def norm(obs_norm, obs):
+        return obs_norm.normalize(obs) if normalize_obs else obs
+
+    return norm
+
+
 def make_train(config: PPOConfig, env, env_params):
     """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
     config.validate()
@@ -186,8 +194,7 @@ def make_train(config: PPOConfig, env, env_params):
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
-    def norm(obs_norm, obs):
-        return obs_norm.normalize(obs) if config.normalize_obs else obs
+    norm = normalizer(config.normalize_obs)
 
     def init(key) -> TrainState:
         k_net, k_env, k_run = jax.random.split(key, 3)

@@ -1,6 +1,6 @@
 """Env layer: the heating line as a functional MDP (observation, action mapping, reward, reset)."""
 
-from jaxforge.env.heating import EnvConfig, EnvParams, EnvState, HeatingEnv, RewardWeights
+from jaxforge.env.heating import EnvConfig, EnvParams, EnvState, HeatingEnv, RewardWeights, episode_objective
 from jaxforge.env.scenarios import SCENARIOS, Scenario, validate_scenario
 from jaxforge.env.spaces import Box
 
@@ -13,5 +13,6 @@ __all__ = [
     "HeatingEnv",
     "RewardWeights",
     "Scenario",
+    "episode_objective",
     "validate_scenario",
 ]

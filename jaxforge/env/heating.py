@@ -18,6 +18,11 @@ resets by itself when an episode ends, and puts the observation before the reset
   R_even, over the pieces cut in the step), which the paper does not have (weight 0 in ``--preset paper``).
 * Safety shield (paper 3.5): cuts a zone's power while a segment inside it is within ``shield_margin``
   of the maximum temperature; on by default for bars longer than 10 m.  Reported in ``info``.
+* Process objective (for gradient methods, not a reward): ``info`` carries differentiable per-step terms,
+  ``exit_sq_error`` (sum over the pieces cut in the step of ``((T_exit - 1070) / 5 K)^2``), ``pieces_cut``
+  and ``overheat_sq`` (this step's growth of ``sum(relu(T_max - 1097 C)^2)`` over the elements' running
+  maxima); :func:`episode_objective` turns an episode's sums into one number.  The gradient optimum
+  (:mod:`jaxforge.evaluate.optimum`) and the gradient fine-tuning (:mod:`jaxforge.agents.finetune`) minimise it.
 
 The env layer knows the twin, never the agents.
 """
@@ -44,6 +49,16 @@ N_CONTROLLED = 3  # zones 3, 4, 5
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
+EXIT_ERROR_SCALE = 5.0  # K: an exit error of this size is one unit of the objective's tracking term
+OVERHEAT_MARGIN = 3.0  # K below the maximum temperature where the objective's overheat term starts
+
+
+def episode_objective(exit_sq_error, pieces_cut, overheat_sq, overheat_weight=10.0):
+    """One episode's process objective from the sums of its per-step ``info`` terms (lower is better):
+    the mean squared exit error of its pieces in units of 5 K, plus ``overheat_weight`` times the summed
+    squared excess of every element's maximum over 1097 C (a margin the discrete shear and the sub-step
+    sampling cannot eat)."""
+    return exit_sq_error / jnp.maximum(pieces_cut, 1.0) + overheat_weight * overheat_sq
 
 
 @dataclasses.dataclass(frozen=True)
@@ -365,6 +380,19 @@ class HeatingEnv:
         return total, {"r_even": r_even, "r_heat": r_heat, "r_move": r_move, "r_exit": r_exit,
                        "overheated": overheated}
 
+    def objective_terms(self, state_old: EnvState, state: EnvState, params: EnvParams) -> dict:
+        """The differentiable per-step terms of the process objective (see :func:`episode_objective`)."""
+        ls, old = state.line, state_old.line
+        cut = ls.sheared[0] & ~old.sheared[0]
+        t_exit = jnp.where(cut, ls.exit_temperature[0], params.target)  # no NaN reaches the gradient
+        limit = SPEC.max_temperature - OVERHEAT_MARGIN
+        excess = lambda t: jnp.sum(jax.nn.relu(t - limit) ** 2)  # noqa: E731
+        return {
+            "exit_sq_error": jnp.sum(jnp.where(cut, ((t_exit - params.target) / EXIT_ERROR_SCALE) ** 2, 0.0)),
+            "pieces_cut": jnp.sum(cut).astype(jnp.float32),
+            "overheat_sq": excess(ls.max_temperature[0]) - excess(old.max_temperature[0]),
+        }
+
     def is_holding(self, state: EnvState):
         """True while the line is in warm hold, or enters it within the coming control period."""
         ls, lp = state.line, state.params
@@ -401,6 +429,7 @@ class HeatingEnv:
         exit_t = line_state.exit_temperature[0]
         cut = line_state.sheared[0]
         info = dict(parts)
+        info.update(self.objective_terms(state, stepped, params))
         info.update(
             final_obs=obs,
             zone_power=zone_power,

@@ -2,6 +2,7 @@
 
 * :func:`plot_training_curve` - mean return and desired-window fraction of the last 100 episodes
   against env steps, one line per seed, min-max band and median over seeds (paper Figs. 2-3);
+* :func:`plot_finetune_curve` - the gradient fine-tuning's objective and desired fraction per step;
 * :func:`plot_exit_per_piece` - exit temperature per piece index: median and 5-95 % band over the
   episodes, required window in red dashes, desired in blue dashes, one panel per controller (Figs. 4-5);
 * the temperature over position and time of one episode is :func:`jaxforge.twin.plot.plot_position_time`.
@@ -91,5 +92,32 @@ def plot_exit_per_piece(records: dict, out_png: Path, title: str = ""):
     axes.flat[0].legend(fontsize=8, loc="lower left")
     fig.suptitle(title or "Exit temperature per piece (red: required 1010-1090 C, blue: desired 1060-1080 C)")
     fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def plot_finetune_curve(csv_path: Path, out_png: Path):
+    """The gradient fine-tuning's objective and desired-window fraction (of each step's batch of training
+    episodes) against the step, one line per seed; returns the path, or None with no rows."""
+    plt = _pyplot()
+    with open(csv_path) as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), layout="constrained")
+    for s in sorted({int(r["seed"]) for r in rows}):
+        rs = [r for r in rows if int(r["seed"]) == s]
+        x = np.array([int(r["step"]) for r in rs])
+        axes[0].plot(x, [float(r["loss"]) for r in rs], lw=0.8, label=f"seed {s}")
+        axes[1].plot(x, [100 * float(r["desired"]) for r in rs], lw=0.8, label=f"seed {s}")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel("objective: mean ((T_exit - 1070) / 5 K)^2 + overheat term")
+    axes[1].set_ylabel("pieces in 1060-1080 C (%), the step's batch")
+    for ax in axes:
+        ax.set_xlabel("fine-tuning step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Gradient fine-tuning through the twin (training episodes)")
+    fig.savefig(out_png, dpi=120)
     plt.close(fig)
     return out_png

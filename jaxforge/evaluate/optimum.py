@@ -9,9 +9,10 @@ optimum that gradient descent finds.  ``jax.grad`` runs through the ``lax.scan``
 default because fewer are not enough after a warm hold: on 32 warm-hold episodes 40 steps reached 87.6 %
 of pieces in 1060-1080 C, 160 steps 100 % (normal production: 100 % after 40).
 
-Loss per episode: ``mean(((T_exit - 1070) / 5 K)^2)`` over its pieces plus
-``overheat_weight * sum(relu(T_max - (1100 - margin))^2)`` over every element's running maximum, so the
-schedule keeps a margin below the limit that the discrete shear and the sub-step sampling cannot eat.
+Loss per episode: the env's process objective (:func:`~jaxforge.env.episode_objective`),
+``mean(((T_exit - 1070) / 5 K)^2)`` over its pieces plus ``overheat_weight * sum(relu(T_max - 1097 C)^2)``
+over every element's running maximum, so the schedule keeps a margin below the limit that the discrete
+shear and the sub-step sampling cannot eat.  The gradient fine-tuning of a policy minimises the same.
 """
 
 from __future__ import annotations
@@ -23,15 +24,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxforge.twin.spec import SPEC
+from jaxforge.env import episode_objective
+
+OBJECTIVE_TERMS = ("exit_sq_error", "pieces_cut", "overheat_sq")
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimumConfig:
     iterations: int = 160
     learning_rate: float = 0.05  # in action units (0.01 MW), cosine-decayed to a fifth over the iterations
-    overheat_margin: float = 3.0  # K below 1100 C
-    overheat_weight: float = 10.0
+    overheat_weight: float = 10.0  # of the objective's overheat term (margin: 3 K below 1100 C, set by the env)
     batch_size: int = 250  # episodes per compiled batch (memory of the backward pass)
 
     def validate(self):
@@ -44,24 +46,21 @@ class OptimumConfig:
 
 
 def episode_loss(env, env_params, cfg: OptimumConfig):
-    """``loss(actions (steps, 3), key) -> scalar`` for the episode drawn from ``key``."""
+    """``loss(actions (steps, 3), key) -> scalar`` for the episode drawn from ``key``: the env's process
+    objective (:func:`~jaxforge.env.episode_objective`) summed over the episode's steps."""
 
     def loss(actions, key):
         k_reset, _ = jax.random.split(key)
         _, state = env.reset(k_reset, env_params)
 
-        def body(s, a):
-            _, s, _, _, _, _ = env.step_env(None, s, a, env_params)
-            return s, None
+        def body(carry, a):
+            s, sums = carry
+            _, s, _, _, _, info = env.step_env(None, s, a, env_params)
+            return (s, tuple(t + info[k] for t, k in zip(sums, OBJECTIVE_TERMS))), None
 
-        state, _ = jax.lax.scan(body, state, actions)
-        ls = state.line
-        t = ls.exit_temperature[0]
-        ok = jnp.isfinite(t) & ls.sheared[0]
-        t_safe = jnp.where(ok, t, SPEC.target)  # double where: no NaN in the gradient
-        tracking = jnp.sum(jnp.where(ok, ((t_safe - SPEC.target) / 5.0) ** 2, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
-        over = jax.nn.relu(ls.max_temperature[0] - (SPEC.max_temperature - cfg.overheat_margin))
-        return tracking + cfg.overheat_weight * jnp.sum(over ** 2)
+        zero = jnp.asarray(0.0, jnp.float32)
+        (_, sums), _ = jax.lax.scan(body, (state, (zero, zero, zero)), actions)
+        return episode_objective(*sums, overheat_weight=cfg.overheat_weight)
 
     return loss
 

@@ -152,7 +152,7 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
 
 def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, training_csv, log):
     try:
-        from jaxforge.evaluate.figures import plot_exit_per_piece, plot_training_curve
+        from jaxforge.evaluate.figures import plot_exit_per_piece, plot_finetune_curve, plot_training_curve
         from jaxforge.twin.plot import plot_position_time
     except ImportError:
         log("figures skipped: matplotlib is not installed (pip install 'jaxforge[plot]')")
@@ -167,6 +167,9 @@ def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, trai
     if training_csv is not None and Path(training_csv).is_file():
         if plot_training_curve(training_csv, out_dir / "training_curve.png"):
             written.append("training_curve.png")
+        finetune_csv = Path(training_csv).with_name("finetune.csv")
+        if finetune_csv.is_file() and plot_finetune_curve(finetune_csv, out_dir / "finetune_curve.png"):
+            written.append("finetune_curve.png")
     if policies:
         env, env_params = make_env(primary)
         c = policies[0]
