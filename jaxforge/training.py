@@ -23,8 +23,8 @@ import jax
 import numpy as np
 from flax import serialization
 
-from jaxforge.agents.finetune import FinetuneConfig, make_finetune
-from jaxforge.agents.ppo import PPOConfig, make_train, normalizer
+from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig, make_finetune
+from jaxforge.agents.ppo import PPOConfig, initial_params, make_train, normalizer
 from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv
 from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
 from jaxforge.search import DEFAULT_PATTERN_FILE, substeps_for
@@ -32,8 +32,6 @@ from jaxforge.twin import LineConfig
 
 CHECKPOINT = "checkpoint.msgpack"
 FINETUNE_CSV = "finetune.csv"
-#: Gradient fine-tuning steps of ``--finetune-steps -1`` (the default) in warm-hold mode.
-WARM_HOLD_FINETUNE_STEPS = 800
 SEARCHED_PATTERN = str(DEFAULT_PATTERN_FILE)
 
 
@@ -168,6 +166,7 @@ class TrainConfig:
     def from_json(cls, d: dict) -> "TrainConfig":
         d = dict(d)
         d["hidden"], d["eval_scenarios"] = tuple(d["hidden"]), tuple(d["eval_scenarios"])
+        d.setdefault("finetune_steps", 0)  # a run saved before the fine-tuning existed had none
         return cls(**{k: v for k, v in d.items() if k in {f.name for f in dataclasses.fields(cls)}})
 
 
@@ -285,7 +284,11 @@ class Trainer:
         init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params)
         self.policy = policy
         self.mesh = environment_mesh(cfg.devices, cfg.num_envs)
-        self.init = jax.jit(jax.vmap(init))
+        obs_size = self.env.observation_size()
+        params_fn = jax.jit(jax.vmap(lambda k: initial_params(self.network, obs_size, k)))
+        init_fn = jax.jit(jax.vmap(init))
+        # Two programs: one holding both the network initialisation and the reset hangs XLA:CPU with 3+ seeds.
+        self.init = lambda keys: init_fn(keys, params_fn(keys))
         self.chunk = jax.jit(jax.vmap(chunk))
         self.finetune_cfg = cfg.finetune()
         ft_init, ft_chunk = make_finetune(self.finetune_cfg, self.env, self.env_params, self.network,
@@ -451,9 +454,10 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
     if cfg.num_seeds > 2 and jax.default_backend() == "cpu":
-        print(f"warning: --num-seeds {cfg.num_seeds}: with jaxlib {jax.__version__} on the CPU, XLA was seen to hang "
-              "(all threads idle) with 3 or more vmapped seeds at 1024 envs and more; 2 seeds and small runs were "
-              "fine (bench/RESULTS.md). If no progress bar appears, use fewer seeds.", file=out)
+        print(f"warning: --num-seeds {cfg.num_seeds}: with jaxlib {jax.__version__} on the CPU, XLA's runtime "
+              "intermittently hangs (all threads idle) in the first chunk with 3 or more vmapped seeds at 1024 envs "
+              "and more (about one start in three; bench/NOTES.md). If no progress bar appears within a few "
+              "minutes, stop it and start again, or use fewer seeds.", file=out)
     writers = tensorboard_writers(run_dir, cfg) if cfg.tensorboard else []
     ppo = trainer.ppo
     total = ppo.num_updates * ppo.batch_size

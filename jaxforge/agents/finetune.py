@@ -36,11 +36,13 @@ from flax import struct
 from jaxforge.env import episode_objective
 
 OBJECTIVE_TERMS = ("exit_sq_error", "pieces_cut", "overheat_sq")
+#: Fine-tuning steps that train.py runs by default after PPO in warm-hold mode (DRL_wh).
+WARM_HOLD_FINETUNE_STEPS = 800
 
 
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
-    steps: int = 800
+    steps: int = WARM_HOLD_FINETUNE_STEPS
     episodes: int = 64  # episodes per gradient step
     lr: float = 1e-4  # Adam, cosine-decayed to a tenth over the steps
     max_grad_norm: float = 1.0

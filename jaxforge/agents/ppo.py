@@ -1,6 +1,6 @@
 """PPO (clipped objective, GAE) compiled together with the vmapped environment.
 
-``make_train(config, env, env_params)`` returns pure functions ``init(key) -> TrainState`` and
+``make_train(config, env, env_params)`` returns pure functions ``init(key[, params]) -> TrainState`` and
 ``train_chunk(state) -> (state, metrics)``; a chunk is ``config.updates_per_chunk`` PPO updates (rollout
 over ``num_envs`` environments, GAE, epochs of minibatch updates) inside one ``lax.scan``.  Both can be
 vmapped over seeds.  The host only sees the state between chunks (progress, checkpoints).
@@ -183,6 +183,15 @@ def normalizer(normalize_obs: bool):
     return norm
 
 
+def initial_params(network, obs_size: int, key):
+    """The network parameters that ``init(key)`` starts from (the first of its three sub-keys).
+
+    With several seeds vmapped on the CPU, compute them in a jitted call of their own and pass them to
+    ``init(key, params)``: XLA:CPU (jaxlib 0.10.2) was seen to hang when the orthogonal initialisation (a
+    QR decomposition) and the vmapped environment reset share one program with 3 or more seeds."""
+    return network.init(jax.random.split(key, 3)[0], jnp.zeros((1, obs_size)))
+
+
 def make_train(config: PPOConfig, env, env_params):
     """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
     config.validate()
@@ -196,9 +205,10 @@ def make_train(config: PPOConfig, env, env_params):
 
     norm = normalizer(config.normalize_obs)
 
-    def init(key) -> TrainState:
-        k_net, k_env, k_run = jax.random.split(key, 3)
-        params = network.init(k_net, jnp.zeros((1, obs_size)))
+    def init(key, params=None) -> TrainState:
+        _, k_env, k_run = jax.random.split(key, 3)
+        if params is None:
+            params = initial_params(network, obs_size, key)
         obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
         obs_norm = ObsNormalizer.create(obs_size).update(obs) if config.normalize_obs else ObsNormalizer.create(obs_size)
         zero = jnp.asarray(0, jnp.int32)

@@ -10,6 +10,8 @@ import json
 import sys
 from pathlib import Path
 
+from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS
+
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 COLUMNS = (("fraction_desired", "1060-1080 C", lambda v: f"{100 * v:.2f} %"),
            ("fraction_required", "1010-1090 C", lambda v: f"{100 * v:.2f} %"),
@@ -66,6 +68,10 @@ def _train_command(run_dir: Path) -> str:
                     "total_timesteps": 25_000_000, "seed": 0}
         if key in cfg and cfg[key] != defaults[key] and not (key == "hold_pattern" and cfg.get("mode") != "warm-hold"):
             flags.append(f"--{key.replace('_', '-')} {cfg[key]}")
+    steps = cfg.get("finetune_steps", 0)  # a config without the key predates the fine-tuning: none ran
+    by_mode = WARM_HOLD_FINETUNE_STEPS if cfg.get("mode") == "warm-hold" and cfg.get("preset") != "paper" else 0
+    if steps not in (-1, by_mode):
+        flags.append(f"--finetune-steps {steps}")
     return f"python train.py --num-envs {cfg.get('num_envs', 2048)} " + " ".join(flags)
 
 
