@@ -111,8 +111,11 @@ def plot_finetune_curve(csv_path: Path, out_png: Path):
         axes[0].plot(x, [float(r["loss"]) for r in rs], lw=0.8, label=f"seed {s}")
         axes[1].plot(x, [100 * float(r["desired"]) for r in rs], lw=0.8, label=f"seed {s}")
     axes[0].set_yscale("log")
-    axes[0].set_ylabel("objective: mean ((T_exit - 1070) / 5 K)^2 + overheat term")
-    axes[1].set_ylabel("pieces in 1060-1080 C (%), the step's batch")
+    axes[0].set_ylabel("process objective (log scale)")
+    axes[0].set_title("mean ((T_exit - 1070 C) / 5 K)^2 + overheat term", fontsize=9)
+    axes[1].set_ylabel("pieces in 1060-1080 C (%)")
+    axes[1].set_title("each step's batch of training episodes; dashed: the 95 % target", fontsize=9)
+    axes[1].axhline(95.0, color="tab:blue", ls="--", lw=1)
     for ax in axes:
         ax.set_xlabel("fine-tuning step")
         ax.grid(alpha=0.3)
