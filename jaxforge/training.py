@@ -440,8 +440,7 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
     if cfg.resume:
         state, _, meta = load_checkpoint(run_dir, state)
         state = trainer.place(state)
-        ft_state = load_finetune(run_dir, trainer.finetune_init(jax.device_get(state.params),
-                                                                  jax.random.split(jax.random.PRNGKey(0), cfg.num_seeds)))
+        ft_state = load_finetune(run_dir, trainer.initial_finetune(state))
         if ft_state is not None and int(state.update[0]) < trainer.ppo.num_updates:
             raise ValueError(f"--resume: {run_dir} has been fine-tuned through the twin; PPO cannot go on after that "
                              f"(--total-timesteps {cfg.total_timesteps:,} > the {int(state.env_steps[0]):,} done): "

@@ -33,9 +33,9 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from jaxforge.env import episode_objective
+from jaxforge.agents.networks import all_finite
+from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
-OBJECTIVE_TERMS = ("exit_sq_error", "pieces_cut", "overheat_sq")
 #: Fine-tuning steps that train.py runs by default after PPO in warm-hold mode (DRL_wh).
 WARM_HOLD_FINETUNE_STEPS = 800
 
@@ -124,7 +124,7 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
             state.params, obs_norm, jax.random.split(k, config.episodes))
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        finite = jnp.isfinite(loss) & all_finite(params)
         # A chunk that would run past config.steps leaves the state as it is for its last steps.
         active = state.step < config.steps
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(active, a, b), new, old)  # noqa: E731

@@ -69,5 +69,10 @@ class ObsNormalizer:
         return jnp.clip((obs - self.mean) / jnp.sqrt(self.var + 1e-8), -clip, clip)
 
 
+def all_finite(tree) -> jnp.ndarray:
+    """True when every leaf of ``tree`` is finite (a jnp bool, usable inside jit)."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
 def count_params(params) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))

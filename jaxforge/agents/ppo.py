@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from jaxforge.agents.networks import ActorCritic, ObsNormalizer, gaussian_entropy, gaussian_log_prob
+from jaxforge.agents.networks import ActorCritic, ObsNormalizer, all_finite, gaussian_entropy, gaussian_log_prob
 
 HISTORY = 100  # episodes in the running statistics ("mean of the last 100 episode returns")
 
@@ -282,8 +282,7 @@ def make_train(config: PPOConfig, env, env_params):
         (params, opt_state, rng), aux = jax.lax.scan(
             _epoch, (state.params, state.opt_state, rng), None, config.update_epochs)
         aux = jax.tree.map(jnp.mean, aux)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)] +
-                                   [jnp.isfinite(aux["loss"])]))
+        finite = all_finite(params) & jnp.isfinite(aux["loss"])
 
         obs_norm = state.obs_norm.update(raw_obs) if config.normalize_obs else state.obs_norm
         stats, episodes = _merge_stats(state.stats, state.episodes, infos["done"], infos)

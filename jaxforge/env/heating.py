@@ -51,6 +51,7 @@ OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
 EXIT_ERROR_SCALE = 5.0  # K: an exit error of this size is one unit of the objective's tracking term
 OVERHEAT_MARGIN = 3.0  # K below the maximum temperature where the objective's overheat term starts
+OBJECTIVE_TERMS = ("exit_sq_error", "pieces_cut", "overheat_sq")  # info keys summed for episode_objective
 
 
 def episode_objective(exit_sq_error, pieces_cut, overheat_sq, overheat_weight=10.0):

@@ -24,9 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxforge.env import episode_objective
-
-OBJECTIVE_TERMS = ("exit_sq_error", "pieces_cut", "overheat_sq")
+from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 
 @dataclasses.dataclass(frozen=True)
