@@ -311,21 +311,20 @@ class Trainer:
             return state
         from jax.sharding import NamedSharding, PartitionSpec
 
-        replicated = NamedSharding(self.mesh, PartitionSpec())
         by_env = NamedSharding(self.mesh, PartitionSpec(None, "envs"))  # (seeds, envs, ...)
-        state = jax.device_put(state, jax.tree.map(lambda _: replicated, state))
+        state = self.replicate(state)
         return state.replace(env_state=jax.device_put(state.env_state, by_env), obs=jax.device_put(state.obs, by_env))
 
     def initial_state(self):
         return self.place(self.init(self.seed_keys()))
 
-    def place_params(self, params):
-        """Network parameters as the chunk expects them (replicated over the mesh, if any)."""
+    def replicate(self, tree):
+        """``tree`` replicated over the mesh (unchanged with one device): parameters, statistics."""
         if self.mesh is None:
-            return params
+            return tree
         from jax.sharding import NamedSharding, PartitionSpec
 
-        return jax.device_put(params, jax.tree.map(lambda _: NamedSharding(self.mesh, PartitionSpec()), params))
+        return jax.device_put(tree, jax.tree.map(lambda _: NamedSharding(self.mesh, PartitionSpec()), tree))
 
 
 def environment_mesh(devices: int, num_envs: int):
@@ -566,7 +565,7 @@ def _finetune(trainer: Trainer, state, ft_state, run_dir: Path, writers, out):
                                          f"{int(ft_state.step[0]) + bad + 1}: run stopped, the last good checkpoint "
                                          f"in {run_dir} is kept")
             ft_state = new
-            state = state.replace(params=trainer.place_params(ft_state.params))
+            state = state.replace(params=trainer.replicate(ft_state.params))
             with open(ft_csv, "a", newline="") as fh:
                 w = csv.writer(fh)
                 for s in range(cfg.num_seeds):

@@ -200,11 +200,8 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     assert meta["finetune_steps"] == 4 and int(ft_state.step[0]) == 4
     rows = list(csv.DictReader(open(run_dir / "finetune.csv")))
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(np.isfinite(float(r["loss"])) for r in rows)
-    # Only the actor moved: the critic and the log-std are PPO's.
-    leaves = lambda p, part: [x for path, x in jax.tree_util.tree_leaves_with_path(p)  # noqa: E731
-                              if part in jax.tree_util.keystr(path)]
-    for a, b in zip(leaves(state.params, "critic"), leaves(ft_state.params, "critic")):
-        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
+        np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
     # Resume with more fine-tuning steps: the step count goes on from 4.
     train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, resume=True))
     assert training.load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
@@ -224,6 +221,13 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
         s, m = step(s)
         losses.append(float(m["loss"][0]))
     assert losses[-1] < 0.8 * losses[0], losses
+    # Only the actor moved: the critic and the log-std are as the fine-tuning found them.
+    for path, before in jax.tree_util.tree_leaves_with_path(p0):
+        after = dict(jax.tree_util.tree_leaves_with_path(s.params))[path]
+        if "actor" in jax.tree_util.keystr(path):
+            assert not np.allclose(before, after), jax.tree_util.keystr(path)
+        else:
+            np.testing.assert_array_equal(before, after)
 
 
 def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
