@@ -97,6 +97,22 @@ def test_reward_parts_follow_the_paper():
     assert np.asarray(info_hot["r_heat"]).min() == -5.0 and np.asarray(info_hot["episode_overheated"]).any()
 
 
+def test_target_and_zone_weight_lookups_match_interp_and_searchsorted():
+    env = HeatingEnv(CFG)
+    params = env.default_params("nominal")
+    lp = params.line
+    x = np.concatenate([np.linspace(-2.0, 33.0, 2001), np.asarray(lp.coil_start),
+                        [0.0, float(lp.line_length)]]).astype(np.float32)
+    grid = np.linspace(0.0, float(lp.line_length), params.target_profile.shape[-1])
+    np.testing.assert_allclose(np.asarray(env.target_at(jnp.asarray(x), lp, params)),
+                               np.interp(x, grid, np.asarray(params.target_profile)), atol=2e-3)
+    weights = jnp.asarray([0.5, 1.0, 2.0, 3.0, 4.0])
+    starts = np.asarray(lp.coil_start)[::4]
+    zone = np.clip(np.searchsorted(starts, x, side="right") - 1, 0, 4)
+    np.testing.assert_array_equal(np.asarray(env.zone_weight_at(jnp.asarray(x), lp, weights)),
+                                  np.asarray(weights)[zone])
+
+
 def test_objective_terms_sum_to_the_episode_exit_error_and_overheat():
     from jaxforge.env import episode_objective
 

@@ -6,10 +6,9 @@ import pytest
 
 from jaxforge.physics import (
     advance_across_curie,
-    coil_knots,
+    coil_amounts_per_segment,
     enthalpy,
     enthalpy_numpy,
-    per_segment,
     specific_heat_en1993,
     temperature,
 )
@@ -39,14 +38,24 @@ def test_temperature_inverts_enthalpy_across_the_peak():
 def test_overlap_is_resolution_independent():
     start, end = np.array([1.0, 3.0]), np.array([2.5, 3.7])
     power = np.array([1000.0, 500.0])
-    knots = coil_knots(start, end, power)
     for n in (7, 40, 333):
         edges = np.linspace(0.0, 5.0, n + 1)
-        p = np.asarray(per_segment(edges, *knots))
-        assert p.sum() == pytest.approx(1500.0, rel=1e-5)
+        with jax.enable_x64(True):
+            p, covered = (np.asarray(a) for a in coil_amounts_per_segment(
+                edges, start, end, (power / (end - start), np.ones(2))))
+        assert p.sum() == pytest.approx(1500.0, rel=1e-12)
+        assert covered.sum() == pytest.approx(2.2, rel=1e-12)
         # Reference: o_ij / L_j overlap formula of the physics notes.
         o = np.maximum(0, np.minimum(edges[1:, None], end) - np.maximum(edges[:-1, None], start))
-        np.testing.assert_allclose(p, (o / (end - start) * power).sum(1), atol=1e-3)
+        np.testing.assert_allclose(p, (o / (end - start) * power).sum(1), atol=1e-9)
+        np.testing.assert_allclose(covered, o.sum(1), atol=1e-12)
+    # Batched: leading axes of the edges and the coils broadcast (bars x envs under vmap).
+    edges = np.stack([np.linspace(0.0, 5.0, 41), np.linspace(-1.0, 4.0, 41)])
+    starts, ends = np.stack([start, start + 0.3]), np.stack([end, end + 0.3])
+    (both,) = coil_amounts_per_segment(edges, starts, ends, (np.ones((2, 2)),))
+    for b in range(2):
+        o = np.maximum(0, np.minimum(edges[b, 1:, None], ends[b]) - np.maximum(edges[b, :-1, None], starts[b]))
+        np.testing.assert_allclose(np.asarray(both[b]), o.sum(1), atol=1e-5)
 
 
 @pytest.mark.parametrize(

@@ -214,6 +214,28 @@ class HeatingEnv:
         offset = SPEC.target - float(np.asarray(final.exit_temperature)[0, mid])
         return profile + offset
 
+    def target_at(self, position, lp: LineParams, params: EnvParams):
+        """Target temperature (C) at ``position`` (m along the line): ``params.target_profile`` sampled
+        uniformly from the entry to the shear, linear in between, its end values outside.
+
+        The same values as ``jnp.interp`` on the uniform grid, found by an index computation instead of a
+        search (it runs for every segment at every step).
+        """
+        profile = params.target_profile
+        n = profile.shape[-1]
+        u = jnp.clip(position / lp.line_length * (n - 1), 0.0, n - 1.0)
+        i = jnp.minimum(jnp.floor(u).astype(jnp.int32), n - 2)
+        return profile[i] + (u - i) * (profile[i + 1] - profile[i])
+
+    def zone_weight_at(self, position, lp: LineParams, zone_weights):
+        """R_even weight of the zone region each position lies in (zone z runs from its first coil to
+        the first coil of zone z+1; before zone 1 counts as zone 1, after zone 5 as zone 5)."""
+        starts = _zone_regions(lp, self.config.line.coils_per_zone)
+        weight = jnp.full(jnp.shape(position), zone_weights[0])
+        for z in range(1, starts.shape[-1]):  # a comparison per zone: no search, no gather
+            weight = jnp.where(position >= starts[z], zone_weights[z], weight)
+        return weight
+
     # ------------------------------------------------------------------------------------ spaces
     @property
     def num_actions(self) -> int:
@@ -294,15 +316,14 @@ class HeatingEnv:
         (``"full"``); ``tail`` (m), ``time`` (s since the bar's episode began), ``in_hold`` and
         ``hold_time`` (s into the warm hold).
         """
-        grid = jnp.linspace(0.0, lp.line_length, params.target_profile.shape[-1])
         if self.config.observation == "pyrometer":
             pos = self.line.pyrometer_positions(lp)
-            dev = jnp.where(present, temperature - jnp.interp(pos, grid, params.target_profile), 0.0)
+            dev = jnp.where(present, temperature - self.target_at(pos, lp, params), 0.0)
             temps = jnp.concatenate([jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP),
                                      present.astype(jnp.float32)])
         else:
             centres = self.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
-            dev = temperature - jnp.interp(centres, grid, params.target_profile)
+            dev = temperature - self.target_at(centres, lp, params)
             temps = jnp.where(present, jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP), 0.0)
         horizon = params.max_steps.astype(jnp.float32) * lp.control_period
         in_hold = jnp.asarray(in_hold).astype(jnp.float32)
@@ -361,12 +382,9 @@ class HeatingEnv:
         w = params.reward
         temps = self.line.temperature(lp, ls)[0]
         centres = self.line.segment_centres(lp, ls.tail)[0]
-        regions = _zone_regions(lp, self.config.line.coils_per_zone)
-        zone = jnp.clip(jnp.searchsorted(regions, centres, side="right") - 1, 0, 4)
         in_line = ~ls.sheared[0] & (centres >= 0.0)
-        weight = jnp.where(in_line, w.zone_weights[zone], 0.0)
-        grid = jnp.linspace(0.0, lp.line_length, params.target_profile.shape[-1])
-        err = jnp.abs(temps - jnp.interp(centres, grid, params.target_profile))
+        weight = jnp.where(in_line, self.zone_weight_at(centres, lp, w.zone_weights), 0.0)
+        err = jnp.abs(temps - self.target_at(centres, lp, params))
         mean_err = jnp.sum(weight * err) / jnp.maximum(jnp.sum(weight), 1e-6)
         r_even = jnp.where(jnp.sum(weight) > 0, jnp.clip(-jnp.log10(jnp.maximum(mean_err, 1e-6)), -2.0, 1.0), 0.0)
         cut = ls.sheared[0] & ~state_old.line.sheared[0]

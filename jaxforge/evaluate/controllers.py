@@ -119,8 +119,7 @@ def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid
         dt = lp.control_period
         p_max = env_params.line.zone_max_power[2:]
         reading, present = env.pyrometer_readings(lp, env_state.line)
-        grid = jnp.linspace(0.0, lp.line_length, env_params.target_profile.shape[-1])
-        setpoint = jnp.interp(env.line.pyrometer_positions(lp)[idx], grid, env_params.target_profile)
+        setpoint = env.target_at(env.line.pyrometer_positions(lp)[idx], lp, env_params)
         y, seen = reading[idx], present[idx]
         holding = env.is_holding(env_state)
         active = seen & ~holding

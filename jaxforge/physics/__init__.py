@@ -12,12 +12,9 @@ from jaxforge.physics.material import (
 from jaxforge.physics.heat import (
     above_curie_weight,
     advance_across_curie,
-    coil_knots,
+    coil_amounts_per_segment,
     convective_loss,
-    cumulative_along_line,
-    per_segment,
     radiative_loss,
-    segment_coil_overlap,
 )
 
 __all__ = [
@@ -25,14 +22,11 @@ __all__ = [
     "STEFAN_BOLTZMANN",
     "above_curie_weight",
     "advance_across_curie",
-    "coil_knots",
+    "coil_amounts_per_segment",
     "convective_loss",
-    "cumulative_along_line",
     "enthalpy",
     "enthalpy_numpy",
-    "per_segment",
     "radiative_loss",
-    "segment_coil_overlap",
     "specific_heat_en1993",
     "temperature",
     "temperature_numpy",

@@ -13,48 +13,32 @@ import jax.numpy as jnp
 from jaxforge.physics.material import KELVIN, STEFAN_BOLTZMANN
 
 
-def cumulative_along_line(x, knot_positions, knot_values):
-    """Piecewise-linear cumulative quantity along the line, evaluated at positions ``x``.
+def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
+    """Amounts of zone-distributed quantities falling on each segment between consecutive ``edges``.
 
-    ``knot_positions`` are the sorted coil start/end positions ``[a_0, b_0, a_1, b_1, ...]`` and
-    ``knot_values`` the cumulative quantity there (e.g. the power of all coils upstream).  Left of the
-    first knot the value is 0, right of the last it is the total.
+    ``coil_start``/``coil_end`` (``(..., n_zones, coils_per_zone)``) are the coils of each zone, and
+    ``densities`` (``(..., n_zones, n_quantities)``) what each zone puts on a metre of its coils (a power
+    in W/m, a k-weighted power, or 1 to measure coverage).  The amount of quantity ``q`` on segment ``i``
+    is ``sum_j q_zone(j) * o_ij``, with ``o_ij`` the length of coil ``j`` under the segment: the overlap
+    formula of the physics notes, exact for any segment length.  Returns ``(..., n_segments,
+    n_quantities)``.
+
+    Computed as the difference at consecutive edges of the cumulative ``F(x) = sum_z q_z * C_z(x)``, with
+    ``C_z(x) = sum_{j in z} clip(x - a_j, 0, L_j)`` the length of zone ``z``'s coils upstream of ``x``.
+    The loop over the coils of a zone is unrolled (the counts are static) and the zones are combined by a
+    small product: on a CPU that is one pass over the edges and a (edges x zones) array in memory,
+    instead of a (segments x coils) overlap matrix or a search over sorted coil edges.
     """
-    return jnp.interp(x, knot_positions, knot_values, left=0.0, right=knot_values[-1])
-
-
-def coil_knots(coil_start, coil_end, coil_quantity):
-    """Knots for :func:`cumulative_along_line` of a quantity spread uniformly over each coil.
-
-    Coil ``j`` spans ``[coil_start[j], coil_end[j]]`` and carries ``coil_quantity[j]`` (a power in W, or
-    its length to measure coverage).  The cumulative function rises linearly by ``coil_quantity[j]``
-    across coil ``j`` and is flat in the gaps, so the amount falling on a segment ``[x, x + dx]`` is
-    ``F(x + dx) - F(x)``: the overlap formula ``sum_j q_j * o_ij / L_j`` of the physics notes, exact for any
-    segment length.
-    """
-    positions = jnp.stack([coil_start, coil_end], axis=-1).reshape(-1)
-    upstream = jnp.cumsum(coil_quantity) - coil_quantity
-    values = jnp.stack([upstream, upstream + coil_quantity], axis=-1).reshape(-1)
-    return positions, values
-
-
-def per_segment(edges, knot_positions, knot_values):
-    """Amount of a coil-distributed quantity falling on each segment between consecutive ``edges``."""
-    cumulative = cumulative_along_line(edges, knot_positions, knot_values)
-    return jnp.diff(cumulative, axis=-1)
-
-
-def segment_coil_overlap(edges, coil_start, coil_end):
-    """Length (m) of coil ``j`` covered by segment ``i``: ``(..., n_segments, n_coils)``.
-
-    ``edges`` are the ``n_segments + 1`` segment edges along the line.  Dense (every segment against every
-    coil) rather than a search over sorted knots: on a CPU the clip-and-subtract vectorises over segments,
-    coils and environments, where a binary search is a chain of gathers.  Gives the same amounts as
-    :func:`per_segment` with :func:`coil_knots` (``per_segment`` of a coil quantity ``q`` is
-    ``overlap @ (q / coil_length)``).
-    """
-    covered = jnp.clip(edges[..., :, None] - coil_start, 0.0, coil_end - coil_start)
-    return covered[..., 1:, :] - covered[..., :-1, :]
+    edges = jnp.asarray(edges)
+    length = coil_end - coil_start
+    zones = []
+    for z in range(coil_start.shape[-2]):
+        covered = jnp.zeros_like(edges)
+        for c in range(coil_start.shape[-1]):
+            covered = covered + jnp.clip(edges - coil_start[..., z, c, None], 0.0, length[..., z, c, None])
+        zones.append(covered)
+    cumulative = jnp.stack(zones, axis=-1) @ densities  # (..., n_edges, n_quantities)
+    return cumulative[..., 1:, :] - cumulative[..., :-1, :]
 
 
 def convective_loss(temperature_c, ambient_c, area, coefficient, exponent):

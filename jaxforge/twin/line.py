@@ -26,10 +26,10 @@ from flax import struct
 from jaxforge.physics import (
     above_curie_weight,
     advance_across_curie,
+    coil_amounts_per_segment,
     convective_loss,
     enthalpy,
     radiative_loss,
-    segment_coil_overlap,
     temperature,
 )
 from jaxforge.twin.config import LineConfig, LineParams, default_params, validate_params
@@ -198,14 +198,16 @@ class HeatingLine:
         # position, i.e. whenever a segment does not pass a coil edge within the sub-step.
         dx = self.segment_length(params)
         edges = (state.tail + 0.5 * move)[:, None] + dx * jnp.arange(cfg.n_segments + 1)
-        coil_power = self.coil_powers(params, zone_power)
-        length = params.coil_end - params.coil_start
-        overlap = segment_coil_overlap(edges, params.coil_start, params.coil_end)  # (bars, segments, coils) m
-        # Above the Curie point each zone couples with its own efficiency: k-weighted power per segment.
-        k_above = params.efficiency_above_curie[self._coil_zone]
-        density = jnp.stack([coil_power / length, coil_power * k_above / length, jnp.ones_like(length)], -1)
-        per_seg = overlap @ density  # (bars, segments, 3): W, k-weighted W, m of coil
-        power, power_above, inside = per_seg[..., 0], per_seg[..., 1], per_seg[..., 2] / dx
+        # Each zone's power is shared among its coils in proportion to length (``coil_powers``): the
+        # same W per metre of coil across the zone.  Above the Curie point each zone couples with its own
+        # efficiency: a k-weighted power per segment.
+        n_zones, per_zone = cfg.n_zones, cfg.coils_per_zone
+        start = params.coil_start.reshape(n_zones, per_zone)
+        end = params.coil_end.reshape(n_zones, per_zone)
+        per_metre = zone_power / jnp.sum(end - start, axis=-1)
+        density = jnp.stack([per_metre, per_metre * params.efficiency_above_curie, jnp.ones_like(per_metre)], -1)
+        amounts = coil_amounts_per_segment(edges, start, end, density)  # (bars, segments, 3)
+        power, power_above, inside = amounts[..., 0], amounts[..., 1], amounts[..., 2] / dx
 
         active = ~state.sheared
         power = jnp.where(active, power, 0.0)
