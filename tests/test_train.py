@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxforge import training
-from jaxforge.agents.ppo import PPOConfig, Transition, compute_gae
+from jaxforge.agents.ppo import HISTORY, EpisodeStats, PPOConfig, Transition, _merge_stats, compute_gae, summarize_stats
 from jaxforge.training import TrainConfig, Trainer, config_from_args, load_checkpoint, train
 
 
@@ -31,6 +31,25 @@ def test_gae_bootstraps_at_a_truncation_and_not_at_a_termination():
     t_end = t.replace(terminated=t.terminated | t.truncated, truncated=jnp.zeros_like(t.truncated))
     adv_end, _ = compute_gae(t_end, jnp.asarray([9.0]), gamma=0.9, lam=1.0)
     assert float(adv_end[1, 0]) == pytest.approx(0.5)
+
+
+def test_episode_statistics_keep_exactly_the_last_hundred_episodes():
+    rng = np.random.default_rng(0)
+    stats, episodes, returns = EpisodeStats.empty(), jnp.asarray(0, jnp.int32), []
+    for n_steps, p_done in ((16, 0.01), (16, 0.3), (4, 0.0), (16, 0.05), (16, 0.6)):  # 0 to > HISTORY per rollout
+        done = rng.random((n_steps, 64)) < p_done
+        ret = rng.normal(size=(n_steps, 64)).astype(np.float32)
+        info = {"episode_return": ret, "pieces": np.full_like(ret, 20.0), "pieces_desired": np.full_like(ret, 19.0),
+                "pieces_required": np.full_like(ret, 20.0), "episode_overheated": np.zeros_like(ret)}
+        stats, episodes = jax.jit(_merge_stats)(stats, episodes, jnp.asarray(done), info)
+        returns += list(ret.reshape(-1)[done.reshape(-1)])  # episode order: time-major, as the rollout flattens
+        valid = np.asarray(stats.stamp) >= 0
+        assert int(episodes) == len(returns) and valid.sum() == min(len(returns), HISTORY)
+        assert sorted(np.asarray(stats.stamp)[valid]) == list(range(max(0, len(returns) - HISTORY), len(returns)))
+        np.testing.assert_allclose(sorted(np.asarray(stats.episode_return)[valid]), sorted(returns[-HISTORY:]))
+    summary = summarize_stats(stats)
+    assert float(summary["return_100"]) == pytest.approx(np.mean(returns[-HISTORY:]), rel=1e-5)
+    assert float(summary["desired_100"]) == pytest.approx(0.95)
 
 
 def test_minibatch_divisibility_fails_clearly_before_compiling(tmp_path):

@@ -150,16 +150,22 @@ def compute_gae(transitions: Transition, last_value, gamma: float, lam: float):
 
 
 def _merge_stats(stats: EpisodeStats, episodes, done, info) -> tuple[EpisodeStats, jnp.ndarray]:
+    """Write the episodes that ended in this rollout into the ring of the last HISTORY episodes.
+
+    Episode number ``episodes + order`` goes to slot ``(episodes + order) % HISTORY``; of the episodes
+    that ended now only the last HISTORY are written, so no slot is written twice (a scatter, where a
+    ``top_k`` over all stamps took 7 ms per update of 32768 transitions on the CPU).
+    """
     done = done.reshape(-1)
     order = jnp.cumsum(done) - 1
-    stamp = jnp.where(done, episodes + order, -1).astype(jnp.int32)
+    n_done = jnp.sum(done)
+    stamp = (episodes + order).astype(jnp.int32)
+    slot = jnp.where(done & (order >= n_done - HISTORY), stamp % HISTORY, HISTORY)  # HISTORY: dropped
     cols = ("episode_return", "pieces", "pieces_desired", "pieces_required", "episode_overheated")
     new = [info[c].reshape(-1).astype(jnp.float32) for c in cols]
-    all_stamp = jnp.concatenate([stats.stamp, stamp])
-    _, idx = jax.lax.top_k(all_stamp, HISTORY)
-    old = (stats.episode_return, stats.pieces, stats.desired, stats.required, stats.overheated)
-    merged = [jnp.concatenate([o, n])[idx] for o, n in zip(old, new)]
-    return EpisodeStats(all_stamp[idx], *merged), episodes + jnp.sum(done)
+    old = (stats.stamp, stats.episode_return, stats.pieces, stats.desired, stats.required, stats.overheated)
+    merged = [o.at[slot].set(n, mode="drop") for o, n in zip(old, [stamp] + new)]
+    return EpisodeStats(*merged), episodes + n_done
 
 
 def summarize_stats(stats: EpisodeStats) -> dict:
@@ -265,7 +271,9 @@ def make_train(config: PPOConfig, env, env_params):
             params, opt_state, rng = carry
             rng, k_perm = jax.random.split(rng)
             flat = jax.tree.map(lambda x: x.reshape((config.batch_size,) + x.shape[2:]), (traj, advantages, targets))
-            perm = jax.random.permutation(k_perm, config.batch_size)
+            # A uniform random order: one sort of random 32-bit keys (jax.random.permutation sorts twice,
+            # and a sort of 32768 keys costs about 7 ms on a 2-core CPU).
+            perm = jnp.argsort(jax.random.bits(k_perm, (config.batch_size,)))
             mini = jax.tree.map(
                 lambda x: x[perm].reshape((config.num_minibatches, config.minibatch_size) + x.shape[1:]), flat)
 
