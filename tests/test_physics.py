@@ -36,26 +36,31 @@ def test_temperature_inverts_enthalpy_across_the_peak():
 
 
 def test_overlap_is_resolution_independent():
-    start, end = np.array([1.0, 3.0]), np.array([2.5, 3.7])
-    power = np.array([1000.0, 500.0])
+    # Two zones of two coils; zone 0 puts 400 W/m on its coils, zone 1 250 W/m.
+    start, end = np.array([[1.0, 2.0], [3.0, 3.4]]), np.array([[1.8, 2.5], [3.3, 3.7]])
+    per_metre = np.array([400.0, 250.0])
+    density = np.stack([per_metre, np.ones(2)], -1)  # (zones, quantities): W/m, coverage
+    coil_power = (end - start) * per_metre[:, None]
     for n in (7, 40, 333):
         edges = np.linspace(0.0, 5.0, n + 1)
         with jax.enable_x64(True):
-            p, covered = (np.asarray(a) for a in coil_amounts_per_segment(
-                edges, start, end, (power / (end - start), np.ones(2))))
-        assert p.sum() == pytest.approx(1500.0, rel=1e-12)
-        assert covered.sum() == pytest.approx(2.2, rel=1e-12)
-        # Reference: o_ij / L_j overlap formula of the physics notes.
-        o = np.maximum(0, np.minimum(edges[1:, None], end) - np.maximum(edges[:-1, None], start))
-        np.testing.assert_allclose(p, (o / (end - start) * power).sum(1), atol=1e-9)
+            amounts = np.asarray(coil_amounts_per_segment(edges, start, end, density))
+        p, covered = amounts[:, 0], amounts[:, 1]
+        assert p.sum() == pytest.approx(coil_power.sum(), rel=1e-12)
+        assert covered.sum() == pytest.approx((end - start).sum(), rel=1e-12)
+        # Reference: o_ij / L_j overlap formula of the physics notes, coil by coil.
+        a, b = start.reshape(-1), end.reshape(-1)
+        o = np.maximum(0, np.minimum(edges[1:, None], b) - np.maximum(edges[:-1, None], a))
+        np.testing.assert_allclose(p, (o / (b - a) * coil_power.reshape(-1)).sum(1), atol=1e-9)
         np.testing.assert_allclose(covered, o.sum(1), atol=1e-12)
-    # Batched: leading axes of the edges and the coils broadcast (bars x envs under vmap).
+    # Batched: leading axes of the edges, coils and densities broadcast (bars x envs under vmap).
     edges = np.stack([np.linspace(0.0, 5.0, 41), np.linspace(-1.0, 4.0, 41)])
     starts, ends = np.stack([start, start + 0.3]), np.stack([end, end + 0.3])
-    (both,) = coil_amounts_per_segment(edges, starts, ends, (np.ones((2, 2)),))
-    for b in range(2):
-        o = np.maximum(0, np.minimum(edges[b, 1:, None], ends[b]) - np.maximum(edges[b, :-1, None], starts[b]))
-        np.testing.assert_allclose(np.asarray(both[b]), o.sum(1), atol=1e-5)
+    both = np.asarray(coil_amounts_per_segment(edges, starts, ends, np.stack([density, density])))
+    for k in range(2):
+        a, b = starts[k].reshape(-1), ends[k].reshape(-1)
+        o = np.maximum(0, np.minimum(edges[k, 1:, None], b) - np.maximum(edges[k, :-1, None], a))
+        np.testing.assert_allclose(both[k, :, 1], o.sum(1), atol=1e-5)
 
 
 @pytest.mark.parametrize(
