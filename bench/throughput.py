@@ -199,8 +199,9 @@ def write_results(results: dict, path: Path) -> None:
 
 
 def _isolated(kind: str, args: list, timeout: float, attempts: int = 2) -> dict:
-    """Run one measurement in a fresh process: its own peak memory, and a hung XLA run (intermittent with
-    3 or more vmapped seeds on this CPU, bench/NOTES.md) cannot stall the whole benchmark: it is retried."""
+    """Run one measurement in a fresh process: its own peak memory, and a run that fails or hangs (the
+    vmapped seeds once deadlocked jaxlib's batched QR, bench/NOTES.md) cannot stall the whole benchmark:
+    it is retried once."""
     cmd = [sys.executable, __file__, "--one", kind] + [str(a) for a in args]
     for attempt in range(1, attempts + 1):
         try:
@@ -243,7 +244,7 @@ def main(argv=None) -> int:
     env_only = [_isolated("env", [n, args.steps, args.repeats], 900) for n in args.envs]
     e2e = [_isolated("e2e", [n, 1, args.repeats, 4], 900) for n in args.e2e_envs]
     if args.e2e_seeds and args.e2e_envs:
-        e2e.append(_isolated("e2e", [2048, args.e2e_seeds, args.repeats, 2], 300, attempts=4))
+        e2e.append(_isolated("e2e", [2048, args.e2e_seeds, args.repeats, 2], 900))
     results = {
         "end_to_end": e2e,
         "profile": None if args.no_profile else _isolated("profile", [8192, 20, args.repeats], 900),

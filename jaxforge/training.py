@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
@@ -285,9 +286,15 @@ class Trainer:
         self.policy = policy
         self.mesh = environment_mesh(cfg.devices, cfg.num_envs)
         obs_size = self.env.observation_size()
-        params_fn = jax.jit(jax.vmap(lambda k: initial_params(self.network, obs_size, k)))
+        params_one = jax.jit(lambda k: initial_params(self.network, obs_size, k))
         init_fn = jax.jit(jax.vmap(init))
-        # Two programs: one holding both the network initialisation and the reset hangs XLA:CPU with 3+ seeds.
+
+        def params_fn(keys):
+            # Seed by seed, then stacked: the orthogonal initialisation is a QR decomposition, and jaxlib's
+            # batched QR kernel (vmapped over seeds) deadlocks intermittently on the CPU (gdb: two threads
+            # in jax::QrFactorization -> ParallelBatchMap waiting, every pool thread idle).  Once per run.
+            return jax.tree.map(lambda *leaves: jnp.stack(leaves), *[params_one(k) for k in keys])
+
         self.init = lambda keys: init_fn(keys, params_fn(keys))
         self.chunk = jax.jit(jax.vmap(chunk))
         self.finetune_cfg = cfg.finetune()
@@ -451,11 +458,6 @@ def train(cfg: TrainConfig, out=sys.stderr) -> Path:
             csv.writer(fh).writerow(CSV_FIELDS)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
-    if cfg.num_seeds > 2 and jax.default_backend() == "cpu":
-        print(f"warning: --num-seeds {cfg.num_seeds}: with jaxlib {jax.__version__} on the CPU, XLA's runtime "
-              "intermittently hangs (all threads idle) in the first chunk with 3 or more vmapped seeds at 1024 envs "
-              "and more (about one start in three; bench/NOTES.md). If no progress bar appears within a few "
-              "minutes, stop it and start again, or use fewer seeds.", file=out)
     writers = tensorboard_writers(run_dir, cfg) if cfg.tensorboard else []
     ppo = trainer.ppo
     total = ppo.num_updates * ppo.batch_size

@@ -1,6 +1,8 @@
 """The trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures, fine-tuning."""
 
 import csv
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -141,6 +143,23 @@ def test_failures_keep_the_last_good_checkpoint(tmp_path, monkeypatch, kind):
     assert int(state.env_steps[0]) == 16 * 8 * 2  # the first chunk, the last one that completed
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(state.params))
     assert meta.get("interrupted", False) == (kind == "ctrl-c")
+
+
+SEED_INIT_SCRIPT = """
+import jax
+from jaxforge.training import TrainConfig, Trainer
+trainer = Trainer(TrainConfig(num_envs=8, num_steps=4, num_seeds=8, eval_episodes=0, name="init"))
+for i in range(60):
+    jax.block_until_ready(trainer.init(jax.random.split(jax.random.PRNGKey(i), 8)))
+print("initialised")
+"""
+
+
+def test_eight_seeds_initialise_again_and_again_without_a_deadlock():
+    # The vmapped orthogonal init (a batched QR) deadlocked jaxlib's CPU kernel in most 8-seed starts; a
+    # hang here becomes a timeout instead of a stalled suite.
+    proc = subprocess.run([sys.executable, "-c", SEED_INIT_SCRIPT], capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0 and "initialised" in proc.stdout, proc.stderr[-2000:]
 
 
 def test_seeds_are_vmapped_in_one_call(tmp_path):

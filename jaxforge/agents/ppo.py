@@ -192,9 +192,10 @@ def normalizer(normalize_obs: bool):
 def initial_params(network, obs_size: int, key):
     """The network parameters that ``init(key)`` starts from (the first of its three sub-keys).
 
-    With several seeds vmapped on the CPU, compute them in a jitted call of their own and pass them to
-    ``init(key, params)``: XLA:CPU (jaxlib 0.10.2) was seen to hang when the orthogonal initialisation (a
-    QR decomposition) and the vmapped environment reset share one program with 3 or more seeds."""
+    With several seeds on the CPU, compute them seed by seed (not vmapped) and pass them to
+    ``init(key, params)``: the orthogonal initialisation is a QR decomposition, and jaxlib's batched QR
+    kernel (what ``vmap`` over seeds makes of it) deadlocks intermittently on the CPU (jaxlib 0.10.2; with
+    8 seeds most starts hung, bench/NOTES.md)."""
     return network.init(jax.random.split(key, 3)[0], jnp.zeros((1, obs_size)))
 
 
