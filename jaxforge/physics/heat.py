@@ -27,7 +27,9 @@ def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
     ``C_z(x) = sum_{j in z} clip(x - a_j, 0, L_j)`` the length of zone ``z``'s coils upstream of ``x``.
     The loop over the coils of a zone is unrolled (the counts are static) and the zones are combined by a
     small product: on a CPU that is one pass over the edges and a (edges x zones) array in memory,
-    instead of a (segments x coils) overlap matrix or a search over sorted coil edges.
+    instead of a (segments x coils) overlap matrix or a search over sorted coil edges.  Keep the product:
+    without it XLA:CPU fuses the 20-term sum into every consumer of the amounts and computes it several
+    times over (a 5x slower twin step, bench/NOTES.md).
     """
     edges = jnp.asarray(edges)
     length = coil_end - coil_start

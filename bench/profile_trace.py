@@ -1,0 +1,124 @@
+#!/usr/bin/env python
+"""Where the time goes inside one compiled program: XLA's thunks (fusions, dots, sorts) ranked by time.
+
+Runs the program once under ``jax.profiler.trace`` (a Perfetto trace), adds up the time of every thunk
+over the run, and names each with what the optimised HLO says it computes (shape and the JAX operation
+it came from).  What bench/RESULTS.md says about where the time goes was found this way.
+
+    python bench/profile_trace.py env --num-envs 8192 [--top 25] [--json]
+    python bench/profile_trace.py twin --num-envs 8192
+    python bench/profile_trace.py train --num-envs 2048
+
+``env``: the full env step with auto-reset (what training runs); ``twin``: the twin's step alone;
+``train``: one jitted PPO training chunk (rollout, GAE, epochs), default network and update settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.training import TrainConfig, Trainer
+
+#: Trace events that are the runtime's own bookkeeping, not a thunk of the program.
+_RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool")
+
+
+def _program(kind: str, num_envs: int, steps: int):
+    """(compiled, args, env steps per call) of the program to profile."""
+    if kind == "train":
+        cfg = TrainConfig(num_envs=num_envs, updates_per_chunk=1, eval_episodes=0,
+                          total_timesteps=num_envs * 16 * 10)
+        trainer = Trainer(cfg)
+        state = trainer.initial_state()
+        return trainer.chunk.lower(state).compile(), (state,), num_envs * cfg.num_steps
+    env = HeatingEnv(EnvConfig())
+    params = env.default_params()
+    _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
+    zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])
+
+    def body(s, k):
+        if kind == "twin":
+            return s.replace(line=jax.vmap(lambda p, l: env.line.step(p, l, zone_power)[0])(s.params, s.line)), None
+        return jax.vmap(env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, jnp.zeros(3), params)[1], None
+
+    def run(s, key):
+        return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
+
+    return jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile(), (state, jax.random.PRNGKey(1)), num_envs * steps
+
+
+def _describe(hlo: str, name: str) -> tuple[str, str]:
+    """(result shape, JAX operation) of the HLO instruction ``name``, from the optimised module's text."""
+    m = re.search(r"^\s*%" + re.escape(name) + r" = (\S+) .*?op_name=\"([^\"]*)\"", hlo, re.M)
+    if not m:
+        return "", ""
+    op = m.group(2).split("/")
+    return m.group(1).split("{")[0], "/".join(op[-2:])
+
+
+def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25) -> dict:
+    compiled, args, env_steps = _program(kind, num_envs, steps)
+    jax.block_until_ready(compiled(*args))  # warm-up
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    wall = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+            jax.block_until_ready(compiled(*args))
+        trace_file = next(Path(tmp).rglob("*.json.gz"))
+        trace = json.load(gzip.open(trace_file))
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    total, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(_RUNTIME):
+            total[e["name"]] += e.get("dur", 0.0)  # microseconds
+            calls[e["name"]] += 1
+    hlo = compiled.as_text()
+    busy = sum(total.values())
+    rows = []
+    for name, us in total.most_common(top):
+        shape, op = _describe(hlo, name)
+        rows.append({"thunk": name, "calls": calls[name], "ms": us / 1e3, "share": us / busy,
+                     "ns_per_env_step": 1e3 * us / env_steps, "shape": shape, "op": op})
+    return {"kind": kind, "num_envs": num_envs, "env_steps": env_steps, "wall_seconds_unprofiled": wall,
+            "ns_per_env_step_unprofiled": 1e9 * wall / env_steps, "thunk_ms_total": busy / 1e3,
+            "thunks": len(total), "top": rows}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("kind", choices=("env", "twin", "train"))
+    ap.add_argument("--num-envs", type=int, default=8192)
+    ap.add_argument("--steps", type=int, default=20, help="env steps per profiled call (env, twin)")
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    if args.num_envs < 1 or args.steps < 1 or args.top < 1:
+        raise SystemExit("--num-envs, --steps and --top must be >= 1")
+    out = profile(args.kind, args.num_envs, args.steps, args.top)
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{out['kind']}, {out['num_envs']} envs: {out['ns_per_env_step_unprofiled']:,.0f} ns per env step "
+          f"without the profiler; {out['thunks']} distinct thunks, {out['thunk_ms_total']:,.1f} ms of thunk time")
+    print(f"{'ms':>8} {'share':>6} {'ns/step':>8} {'calls':>6}  thunk / result / JAX op")
+    for r in out["top"]:
+        print(f"{r['ms']:8.1f} {100 * r['share']:5.1f}% {r['ns_per_env_step']:8.0f} {r['calls']:6d}  "
+              f"{r['thunk']} / {r['shape']} / {r['op']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
