@@ -32,7 +32,9 @@ from jaxforge.env import EnvConfig, HeatingEnv
 from jaxforge.training import TrainConfig, Trainer
 
 #: Trace events that are the runtime's own bookkeeping, not a thunk of the program.
-_RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool")
+_RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjRt", "PjRt", "end: ", "start: ")
+#: Control-flow thunks: their time is the time of the thunks inside them, which are ranked themselves.
+_CONTROL_FLOW = re.compile(r"^(while|conditional|call)(\.\d+)?$")
 
 
 def _program(kind: str, num_envs: int, steps: int):
@@ -61,11 +63,11 @@ def _program(kind: str, num_envs: int, steps: int):
 
 def _describe(hlo: str, name: str) -> tuple[str, str]:
     """(result shape, JAX operation) of the HLO instruction ``name``, from the optimised module's text."""
-    m = re.search(r"^\s*%" + re.escape(name) + r" = (\S+) .*?op_name=\"([^\"]*)\"", hlo, re.M)
-    if not m:
+    line = re.search(r"^\s*%" + re.escape(name) + r" = (\S+) .*$", hlo, re.M)
+    if not line:
         return "", ""
-    op = m.group(2).split("/")
-    return m.group(1).split("{")[0], "/".join(op[-2:])
+    op = re.search(r'op_name="([^"]*)"', line.group(0))
+    return line.group(1).split("{")[0], "/".join(op.group(1).split("/")[-2:]) if op else ""
 
 
 def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25) -> dict:
@@ -82,7 +84,7 @@ def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25) -> dict:
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
     total, calls = collections.Counter(), collections.Counter()
     for e in events:
-        if e.get("ph") == "X" and not e["name"].startswith(_RUNTIME):
+        if e.get("ph") == "X" and not e["name"].startswith(_RUNTIME) and not _CONTROL_FLOW.match(e["name"]):
             total[e["name"]] += e.get("dur", 0.0)  # microseconds
             calls[e["name"]] += 1
     hlo = compiled.as_text()
