@@ -198,12 +198,12 @@ def write_results(results: dict, path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
-def _isolated(kind: str, args: list, timeout: float, attempts: int = 2) -> dict:
+def _isolated(kind: str, args: list, timeout: float) -> dict:
     """Run one measurement in a fresh process: its own peak memory, and a run that fails or hangs (the
     vmapped seeds once deadlocked jaxlib's batched QR, bench/NOTES.md) cannot stall the whole benchmark:
     it is retried once."""
     cmd = [sys.executable, __file__, "--one", kind] + [str(a) for a in args]
-    for attempt in range(1, attempts + 1):
+    for attempt in (1, 2):
         try:
             proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
         except subprocess.TimeoutExpired:
