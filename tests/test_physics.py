@@ -44,8 +44,7 @@ def test_overlap_is_resolution_independent():
     for n in (7, 40, 333):
         edges = np.linspace(0.0, 5.0, n + 1)
         with jax.enable_x64(True):
-            amounts = np.asarray(coil_amounts_per_segment(edges, start, end, density))
-        p, covered = amounts[:, 0], amounts[:, 1]
+            p, covered = (np.asarray(a) for a in coil_amounts_per_segment(edges, start, end, density))
         assert p.sum() == pytest.approx(coil_power.sum(), rel=1e-12)
         assert covered.sum() == pytest.approx((end - start).sum(), rel=1e-12)
         # Reference: o_ij / L_j overlap formula of the physics notes, coil by coil.
@@ -56,11 +55,11 @@ def test_overlap_is_resolution_independent():
     # Batched: leading axes of the edges, coils and densities broadcast (bars x envs under vmap).
     edges = np.stack([np.linspace(0.0, 5.0, 41), np.linspace(-1.0, 4.0, 41)])
     starts, ends = np.stack([start, start + 0.3]), np.stack([end, end + 0.3])
-    both = np.asarray(coil_amounts_per_segment(edges, starts, ends, np.stack([density, density])))
+    both = np.asarray(coil_amounts_per_segment(edges, starts, ends, np.stack([density, density]))[1])
     for k in range(2):
         a, b = starts[k].reshape(-1), ends[k].reshape(-1)
         o = np.maximum(0, np.minimum(edges[k, 1:, None], b) - np.maximum(edges[k, :-1, None], a))
-        np.testing.assert_allclose(both[k, :, 1], o.sum(1), atol=1e-5)
+        np.testing.assert_allclose(both[k], o.sum(1), atol=1e-5)
 
 
 @pytest.mark.parametrize(

@@ -20,27 +20,27 @@ def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
     ``densities`` (``(..., n_zones, n_quantities)``) what each zone puts on a metre of its coils (a power
     in W/m, a k-weighted power, or 1 to measure coverage).  The amount of quantity ``q`` on segment ``i``
     is ``sum_j q_zone(j) * o_ij``, with ``o_ij`` the length of coil ``j`` under the segment: the overlap
-    formula of the physics notes, exact for any segment length.  Returns ``(..., n_segments,
-    n_quantities)``.
+    formula of the physics notes, exact for any segment length.  Returns a tuple of ``n_quantities``
+    arrays ``(..., n_segments)``.
 
-    Computed as the difference at consecutive edges of the cumulative ``F(x) = sum_z q_z * C_z(x)``, with
-    ``C_z(x) = sum_{j in z} clip(x - a_j, 0, L_j)`` the length of zone ``z``'s coils upstream of ``x``.
-    The loop over the coils of a zone is unrolled (the counts are static) and the zones are combined by a
-    small product: on a CPU that is one pass over the edges and a (edges x zones) array in memory,
-    instead of a (segments x coils) overlap matrix or a search over sorted coil edges.  Keep the product:
-    without it XLA:CPU fuses the 20-term sum into every consumer of the amounts and computes it several
-    times over (a 5x slower twin step, bench/NOTES.md).
+    Computed from the coverage ``C_z(x) = sum_{j in z} clip(x - a_j, 0, L_j)`` (the length of zone
+    ``z``'s coils upstream of ``x``) at the edges: its difference at consecutive edges is zone ``z``'s
+    coil length under each segment, and the quantities are weighted sums of those over the zones.  The
+    loops over zones and coils are unrolled (the counts are static): a pass over the edges, no
+    (segments x coils) overlap matrix and no search over sorted coil edges.  Every output element costs
+    about a hundred operations, so a caller that reads the amounts in several places should make sure
+    they are computed once (the twin computes them inside a loop, see ``HeatingLine.step``).
     """
     edges = jnp.asarray(edges)
     length = coil_end - coil_start
-    zones = []
+    under = []  # per zone: length of the zone's coils under each segment
     for z in range(coil_start.shape[-2]):
         covered = jnp.zeros_like(edges)
         for c in range(coil_start.shape[-1]):
             covered = covered + jnp.clip(edges - coil_start[..., z, c, None], 0.0, length[..., z, c, None])
-        zones.append(covered)
-    cumulative = jnp.stack(zones, axis=-1) @ densities  # (..., n_edges, n_quantities)
-    return cumulative[..., 1:, :] - cumulative[..., :-1, :]
+        under.append(covered[..., 1:] - covered[..., :-1])
+    return tuple(sum(u * densities[..., z, q, None] for z, u in enumerate(under))
+                 for q in range(densities.shape[-1]))
 
 
 def convective_loss(temperature_c, ambient_c, area, coefficient, exponent):

@@ -80,6 +80,16 @@ class StepRecord(NamedTuple):
     power_fault: jnp.ndarray  # (n_zones,) bool, the request was NaN or outside [0, zone_max_power]
 
 
+class Movement(NamedTuple):
+    """What the movement manager decides for one sub-step (before the heat balance)."""
+
+    mode: jnp.ndarray  # mode during the sub-step
+    mode_time: jnp.ndarray  # s in that mode at the start of the sub-step
+    hold_done: jnp.ndarray  # the automatic warm hold has started (now or before)
+    tail: jnp.ndarray  # (n_bars,) m, bar tails at the start of the sub-step
+    move: jnp.ndarray  # (n_bars,) m, displacement over the sub-step
+
+
 def sanitize_zone_powers(zone_powers, zone_max_power):
     """Documented handling of zone-power requests: NaN -> 0, then clipped to [0, zone_max_power].
 
@@ -183,32 +193,52 @@ class HeatingLine:
         hold = warm_hold_travel(params, mode_time + dt) - warm_hold_travel(params, mode_time)
         return jnp.select([mode == NORMAL, mode == WARM_HOLD], [params.line_speed * dt, hold], 0.0)
 
-    def _substep(self, params: LineParams, state: LineState, zone_power, dt):
-        cfg = self.config
-        # Movement manager: automatic warm hold at params.hold_start, automatic restart at its end.
+    def _move(self, params: LineParams, state: LineState, dt) -> Movement:
+        """The movement manager over one sub-step: automatic warm hold at ``params.hold_start``, automatic
+        restart at its end, and the displacement of the bars.  Needs no temperatures."""
         enter_hold = (state.mode == NORMAL) & ~state.hold_done & (state.time >= params.hold_start)
         leave_hold = (state.mode == WARM_HOLD) & (state.mode_time >= params.hold_duration)
         mode = jnp.where(enter_hold, WARM_HOLD, jnp.where(leave_hold, NORMAL, state.mode))
         mode_time = jnp.where(enter_hold | leave_hold, 0.0, state.mode_time)
-        hold_done = state.hold_done | enter_hold
-
         move = self._displacement(params, mode, mode_time, dt)
-        tail_new = state.tail + move
-        # Overlap with the coils at the mid-step position: exact while the overlap is linear in the
-        # position, i.e. whenever a segment does not pass a coil edge within the sub-step.
+        return Movement(mode=mode, mode_time=mode_time, hold_done=state.hold_done | enter_hold, tail=state.tail,
+                        move=move)
+
+    def _coil_amounts(self, params: LineParams, zone_power, movements: Movement):
+        """Coil power, k-weighted power and coil coverage per segment at every sub-step of a control step.
+
+        ``movements`` holds one row per sub-step; returns three ``(n_substeps, n_bars, n_segments)`` arrays.
+        The overlap is taken at the mid-step position: exact while the overlap is linear in the position,
+        i.e. whenever a segment does not pass a coil edge within the sub-step.  Each zone's power is shared
+        among its coils in proportion to length (``coil_powers``): the same W per metre of coil across the
+        zone.  Above the Curie point each zone couples with its own efficiency: a k-weighted power.
+
+        The sub-steps are a ``lax.map`` (a loop), not unrolled: the loop's outputs are written to memory
+        once, where XLA:CPU would otherwise fuse the 20-coil sum into each of the heat balance's fusions
+        that read the powers and compute it several times over (env step 4.7 -> 3.3 us per env at 2048
+        envs, bench/NOTES.md).
+        """
+        cfg = self.config
         dx = self.segment_length(params)
-        edges = (state.tail + 0.5 * move)[:, None] + dx * jnp.arange(cfg.n_segments + 1)
-        # Each zone's power is shared among its coils in proportion to length (``coil_powers``): the
-        # same W per metre of coil across the zone.  Above the Curie point each zone couples with its own
-        # efficiency: a k-weighted power per segment.
-        n_zones, per_zone = cfg.n_zones, cfg.coils_per_zone
-        start = params.coil_start.reshape(n_zones, per_zone)
-        end = params.coil_end.reshape(n_zones, per_zone)
+        start = params.coil_start.reshape(cfg.n_zones, cfg.coils_per_zone)
+        end = params.coil_end.reshape(cfg.n_zones, cfg.coils_per_zone)
         per_metre = zone_power / jnp.sum(end - start, axis=-1)
         density = jnp.stack([per_metre, per_metre * params.efficiency_above_curie, jnp.ones_like(per_metre)], -1)
-        amounts = coil_amounts_per_segment(edges, start, end, density)  # (bars, segments, 3)
-        power, power_above, inside = amounts[..., 0], amounts[..., 1], amounts[..., 2] / dx
 
+        def at(mid_tail):
+            edges = mid_tail[:, None] + dx * jnp.arange(cfg.n_segments + 1)
+            power, power_above, covered = coil_amounts_per_segment(edges, start, end, density)
+            return power, power_above, covered / dx
+
+        # The loop runs over one array of mid-step tails: with the Movement rows as its input (and the mid
+        # position computed inside) XLA:CPU made the loop body 3x slower.
+        return jax.lax.map(at, movements.tail + 0.5 * movements.move[:, None])
+
+    def _heat(self, params: LineParams, state: LineState, m: Movement, power, power_above, inside, dt):
+        """One sub-step of the heat balance and the shear, for a movement ``m`` of the bars and the coil
+        amounts at it (``_coil_amounts``)."""
+        dx = self.segment_length(params)
+        tail_new = state.tail + m.move
         active = ~state.sheared
         power = jnp.where(active, power, 0.0)
         power_above = jnp.where(active, power_above, 0.0)
@@ -262,9 +292,9 @@ class HeatingLine:
         )
         return state.replace(
             time=state.time + dt,
-            mode=mode,
-            mode_time=mode_time + dt,
-            hold_done=hold_done,
+            mode=m.mode,
+            mode_time=m.mode_time + dt,
+            hold_done=m.hold_done,
             tail=tail_new,
             enthalpy=h_new,
             max_temperature=max_temperature,
@@ -285,10 +315,19 @@ class HeatingLine:
         applied, fault = sanitize_zone_powers(zone_powers, params.zone_max_power)
         dt = params.control_period / self.config.n_substeps
 
-        def body(s, _):
-            return self._substep(params, s, applied, dt), None
-
-        state, _ = jax.lax.scan(body, state, None, length=self.config.n_substeps, unroll=True)
+        # The movement of every sub-step first (it needs no temperatures), then the coil amounts of all
+        # sub-steps in one loop, then the heat balance sub-step by sub-step (unrolled: the counts are static).
+        moved, movements = state, []
+        for _ in range(self.config.n_substeps):
+            m = self._move(params, moved, dt)
+            movements.append(m)
+            moved = moved.replace(time=moved.time + dt, mode=m.mode, mode_time=m.mode_time + dt,
+                                  hold_done=m.hold_done, tail=m.tail + m.move)
+        movements = jax.tree.map(lambda *x: jnp.stack(x), *movements)
+        power, power_above, inside = self._coil_amounts(params, applied, movements)
+        for k in range(self.config.n_substeps):
+            m = Movement(*(x[k] for x in movements))
+            state = self._heat(params, state, m, power[k], power_above[k], inside[k], dt)
         state = state.replace(power_faults=state.power_faults + jnp.sum(fault).astype(jnp.int32))
         record = StepRecord(
             time=state.time,
