@@ -10,7 +10,16 @@ import numpy as np
 import pytest
 
 from jaxforge import training
-from jaxforge.agents.ppo import HISTORY, EpisodeStats, PPOConfig, Transition, _merge_stats, compute_gae, summarize_stats
+from jaxforge.agents.ppo import (
+    HISTORY,
+    EpisodeStats,
+    PPOConfig,
+    Transition,
+    _merge_stats,
+    compute_gae,
+    minibatch_order,
+    summarize_stats,
+)
 from jaxforge.training import TrainConfig, Trainer, config_from_args, load_checkpoint, train
 
 
@@ -52,6 +61,22 @@ def test_episode_statistics_keep_exactly_the_last_hundred_episodes():
     summary = summarize_stats(stats)
     assert float(summary["return_100"]) == pytest.approx(np.mean(returns[-HISTORY:]), rel=1e-5)
     assert float(summary["desired_100"]) == pytest.approx(0.95)
+
+
+def test_minibatch_order_is_a_permutation_that_puts_each_index_in_a_uniformly_random_minibatch():
+    for n in (1, 3, 1000, 4096, (1 << 24) + 5):  # the last one is past the packed sort: argsort of random keys
+        order = np.asarray(minibatch_order(jax.random.PRNGKey(n), n))
+        np.testing.assert_array_equal(np.sort(order), np.arange(n))
+    n, minibatches, draws = 4096, 4, 400
+    orders = np.asarray(jax.vmap(lambda k: minibatch_order(k, n))(jax.random.split(jax.random.PRNGKey(1), draws)))
+    minibatch_of = np.argsort(orders, axis=1) // (n // minibatches)  # (draws, index): the minibatch it went to
+    for index in (0, 1, n // 2, n - 1):  # the low and high ends of the index bits, and one in between
+        counts = np.bincount(minibatch_of[:, index], minlength=minibatches)
+        chi2 = np.sum((counts - draws / minibatches) ** 2 / (draws / minibatches))
+        assert chi2 < 16.3, (index, counts)  # chi-square, 3 degrees of freedom, p = 0.001
+    # Neighbouring indices (one env's consecutive steps) are not kept together.
+    together = np.mean(minibatch_of[:, 0] == minibatch_of[:, 1])
+    assert abs(together - 1 / minibatches) < 0.1
 
 
 def test_minibatch_divisibility_fails_clearly_before_compiling(tmp_path):
