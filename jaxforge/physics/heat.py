@@ -27,19 +27,26 @@ def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
     ``z``'s coils upstream of ``x``) at the edges: its difference at consecutive edges is zone ``z``'s
     coil length under each segment, and the quantities are weighted sums of those over the zones.  The
     loops over zones and coils are unrolled (the counts are static): a pass over the edges, no
-    (segments x coils) overlap matrix and no search over sorted coil edges.  Every output element costs
-    about a hundred operations, so a caller that reads the amounts in several places should make sure
-    they are computed once (the twin computes them inside a loop, see ``HeatingLine.step``).
+    (segments x coils) overlap matrix and no search over sorted coil edges.
+
+    The coverage goes through a product with the identity over the zones.  It changes no value; it makes
+    XLA:CPU compute the 20-coil sum once and write it to memory.  Without it the sum is fused into every
+    consumer of the amounts (the twin's heat balance reads them in several fusions) and computed several
+    times over: the twin step was 5x slower.  A loop over the sub-steps does the same on the default two
+    sub-steps but stops vectorising at three (bench/NOTES.md).
     """
     edges = jnp.asarray(edges)
+    n_zones = coil_start.shape[-2]
     length = coil_end - coil_start
-    under = []  # per zone: length of the zone's coils under each segment
-    for z in range(coil_start.shape[-2]):
-        covered = jnp.zeros_like(edges)
-        for c in range(coil_start.shape[-1]):
-            covered = covered + jnp.clip(edges - coil_start[..., z, c, None], 0.0, length[..., z, c, None])
-        under.append(covered[..., 1:] - covered[..., :-1])
-    return tuple(sum(u * densities[..., z, q, None] for z, u in enumerate(under))
+    covered = []
+    for z in range(n_zones):
+        c = jnp.zeros_like(edges)
+        for j in range(coil_start.shape[-1]):
+            c = c + jnp.clip(edges - coil_start[..., z, j, None], 0.0, length[..., z, j, None])
+        covered.append(c)
+    covered = jnp.einsum("z...,zy->y...", jnp.stack(covered), jnp.eye(n_zones, dtype=edges.dtype))
+    under = covered[:, ..., 1:] - covered[:, ..., :-1]  # (n_zones, ..., n_segments)
+    return tuple(sum(under[z] * densities[..., z, q, None] for z in range(n_zones))
                  for q in range(densities.shape[-1]))
 
 

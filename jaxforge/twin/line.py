@@ -212,11 +212,7 @@ class HeatingLine:
         i.e. whenever a segment does not pass a coil edge within the sub-step.  Each zone's power is shared
         among its coils in proportion to length (``coil_powers``): the same W per metre of coil across the
         zone.  Above the Curie point each zone couples with its own efficiency: a k-weighted power.
-
-        The sub-steps are a ``lax.map`` (a loop), not unrolled: the loop's outputs are written to memory
-        once, where XLA:CPU would otherwise fuse the 20-coil sum into each of the heat balance's fusions
-        that read the powers and compute it several times over (env step 4.7 -> 3.3 us per env at 2048
-        envs, bench/NOTES.md).
+        All sub-steps at once: one pass over the edges and one product (see ``coil_amounts_per_segment``).
         """
         cfg = self.config
         dx = self.segment_length(params)
@@ -224,15 +220,10 @@ class HeatingLine:
         end = params.coil_end.reshape(cfg.n_zones, cfg.coils_per_zone)
         per_metre = zone_power / jnp.sum(end - start, axis=-1)
         density = jnp.stack([per_metre, per_metre * params.efficiency_above_curie, jnp.ones_like(per_metre)], -1)
-
-        def at(mid_tail):
-            edges = mid_tail[:, None] + dx * jnp.arange(cfg.n_segments + 1)
-            power, power_above, covered = coil_amounts_per_segment(edges, start, end, density)
-            return power, power_above, covered / dx
-
-        # The loop runs over one array of mid-step tails: with the Movement rows as its input (and the mid
-        # position computed inside) XLA:CPU made the loop body 3x slower.
-        return jax.lax.map(at, movements.tail + 0.5 * movements.move[:, None])
+        mid_tail = movements.tail + 0.5 * movements.move[:, None]  # (n_substeps, n_bars)
+        edges = mid_tail[..., None] + dx * jnp.arange(cfg.n_segments + 1)
+        power, power_above, covered = coil_amounts_per_segment(edges, start, end, density)
+        return power, power_above, covered / dx
 
     def _heat(self, params: LineParams, state: LineState, m: Movement, power, power_above, inside, dt):
         """One sub-step of the heat balance and the shear, for a movement ``m`` of the bars and the coil
@@ -316,7 +307,7 @@ class HeatingLine:
         dt = params.control_period / self.config.n_substeps
 
         # The movement of every sub-step first (it needs no temperatures), then the coil amounts of all
-        # sub-steps in one loop, then the heat balance sub-step by sub-step (unrolled: the counts are static).
+        # sub-steps at once, then the heat balance sub-step by sub-step (unrolled: the counts are static).
         moved, movements = state, []
         for _ in range(self.config.n_substeps):
             m = self._move(params, moved, dt)
