@@ -16,6 +16,7 @@ The comparison with the usual stack is bench/vs_baseline.py.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -30,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.twin import HeatingLine
 from jaxforge.training import TrainConfig, Trainer
 
 
@@ -43,10 +45,13 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def bench_env(num_envs: int, steps: int, repeats: int) -> dict:
+def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16) -> dict:
+    """The env step with auto-reset, two ways: a fresh episode drawn at every step (gymnax's way), and
+    the episodes drawn ahead once per ``rollout`` steps (what the trainer does, ``PPOConfig.reset_pool``)."""
     env = HeatingEnv(EnvConfig())
     params = env.default_params()
     n_seg, n_sub = env.config.line.n_segments, env.config.line.n_substeps
+    v_reset = jax.vmap(env.reset, (0, None))
 
     def run(state, key):
         def body(state, k):
@@ -57,21 +62,38 @@ def bench_env(num_envs: int, steps: int, repeats: int) -> dict:
         state, r = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, r.sum()
 
-    _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
-    t0 = time.perf_counter()
-    compiled = jax.jit(run).lower(state, jax.random.PRNGKey(1)).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))  # warm-up
-    times = []
-    for i in range(repeats):
+    def run_drawn_ahead(state, key):
+        def rollout_body(state, k):
+            k_pool, k_steps = jax.random.split(k)
+            pool = v_reset(jax.random.split(k_pool, num_envs), params)
+
+            def body(state, k):
+                _, state, r, *_ = jax.vmap(env.step, (0, 0, None, None, 0))(
+                    jax.random.split(k, num_envs), state, jnp.zeros(3), params, pool)
+                return state, r
+
+            return jax.lax.scan(body, state, jax.random.split(k_steps, rollout))
+
+        state, r = jax.lax.scan(rollout_body, state, jax.random.split(key, max(1, steps // rollout)))
+        return state, r.sum()
+
+    _, state = v_reset(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
+    out = {}
+    for name, fn, n_steps in (("", run, steps), ("_drawn_ahead", run_drawn_ahead, max(1, steps // rollout) * rollout)):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + i)))
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
-    sps = num_envs * steps / med
-    return {"num_envs": num_envs, "steps": steps, "compile_seconds": compile_s, "median_seconds": med,
-            "env_steps_per_second": sps, "segment_updates_per_second": sps * n_seg * n_sub,
-            "segments": n_seg, "substeps": n_sub}
+        compiled = jax.jit(fn).lower(state, jax.random.PRNGKey(1)).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))  # warm-up
+        times = []
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + i)))
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        sps = num_envs * n_steps / med
+        out.update({f"compile_seconds{name}": compile_s, f"median_seconds{name}": med,
+                    f"env_steps_per_second{name}": sps, f"segment_updates_per_second{name}": sps * n_seg * n_sub})
+    return {"num_envs": num_envs, "steps": steps, "rollout": rollout, **out, "segments": n_seg, "substeps": n_sub}
 
 
 def machine() -> dict:
@@ -110,28 +132,34 @@ def profile_step(num_envs: int, steps: int, repeats: int) -> dict:
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
     zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])
     action = jnp.zeros(3)
+    pool = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(2), num_envs), params)
 
     def scanned(fn):
-        def run(state, key):
-            return jax.lax.scan(lambda s, k: (fn(s, k), None), state, jax.random.split(key, steps))[0]
+        def run(state, key, pool):
+            return jax.lax.scan(lambda s, k: (fn(s, k, pool), None), state, jax.random.split(key, steps))[0]
         return run
 
+    line3 = HeatingLine(dataclasses.replace(env.config.line, n_substeps=3))
     parts = {
-        "twin step (sub-steps: movement, coil overlap, losses, Curie, shear)": lambda s, k: s.replace(
+        "twin step (sub-steps: movement, coil overlap, losses, Curie, shear)": lambda s, k, _: s.replace(
             line=jax.vmap(lambda p, l: env.line.step(p, l, zone_power)[0])(s.params, s.line)),
-        "env step without reset (twin + shield + reward + observation)": lambda s, k: jax.vmap(
+        "twin step with 3 sub-steps (the warm-hold search's; guards against a codegen cliff)": lambda s, k, _: s.replace(
+            line=jax.vmap(lambda p, l: line3.step(p, l, zone_power)[0])(s.params, s.line)),
+        "env step without reset (twin + shield + reward + observation)": lambda s, k, _: jax.vmap(
             env.step_env, (0, 0, None, None))(jax.random.split(k, num_envs), s, action, params)[1],
-        "env step with auto-reset (what training runs)": lambda s, k: jax.vmap(env.step, (0, 0, None, None))(
-            jax.random.split(k, num_envs), s, action, params)[1],
-        "reset alone": lambda s, k: jax.vmap(env.reset, (0, None))(jax.random.split(k, num_envs), params)[1],
-        "observation alone": lambda s, k: s.replace(
+        "env step with auto-reset (a fresh episode drawn at every step, as gymnax does)": lambda s, k, _: jax.vmap(
+            env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, action, params)[1],
+        "env step with auto-reset from episodes drawn ahead (what training runs)": lambda s, k, pool: jax.vmap(
+            env.step, (0, 0, None, None, 0))(jax.random.split(k, num_envs), s, action, params, pool)[1],
+        "reset alone": lambda s, k, _: jax.vmap(env.reset, (0, None))(jax.random.split(k, num_envs), params)[1],
+        "observation alone": lambda s, k, _: s.replace(
             episode_return=jax.vmap(env.observation, (0, None))(s, params)[:, 0]),
-        "reward alone": lambda s, k: s.replace(episode_return=jax.vmap(env.reward, (0, 0, None))(s, s, params)[0]),
+        "reward alone": lambda s, k, _: s.replace(episode_return=jax.vmap(env.reward, (0, 0, None))(s, s, params)[0]),
     }
     out = {}
     for name, fn in parts.items():
-        compiled = jax.jit(scanned(fn)).lower(state, jax.random.PRNGKey(1)).compile()
-        med = _median_time(compiled, state, jax.random.PRNGKey(1), repeats=repeats)
+        compiled = jax.jit(scanned(fn)).lower(state, jax.random.PRNGKey(1), pool).compile()
+        med = _median_time(compiled, state, jax.random.PRNGKey(1), pool, repeats=repeats)
         out[name] = 1e9 * med / (num_envs * steps)
     return {"num_envs": num_envs, "ns_per_env_step": out}
 
@@ -155,11 +183,16 @@ def write_results(results: dict, path: Path) -> None:
              f"jax {results['machine']['jax']}, {results['machine']['date']}.", "",
              "Regenerated by `python bench/throughput.py`; medians of repeated runs after a warm-up, measured in one run.",
              "", "## Environment only (full env step: twin, reward, observation, auto-reset)", "",
-             "| num_envs | env steps/s | segment updates/s | compile (s) | peak memory (MB) |",
-             "| --- | --- | --- | --- | --- |"]
-    lines += _rows(results["env_only"], 1, lambda r: [r["num_envs"], f"{r['env_steps_per_second']:,.0f}",
-                                                      f"{r['segment_updates_per_second']:,.0f}"])
-    lines += ["", "A segment update is one segment through one sub-step (40 segments x 2 sub-steps per env step).", ""]
+             "| num_envs | env steps/s | segment updates/s | episodes drawn ahead: env steps/s | segment updates/s "
+             "| compile (s) | peak memory (MB) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += _rows(results["env_only"], 1, lambda r: [
+        r["num_envs"], f"{r['env_steps_per_second']:,.0f}", f"{r['segment_updates_per_second']:,.0f}",
+        f"{r['env_steps_per_second_drawn_ahead']:,.0f}", f"{r['segment_updates_per_second_drawn_ahead']:,.0f}"])
+    lines += ["", "A segment update is one segment through one sub-step (40 segments x 2 sub-steps per env step). "
+              "The first pair of columns draws a fresh episode for every env at every step (gymnax's auto-reset); "
+              "the second draws each env's next episode once per 16-step rollout, as the trainer does "
+              "(`PPOConfig.reset_pool`).", ""]
     if results.get("end_to_end"):
         lines += ["## End to end (jitted PPO: rollout, GAE, 4 epochs x 4 minibatches, 64x64 MLPs)", "",
                   "| num_envs | seeds | env steps/s | compile (s) | peak memory (MB) |", "| --- | --- | --- | --- | --- |"]

@@ -89,6 +89,8 @@ class TrainConfig:
     activation: str = _f("tanh", "activation of the hidden layers", choices=("tanh", "relu", "elu"))
     log_std_init: float = _f(-1.0, "initial log standard deviation of the Gaussian policy")
     normalize_obs: bool = _f(True, "running observation normalisation (statistics saved in the checkpoint)")
+    reset_pool: bool = _f(True, "draw each env's next episode once per rollout instead of at every step "
+                                "(about a fifth of the env step saved)")
     # --- gradient fine-tuning through the twin (after PPO) -------------------------------------
     finetune_steps: int = _f(-1, "gradient steps that fine-tune the policy through the differentiable twin after "
                                  f"PPO (docs/training.md); -1: {WARM_HOLD_FINETUNE_STEPS} in warm-hold mode, "

@@ -71,6 +71,34 @@ def test_episode_terminates_when_the_bar_has_left_and_resets_itself():
     assert int(info["pieces_desired"][t_end, 0]) == 20
 
 
+def test_a_fresh_episode_given_ahead_is_what_the_auto_reset_starts():
+    # The trainer draws each env's next episode once per rollout and passes it as reset_to: the step is
+    # then the same as with the reset drawn in the step, and a running episode is left alone.
+    env = HeatingEnv(CFG)
+    params = env.default_params("train", max_steps=3)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    _, state = jax.vmap(env.reset, (0, None))(keys, params)
+    state = state.replace(step=jnp.array([0, 2, 0, 2], jnp.int32))  # envs 1 and 3 hit the time limit now
+    step_keys = jax.random.split(jax.random.PRNGKey(4), 4)
+    action = jnp.full(3, 0.3)
+    drawn = jax.vmap(env.step, (0, 0, None, None))(step_keys, state, action, params)
+    given = jax.vmap(env.step, (0, 0, None, None, 0))(step_keys, state, action, params,
+                                                      jax.vmap(env.reset, (0, None))(step_keys, params))
+    for a, b in zip(jax.tree.leaves(drawn), jax.tree.leaves(given)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A pool drawn with other keys: the ended envs start it, the others go on unchanged.
+    pool_obs, pool_state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(5), 4), params)
+    obs, nxt, *_, info = jax.vmap(env.step, (0, 0, None, None, 0))(step_keys, state, action, params,
+                                                                   (pool_obs, pool_state))
+    np.testing.assert_array_equal(np.asarray(info["done"]), [False, True, False, True])
+    for i in (1, 3):
+        np.testing.assert_array_equal(np.asarray(obs[i]), np.asarray(pool_obs[i]))
+        np.testing.assert_array_equal(np.asarray(nxt.line.enthalpy[i]), np.asarray(pool_state.line.enthalpy[i]))
+    for i in (0, 2):
+        np.testing.assert_array_equal(np.asarray(obs[i]), np.asarray(drawn[0][i]))
+        assert int(nxt.step[i]) == 1
+
+
 def test_time_limit_truncates_instead_of_terminating():
     env = HeatingEnv(CFG)
     params = env.default_params("nominal", max_steps=30)

@@ -46,6 +46,11 @@ class PPOConfig:
     log_std_init: float = -1.0
     normalize_obs: bool = True
     normalize_advantages: bool = True
+    reset_pool: bool = True
+    """Draw each environment's next episode once per rollout (``env.step(..., reset_to=...)``) instead of
+    at every step.  An environment whose episodes are shorter than ``num_steps`` would start two episodes
+    of one rollout from the same draw; the heating line's episodes last 150 steps and more.  Needs an
+    env whose ``step`` takes ``reset_to`` (``HeatingEnv``); turn it off for other gymnax envs."""
 
     @property
     def batch_size(self) -> int:
@@ -227,7 +232,7 @@ def make_train(config: PPOConfig, env, env_params):
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
     obs_size = env.observation_size()
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
-    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None, 0) if config.reset_pool else (0, 0, 0, None))
 
     norm = normalizer(config.normalize_obs)
 
@@ -250,6 +255,10 @@ def make_train(config: PPOConfig, env, env_params):
 
     def _update(state: TrainState, _):
         # ------------------------------------------------------------------ rollout
+        rng, k_pool = jax.random.split(state.rng)
+        # Each environment's next episode, drawn once for the rollout (see PPOConfig.reset_pool).
+        pool = (v_reset(jax.random.split(k_pool, config.num_envs), env_params),) if config.reset_pool else ()
+
         def _env_step(carry, _):
             env_state, obs, rng = carry
             rng, k_act, k_env = jax.random.split(rng, 3)
@@ -258,7 +267,7 @@ def make_train(config: PPOConfig, env, env_params):
             action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
             log_prob = gaussian_log_prob(action, mean, log_std)
             next_obs, env_state, reward, term, trunc, info = v_step(
-                jax.random.split(k_env, config.num_envs), env_state, action, env_params)
+                jax.random.split(k_env, config.num_envs), env_state, action, env_params, *pool)
             final_value = network.apply(state.params, norm(state.obs_norm, info["final_obs"]))[2]
             t = Transition(obs_n, action, log_prob, value, reward, term, trunc, final_value)
             keep = {k: info[k] for k in ("done", "episode_return", "pieces", "pieces_desired", "pieces_required",
@@ -266,7 +275,7 @@ def make_train(config: PPOConfig, env, env_params):
             return (env_state, next_obs, rng), (t, keep, obs)
 
         (env_state, last_obs, rng), (traj, infos, raw_obs) = jax.lax.scan(
-            _env_step, (state.env_state, state.obs, state.rng), None, config.num_steps)
+            _env_step, (state.env_state, state.obs, rng), None, config.num_steps)
         last_value = network.apply(state.params, norm(state.obs_norm, last_obs))[2]
         advantages, targets = compute_gae(traj, last_value, config.gamma, config.gae_lambda)
 

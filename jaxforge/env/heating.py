@@ -467,12 +467,18 @@ class HeatingEnv:
         )
         return obs, stepped, reward, terminated, truncated, info
 
-    def step(self, key, state: EnvState, action, params: EnvParams):
+    def step(self, key, state: EnvState, action, params: EnvParams, reset_to=None):
         """:meth:`step_env`, then a reset where the episode ended (``info["final_obs"]`` keeps the last
-        observation of the ended episode)."""
+        observation of the ended episode).
+
+        ``reset_to``: the ``(obs, state)`` of a fresh episode (from :meth:`reset`) to start where this one
+        ends.  By default a fresh episode is drawn from ``key`` at every step, as gymnax does; a trainer
+        can instead draw one per environment ahead, once per rollout, and save most of that work (the
+        reset is about a fifth of a vmapped env step).
+        """
         obs_final, stepped, reward, terminated, truncated, info = self.step_env(key, state, action, params)
         done = info["done"]
-        obs_reset, state_reset = self.reset(key, params)
+        obs_reset, state_reset = self.reset(key, params) if reset_to is None else reset_to
         state_next = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, stepped)
         obs = jnp.where(done, obs_reset, obs_final)
         return obs, state_next, reward, terminated, truncated, info
