@@ -137,12 +137,14 @@ def stroke_durations(base, delta, n_turns, max_turns=MAX_TURNS):
 class WarmHoldSearch:
     """Scores warm-hold patterns on the twin from fixed production-stop states."""
 
-    def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 256):
+    def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 1024):
         grid.validate()
         self.grid = grid
         self.batch_size = batch_size
         self.line = HeatingLine(LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS,
                                            n_substeps=substeps_for(max(grid.hold_speed), n_segments)))
+        # The restart is production at line speed: the sub-steps it needs (two, as in the env), not the hold's.
+        self.restart_line = HeatingLine(dataclasses.replace(self.line.config, n_substeps=substeps_for(0.0, n_segments)))
         params = self.line.default_params(hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
         self.params = params
         env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS)))
@@ -190,17 +192,18 @@ class WarmHoldSearch:
         line_length = lp.line_length
         grid = jnp.linspace(0.0, line_length, self.profile.shape[0])
         hold_zone = jnp.stack([0.0, zone2_hold_power * MW, hold_power * MW, hold_power * MW, hold_power * MW])
-        schedule = jnp.concatenate([jnp.broadcast_to(hold_zone, (self.n_hold, 5)),
-                                    jnp.broadcast_to(self.recipe, (self.n_restart, 5))])
+        hold_schedule = jnp.broadcast_to(hold_zone, (self.n_hold, 5))
+        restart_schedule = jnp.broadcast_to(self.recipe, (self.n_restart, 5))
 
         def from_stop(start):
             p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time)
-            final, hist = self.line.simulate(p, start, schedule)
+            held, hist = self.line.simulate(p, start, hold_schedule)
+            final, _ = self.restart_line.simulate(p, held, restart_schedule)
             temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
             centres = self.line.segment_centres(p, hist.tail)[:, 0]
-            t_end, c_end = temps[self.n_hold - 1], centres[self.n_hold - 1]
+            t_end, c_end = temps[-1], centres[-1]
             dev = t_end - jnp.interp(c_end, grid, self.profile)
-            in_line_hold = jnp.all((tail[: self.n_hold] >= 0.0) & (tail[: self.n_hold] + p.bar_length <= line_length))
+            in_line_hold = jnp.all((tail >= 0.0) & (tail + p.bar_length <= line_length))
             exit_t = final.exit_temperature[0]
             return dict(
                 unevenness=jnp.mean(jnp.abs(dev)),
@@ -210,7 +213,7 @@ class WarmHoldSearch:
                 exit_required=jnp.mean((exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
                 exit_min=jnp.min(exit_t),
                 exit_max=jnp.max(exit_t),
-                hold_mean_temperature=jnp.mean(temps[: self.n_hold]),
+                hold_mean_temperature=jnp.mean(temps),
                 peak_temperature=final.peak_temperature,
                 in_line=in_line_hold,
                 cleared=jnp.all(final.sheared),
