@@ -215,8 +215,12 @@ def write_results(results: dict, path: Path) -> None:
                   f"{b['machine']['cpu']}, {b['machine']['date']})", "",
                   "| | env steps/s | jaxforge / it |", "| --- | --- | --- |",
                   f"| jaxforge env, jit(vmap), 8192 envs | {e['jaxforge_8192']:,.0f} | |",
+                  *([f"| jaxforge env, 8192 envs, episodes drawn ahead per 16-step rollout (as in training) | "
+                     f"{e['jaxforge_8192_drawn_ahead']:,.0f} | |"] if "jaxforge_8192_drawn_ahead" in e else []),
                   f"| numpy env, one env at a time from Python (16 envs) | {e['numpy_one_env_at_a_time']:,.0f} | "
-                  f"{r['env_only_vs_python_loop']:,.0f} x |",
+                  f"{r['env_only_vs_python_loop']:,.0f} x"
+                  + (f" ({r['env_only_drawn_ahead_vs_python_loop']:,.0f} x drawn ahead)"
+                     if "env_only_drawn_ahead_vs_python_loop" in r else "") + " |",
                   f"| numpy env vectorised over 2048 envs | {e['numpy_vectorised_2048']:,.0f} | "
                   f"{r['env_only_vs_numpy_vectorised']:,.1f} x |",
                   f"| jaxforge PPO end to end, 2048 envs | {t['jaxforge_ppo_2048']:,.0f} | |",

@@ -7,7 +7,8 @@
 * Equal work: the numpy environment (bench/numpy_env.py: the same physics, observation and reward in
   float64) and the twin run the same fixed random schedule from the same nominal bar; the exit
   temperatures and rewards must agree before anything is timed.
-* Env only: jaxforge's jitted vmapped env at 8192 environments, against the numpy environment stepped
+* Env only: jaxforge's jitted vmapped env at 8192 environments (a fresh episode drawn at every step, and
+  drawn once per 16-step rollout as the trainer does), against the numpy environment stepped
   one environment at a time from Python (16 environments in a loop), and against the numpy environment
   vectorised over 2048 environments.
 * End to end: jaxforge PPO at 2048 environments (default settings) against Stable-Baselines3 PPO on its
@@ -118,6 +119,7 @@ def main(argv=None) -> int:
         "machine": machine(),
         "agreement": agree,
         "env_only": {"jaxforge_8192": jax_env["env_steps_per_second"],
+                     "jaxforge_8192_drawn_ahead": jax_env["env_steps_per_second_drawn_ahead"],
                      "numpy_one_env_at_a_time": loop["env_steps_per_second"],
                      "numpy_vectorised_2048": vectorised["env_steps_per_second"]},
         "end_to_end": {"jaxforge_ppo_2048": jax_e2e["env_steps_per_second"],
@@ -126,6 +128,7 @@ def main(argv=None) -> int:
     e, t = result["env_only"], result["end_to_end"]
     result["ratios"] = {
         "env_only_vs_python_loop": e["jaxforge_8192"] / e["numpy_one_env_at_a_time"],
+        "env_only_drawn_ahead_vs_python_loop": e["jaxforge_8192_drawn_ahead"] / e["numpy_one_env_at_a_time"],
         "env_only_vs_numpy_vectorised": e["jaxforge_8192"] / e["numpy_vectorised_2048"],
         "end_to_end_vs_sb3": t["jaxforge_ppo_2048"] / t["sb3_ppo_defaults_8_envs"],
     }
