@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxforge.env import EnvConfig, HeatingEnv
-from jaxforge.twin import HeatingLine
 from jaxforge.training import TrainConfig, Trainer
+from jaxforge.twin import HeatingLine
 
 
 def cpu_model() -> str:
