@@ -87,7 +87,7 @@ class Movement(NamedTuple):
     mode_time: jnp.ndarray  # s in that mode at the start of the sub-step
     hold_done: jnp.ndarray  # the automatic warm hold has started (now or before)
     tail: jnp.ndarray  # (n_bars,) m, bar tails at the start of the sub-step
-    move: jnp.ndarray  # (n_bars,) m, displacement over the sub-step
+    move: jnp.ndarray  # m, displacement over the sub-step (every bar moves with the line)
 
 
 def sanitize_zone_powers(zone_powers, zone_max_power):
