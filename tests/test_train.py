@@ -1,6 +1,7 @@
 """The trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures, fine-tuning."""
 
 import csv
+import dataclasses
 import subprocess
 import sys
 
@@ -77,6 +78,27 @@ def test_minibatch_order_is_a_permutation_that_puts_each_index_in_a_uniformly_ra
     # Neighbouring indices (one env's consecutive steps) are not kept together.
     together = np.mean(minibatch_of[:, 0] == minibatch_of[:, 1])
     assert abs(together - 1 / minibatches) < 0.1
+
+
+def test_the_episode_pool_needs_an_env_that_takes_the_next_episode():
+    from jaxforge.agents.ppo import make_train
+    from jaxforge.env import EnvConfig, HeatingEnv
+
+    class GymnaxShaped:  # an env with gymnax's step signature only
+        def __init__(self, env):
+            self.env = env
+            self.num_actions = env.num_actions
+            self.observation_size = env.observation_size
+            self.reset = env.reset
+
+        def step(self, key, state, action, params):
+            return self.env.step(key, state, action, params)
+
+    env = HeatingEnv(EnvConfig())
+    cfg = PPOConfig(num_envs=4, num_steps=2, total_timesteps=8, num_minibatches=1)
+    with pytest.raises(ValueError, match="reset_pool"):
+        make_train(cfg, GymnaxShaped(env), None)
+    make_train(dataclasses.replace(cfg, reset_pool=False), GymnaxShaped(env), None)  # builds
 
 
 def test_minibatch_divisibility_fails_clearly_before_compiling(tmp_path):

@@ -14,6 +14,7 @@ The agent layer knows environments only through the gymnax-shaped interface.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -226,6 +227,9 @@ def initial_params(network, obs_size: int, key):
 def make_train(config: PPOConfig, env, env_params):
     """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
     config.validate()
+    if config.reset_pool and "reset_to" not in inspect.signature(env.step).parameters:
+        raise ValueError("PPOConfig.reset_pool needs an env whose step(key, state, action, params, reset_to) "
+                         "takes the next episode (HeatingEnv does); set reset_pool=False for this env")
     network = ActorCritic(env.num_actions, tuple(config.hidden), config.activation, config.log_std_init)
     n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
     lr = optax.linear_schedule(config.lr, 0.0, n_opt_steps) if config.anneal_lr else config.lr
