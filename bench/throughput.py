@@ -53,26 +53,21 @@ def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16) -> dic
     n_seg, n_sub = env.config.line.n_segments, env.config.line.n_substeps
     v_reset = jax.vmap(env.reset, (0, None))
 
-    def run(state, key):
-        def body(state, k):
-            _, state, r, *_ = jax.vmap(env.step, (0, 0, None, None))(
-                jax.random.split(k, num_envs), state, jnp.zeros(3), params)
-            return state, r
+    def env_step(state, k, pool=None):
+        ahead = () if pool is None else (pool,)
+        _, state, r, *_ = jax.vmap(env.step, (0, 0, None, None) + (0,) * len(ahead))(
+            jax.random.split(k, num_envs), state, jnp.zeros(3), params, *ahead)
+        return state, r
 
-        state, r = jax.lax.scan(body, state, jax.random.split(key, steps))
+    def run(state, key):
+        state, r = jax.lax.scan(env_step, state, jax.random.split(key, steps))
         return state, r.sum()
 
     def run_drawn_ahead(state, key):
         def rollout_body(state, k):
             k_pool, k_steps = jax.random.split(k)
             pool = v_reset(jax.random.split(k_pool, num_envs), params)
-
-            def body(state, k):
-                _, state, r, *_ = jax.vmap(env.step, (0, 0, None, None, 0))(
-                    jax.random.split(k, num_envs), state, jnp.zeros(3), params, pool)
-                return state, r
-
-            return jax.lax.scan(body, state, jax.random.split(k_steps, rollout))
+            return jax.lax.scan(lambda s, k: env_step(s, k, pool), state, jax.random.split(k_steps, rollout))
 
         state, r = jax.lax.scan(rollout_body, state, jax.random.split(key, max(1, steps // rollout)))
         return state, r.sum()
