@@ -27,7 +27,7 @@ from flax import serialization
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig, make_finetune
 from jaxforge.agents.ppo import PPOConfig, initial_params, make_train, normalizer
 from jaxforge.devices import batch_mesh, mesh_size
-from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv
+from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv, wrap
 from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
 from jaxforge.search import DEFAULT_PATTERN_FILE, substeps_for
 from jaxforge.twin import LineConfig
@@ -236,7 +236,7 @@ def make_env(cfg: TrainConfig, scenario: str | None = None):
         substeps = max(env_cfg.line.n_substeps, substeps_for(line_overrides.get("hold_speed", 0.0), cfg.segments))
         env_cfg = dataclasses.replace(env_cfg, line=dataclasses.replace(
             env_cfg.line, n_hold_turns=len(line_overrides["hold_turns"]), n_substeps=substeps))
-    env = HeatingEnv(env_cfg)
+    env = wrap(HeatingEnv(env_cfg))
     line_params = env.line.default_params(**line_overrides)
     overrides.update(even=cfg.w_even, heat=cfg.w_heat, move=cfg.w_move, exit=cfg.w_exit)
     if cfg.preset == "paper":

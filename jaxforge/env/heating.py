@@ -1,27 +1,33 @@
-"""The heating line as a functional, gymnax-1.0 shaped MDP (paper 3.5).
+"""The heating line as a functional MDP core (paper 3.5), gymnax-1.0 shaped.
 
-``env = HeatingEnv(EnvConfig(...))`` is stateless.  ``reset(key, params) -> (obs, state)`` and
-``step(key, state, action, params) -> (obs, state, reward, terminated, truncated, info)``; ``step``
-resets by itself when an episode ends, and puts the observation before the reset in
-``info["final_obs"]`` so a trainer can bootstrap from it at a time-limit truncation.
+``env = HeatingEnv(EnvConfig(...))`` is stateless.  ``reset(key, params) -> (obs, state)`` draws the
+bar's initial state (stock temperature and profile, head position, when the stop comes) from
+``params.scenario`` on the line ``params.line``; ``step(key, state, action, params) -> (obs, state,
+reward, terminated, truncated, info)`` is one control period: dynamics, observation, reward.  It never
+resets and never truncates.  What is not the MDP lives in :mod:`jaxforge.env.wrappers`: domain
+randomisation of the line's physics, the safety shield, the time limit, episode metrics and the
+automatic reset (with ``info["final_obs"]`` and the reset pool); :func:`jaxforge.env.wrappers.wrap`
+assembles the standard stack.
 
-* Action: zone 3-5 powers in ``[-1, 1]^3``, mapped linearly to ``[0, P_max]`` (0.4 MW).  Actions outside
-  ``[-1, 1]`` are clipped, NaN counts as 0 W; both are reported in ``info["power_fault"]``.
-  Zones 1-2 are fixed (2 and 4.2 MW in production; reduced holding powers during a warm hold).
+The plant is data: the line description (``EnvConfig.plant``, a line file) says which zones the
+controller drives (one action entry each), which run at fixed powers, where the pyrometers are, the
+recipe and the temperature windows.
+
+* Action: the controlled zones' powers in ``[-1, 1]^n``, mapped linearly to ``[0, P_max]``.  Actions
+  outside ``[-1, 1]`` are clipped, NaN counts as 0 W; both are reported in ``info["power_fault"]``.
+  Fixed zones run at their line-file powers (reduced holding powers during a warm hold).
 * Observation ``"full"`` (paper): segment temperatures, head and tail position, time, plus the warm-hold
   flag and hold progress; ``"pyrometer"``: the pyrometer readings and whether a bar is under each (what
   the real line measures) instead of the segment temperatures.  Temperatures are normalised as their
   deviation from the target profile at their position (20 K per unit), positions by the line length,
   time by the time limit.
 * Reward (paper): ``R_even = clip(-log10(mean |T - T_target(zone)|), -2, 1)``, ``R_heat = -5`` when any
-  element is above 1100 C, ``R_move`` = head position scaled to [0, 3]; plus ``R_exit`` (same form as
+  element is above the limit, ``R_move`` = head position scaled to [0, 3]; plus ``R_exit`` (same form as
   R_even, over the pieces cut in the step), which the paper does not have (weight 0 in ``--preset paper``).
-* Safety shield (paper 3.5): cuts a zone's power while a segment inside it is within ``shield_margin``
-  of the maximum temperature; on by default for bars longer than 10 m.  Reported in ``info``.
 * Process objective (for gradient methods, not a reward): ``info`` carries differentiable per-step terms,
-  ``exit_sq_error`` (sum over the pieces cut in the step of ``((T_exit - 1070) / 5 K)^2``), ``pieces_cut``
-  and ``overheat_sq`` (this step's growth of ``sum(relu(T_max - 1097 C)^2)`` over the elements' running
-  maxima); :func:`episode_objective` turns an episode's sums into one number.  The gradient optimum
+  ``exit_sq_error`` (sum over the pieces cut in the step of ``((T_exit - target) / 5 K)^2``), ``pieces_cut``
+  and ``overheat_sq`` (this step's growth of ``sum(relu(T_max - (limit - 3 K))^2)`` over the elements'
+  running maxima); :func:`episode_objective` turns an episode's sums into one number.  The gradient optimum
   (:mod:`jaxforge.evaluate.optimum`) and the gradient fine-tuning (:mod:`jaxforge.agents.finetune`) minimise it.
 
 The env layer knows the twin, never the agents.
@@ -39,13 +45,12 @@ from flax import struct
 
 from jaxforge.env import scenarios as scn
 from jaxforge.env.spaces import Box
-from jaxforge.twin import MW, WARM_HOLD, HeatingLine, LineConfig, LineParams, LineState, constant_schedule
-from jaxforge.twin.spec import SPEC
+from jaxforge.twin import (WARM_HOLD, HeatingLine, LineConfig, LineDescription, LineParams, LineState,
+                           constant_schedule, default_line, line_params)
 
 MODES = ("normal", "warm-hold")
 OBSERVATIONS = ("full", "pyrometer")
 SHIELDS = ("auto", "on", "off")
-N_CONTROLLED = 3  # zones 3, 4, 5
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -62,17 +67,24 @@ def episode_objective(exit_sq_error, pieces_cut, overheat_sq, overheat_weight=10
     return exit_sq_error / jnp.maximum(pieces_cut, 1.0) + overheat_weight * overheat_sq
 
 
+def _default_plant() -> LineDescription:
+    return default_line()
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Static configuration of the environment (changes the compiled graph)."""
 
     line: LineConfig = LineConfig()
+    """The twin's static configuration (segments, sub-steps, ...); its zones and coils match ``plant``."""
     mode: str = "normal"
     """"normal" (DRL_n) or "warm-hold" (DRL_wh: production, warm hold, restart)."""
     observation: str = "full"
     """"full" (segment temperatures, as in the paper) or "pyrometer" (pyrometer readings only)."""
     shield: str = "auto"
-    """Safety shield: "auto" (on for bars longer than 10 m), "on" or "off"."""
+    """Safety shield (:class:`jaxforge.env.wrappers.Shield`): "auto" (on for bars longer than 10 m), "on", "off"."""
+    plant: LineDescription = dataclasses.field(default_factory=_default_plant)
+    """The line description (``jaxforge.twin.load_line``): zones, controlled zones, pyrometers, limits."""
 
     def __post_init__(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS)):
@@ -80,8 +92,30 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.line.n_bars != 1:
             raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode), got {self.line.n_bars}")
-        if self.line.n_zones != 5:
-            raise ValueError(f"EnvConfig.line.n_zones must be 5 (zones 3-5 are controlled), got {self.line.n_zones}")
+        layout = (self.plant.n_zones, self.plant.coils_per_zone)
+        if (self.line.n_zones, self.line.coils_per_zone) != layout:
+            raise ValueError(f"EnvConfig.line has {self.line.n_zones} zones x {self.line.coils_per_zone} coils, the "
+                             f"line {self.plant.source} {layout[0]} x {layout[1]}: build it with "
+                             "jaxforge.twin.line_config(plant)")
+
+    @property
+    def controlled(self) -> tuple:
+        return self.plant.controlled_zones
+
+    @property
+    def fixed(self) -> tuple:
+        return self.plant.fixed_zones
+
+    @property
+    def spec(self):
+        return self.plant.spec
+
+
+def _pick(x, idx: tuple):
+    """``x[..., idx]`` for static indices: a slice where they are contiguous."""
+    if idx == tuple(range(idx[0], idx[0] + len(idx))):
+        return x[..., idx[0]:idx[0] + len(idx)]
+    return x[..., np.asarray(idx)]
 
 
 @struct.dataclass
@@ -92,7 +126,7 @@ class RewardWeights:
     exit: jnp.ndarray  # weight of R_exit (not in the paper)
     heat_penalty: jnp.ndarray  # R_heat when overheated (-5 in the paper, given here as 5)
     move_scale: jnp.ndarray  # R_move at the line end (3)
-    zone_weights: jnp.ndarray  # (5,) weight of each zone's segments in the mean of R_even
+    zone_weights: jnp.ndarray  # (n_zones,) weight of each zone's segments in the mean of R_even
 
 
 @struct.dataclass
@@ -102,8 +136,8 @@ class EnvParams:
     reward: RewardWeights
     target_profile: jnp.ndarray  # (n,) C, target temperature along the line (R_even), on a uniform grid 0..line_length
     target: jnp.ndarray  # C, target exit temperature (R_exit)
-    production_power: jnp.ndarray  # (2,) W, zones 1-2 in production
-    hold_power: jnp.ndarray  # (2,) W, zones 1-2 during a warm hold
+    production_power: jnp.ndarray  # (n_fixed,) W, the fixed zones in production
+    hold_power: jnp.ndarray  # (n_fixed,) W, the fixed zones during a warm hold
     max_steps: jnp.ndarray  # int32, time limit (truncation)
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
 
@@ -111,10 +145,10 @@ class EnvParams:
 @struct.dataclass
 class EnvState:
     line: LineState
-    params: LineParams  # this episode's line (randomised at reset)
-    upstream_scale: jnp.ndarray  # (2,) this episode's delivered fraction of the zone 1-2 power (converter drift)
+    params: LineParams  # this episode's line (randomised at reset by the DomainRandomization wrapper)
+    upstream_scale: jnp.ndarray  # (n_fixed,) this episode's delivered fraction of the fixed zones' power
     step: jnp.ndarray  # int32 control steps in this episode
-    episode_return: jnp.ndarray
+    extras: dict  # what the wrappers keep per episode (episode return, ...), by wrapper
 
 
 def _zone_regions(line_params: LineParams, coils_per_zone: int):
@@ -123,34 +157,37 @@ def _zone_regions(line_params: LineParams, coils_per_zone: int):
 
 
 class HeatingEnv:
-    """Functional environment over :class:`~jaxforge.twin.HeatingLine` with one bar per episode."""
+    """The MDP core over :class:`~jaxforge.twin.HeatingLine` with one bar per episode."""
 
-    def __init__(self, config: EnvConfig = EnvConfig()):
+    def __init__(self, config: EnvConfig | None = None):
+        config = config or EnvConfig()
         self.config = config
         self.line = HeatingLine(config.line)
+        self.spec = config.plant.spec
 
     # ------------------------------------------------------------------------------------ params
     def default_params(self, scenario: str | scn.Scenario = "train", **overrides) -> EnvParams:
         """Default parameters; ``overrides`` may name any EnvParams field or reward weight."""
-        line_params = overrides.pop("line", None) or self.line.default_params()
+        plant = self.config.plant
+        line_p = overrides.pop("line", None) or line_params(plant, self.config.line)
         if isinstance(scenario, str) and scenario not in scn.SCENARIOS:
             raise ValueError(f"scenario must be one of {sorted(scn.SCENARIOS)}, got {scenario!r}")
         scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
         scn.validate_scenario(scenario_v)
         reward_fields = {f for f in RewardWeights.__dataclass_fields__}
         reward = dict(even=1.0, heat=1.0, move=1.0, exit=1.0, heat_penalty=5.0, move_scale=3.0,
-                      zone_weights=(0.0, 0.0, 1.0, 1.0, 1.0))
+                      zone_weights=tuple(1.0 if z.controlled else 0.0 for z in plant.zones))
         for k in list(overrides):
             if k in reward_fields:
                 reward[k] = overrides.pop(k)
-        steps = self.line.steps_to_clear(line_params, head_position=0.0) + 8
+        steps = self.line.steps_to_clear(line_p, head_position=0.0) + 8
         if self.config.mode == "warm-hold":
-            steps += int(math.ceil(float(line_params.hold_duration) / float(line_params.control_period)))
+            steps += int(math.ceil(float(line_p.hold_duration) / float(line_p.control_period)))
         values = dict(
-            target_profile=self.nominal_profile(line_params),
-            target=SPEC.target,
-            production_power=(2.0 * MW, 4.2 * MW),
-            hold_power=(0.0, 0.5 * MW),
+            target_profile=self.nominal_profile(line_p),
+            target=self.spec.target,
+            production_power=tuple(plant.recipe_power[list(self.config.fixed)]),
+            hold_power=tuple(plant.hold_power[list(self.config.fixed)]),
             max_steps=steps,
             shield_margin=10.0,
         )
@@ -158,10 +195,10 @@ class HeatingEnv:
         if unknown:
             raise ValueError(f"unknown EnvParams field(s) {sorted(unknown)}; known: {sorted(values) + sorted(reward)}")
         values.update(overrides)
-        self._validate_values(values, reward)
+        self._validate_values(values, reward, plant)
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return EnvParams(
-            line=line_params,
+            line=line_p,
             scenario=scenario_v,
             reward=RewardWeights(**{k: f(v) for k, v in reward.items()}),
             target_profile=f(values["target_profile"]),
@@ -173,7 +210,7 @@ class HeatingEnv:
         )
 
     @staticmethod
-    def _validate_values(values, reward):
+    def _validate_values(values, reward, plant: LineDescription):
         def bad(name, allowed, v):
             raise ValueError(f"EnvParams.{name} must be {allowed}, got {v}")
 
@@ -182,14 +219,15 @@ class HeatingEnv:
             if not np.all(np.isfinite(v)) or np.any(v < 0):
                 bad(f"reward.{name}", "finite and >= 0", v)
         zw = np.asarray(reward["zone_weights"], np.float64)
-        if zw.shape != (5,) or np.any(zw < 0) or not np.any(zw > 0):
-            bad("reward.zone_weights", "5 weights >= 0, not all 0", zw)
+        if zw.shape != (plant.n_zones,) or np.any(zw < 0) or not np.any(zw > 0):
+            bad("reward.zone_weights", f"{plant.n_zones} weights >= 0 (one per zone), not all 0", zw)
         if int(values["max_steps"]) < 1:
             bad("max_steps", ">= 1", values["max_steps"])
         for name in ("production_power", "hold_power"):
             v = np.asarray(values[name], np.float64)
-            if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(v < 0):
-                bad(name, "two finite powers >= 0 W (zones 1 and 2)", v)
+            n_fixed = len(plant.fixed_zones)
+            if v.shape != (n_fixed,) or not np.all(np.isfinite(v)) or np.any(v < 0):
+                bad(name, f"{n_fixed} finite powers >= 0 W (the fixed zones {plant.fixed_zones})", v)
         if not 0 <= float(values["shield_margin"]) <= 200:
             bad("shield_margin", "in [0, 200] K", values["shield_margin"])
 
@@ -199,10 +237,11 @@ class HeatingEnv:
         The paper's R_even compares each element with "the target temperature at each zone"; the
         natural target inside a zone is where the nominal line (the recipe on the calibrated line) has the
         bar at that position, so the target is that trajectory, shifted so that it ends at the 1070 C exit
-        target.  Zones with zero weight in ``reward.zone_weights`` are ignored.
+        target.  Zones with zero weight in ``reward.zone_weights`` are ignored.  The recipe is the line
+        file's ``production_power_mw`` of every zone.
         """
         n = self.line.steps_to_clear(line_params)
-        recipe = jnp.asarray([2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW])
+        recipe = jnp.asarray(self.config.plant.recipe_power)
         final, hist = jax.jit(self.line.simulate)(line_params, self.line.initial_state(line_params),
                                                   constant_schedule(recipe, n))
         mid = self.config.line.n_segments // 2
@@ -211,7 +250,7 @@ class HeatingEnv:
         keep = centres <= float(line_params.line_length)
         grid = np.linspace(0.0, float(line_params.line_length), n_points)
         profile = np.interp(grid, centres[keep], temps[keep])
-        offset = SPEC.target - float(np.asarray(final.exit_temperature)[0, mid])
+        offset = self.spec.target - float(np.asarray(final.exit_temperature)[0, mid])
         return profile + offset
 
     def target_at(self, position, lp: LineParams, params: EnvParams):
@@ -229,7 +268,7 @@ class HeatingEnv:
 
     def zone_weight_at(self, position, lp: LineParams, zone_weights):
         """R_even weight of the zone region each position lies in (zone z runs from its first coil to
-        the first coil of zone z+1; before zone 1 counts as zone 1, after zone 5 as zone 5)."""
+        the first coil of zone z+1; before the first zone counts as the first, after the last as the last)."""
         starts = _zone_regions(lp, self.config.line.coils_per_zone)
         weight = jnp.full(jnp.shape(position), zone_weights[0])
         for z in range(1, starts.shape[-1]):  # a comparison per zone: no search, no gather
@@ -239,13 +278,14 @@ class HeatingEnv:
     # ------------------------------------------------------------------------------------ spaces
     @property
     def num_actions(self) -> int:
-        return N_CONTROLLED
+        """One action per controlled zone."""
+        return len(self.config.controlled)
 
     def action_space(self, params: EnvParams | None = None) -> Box:
-        return Box.uniform(-1.0, 1.0, (N_CONTROLLED,))
+        return Box.uniform(-1.0, 1.0, (self.num_actions,))
 
     def observation_size(self) -> int:
-        n = self.config.line.n_segments if self.config.observation == "full" else 2 * self.config.line.n_coils
+        n = self.config.line.n_segments if self.config.observation == "full" else 2 * self.config.plant.n_pyrometers
         return n + 5
 
     def observation_space(self, params: EnvParams | None = None) -> Box:
@@ -253,34 +293,29 @@ class HeatingEnv:
         low = np.full(n, -OBS_CLIP, np.float32)
         high = np.full(n, OBS_CLIP, np.float32)
         if self.config.observation == "pyrometer":
-            low[self.config.line.n_coils:-5] = 0.0
-            high[self.config.line.n_coils:-5] = 1.0
+            low[self.config.plant.n_pyrometers:-5] = 0.0
+            high[self.config.plant.n_pyrometers:-5] = 1.0
         low[-5:] = (-1.0, -1.0, 0.0, 0.0, 0.0)
         high[-5:] = (1.5, 1.5, 1.0, 1.0, 1.0)
         return Box(low, high, (n,))
 
     # ------------------------------------------------------------------------------------- reset
-    def _episode_line(self, key, params: EnvParams) -> tuple[LineParams, dict]:
-        d = scn.sample(key, params.scenario)
-        lp = params.line
-        lp = lp.replace(
-            diameter=lp.diameter * d["diameter_scale"],
-            cp_scale=lp.cp_scale * d["cp_scale"],
-            efficiency_above_curie=lp.efficiency_above_curie * d["efficiency_scale"],
-            emissivity=d["emissivity"],
-            ambient_temperature=d["ambient_temperature"],
-        )
+    def episode_line(self, lp: LineParams, draw: dict) -> LineParams:
+        """This episode's line: ``lp`` with the stop of a warm-hold episode set from the scenario draw
+        (the hold starts when the head reaches the drawn position); no stop in normal mode."""
         if self.config.mode == "warm-hold":
             period = lp.control_period
-            hold_start = jnp.round((d["hold_head_position"] - d["head_position"]) / lp.line_speed / period) * period
-            lp = lp.replace(hold_start=jnp.maximum(hold_start, period))
-        else:
-            lp = lp.replace(hold_start=jnp.asarray(jnp.inf, lp.hold_start.dtype))
-        return lp, d
+            hold_start = jnp.round((draw["hold_head_position"] - draw["head_position"]) / lp.line_speed / period) * period
+            return lp.replace(hold_start=jnp.maximum(hold_start, period))
+        return lp.replace(hold_start=jnp.asarray(jnp.inf, lp.hold_start.dtype))
 
     def reset(self, key, params: EnvParams):
+        """A bar at the entry drawn from ``params.scenario`` (stock temperature, profile, head position),
+        on the line ``params.line`` as it is (the physics is randomised by the DomainRandomization wrapper,
+        from the same draw: ``scenarios.sample(split(key)[0], scenario)``)."""
         k_draw, k_phase = jax.random.split(key)
-        lp, d = self._episode_line(k_draw, params)
+        d = scn.sample(k_draw, params.scenario)
+        lp = self.episode_line(params.line, d)
         n = self.config.line.n_segments
         u = (jnp.arange(n) + 0.5) / n  # 0 at the tail, 1 at the head
         periods, phase = jax.random.uniform(k_phase, (2,), minval=jnp.array([0.5, 0.0]),
@@ -288,9 +323,9 @@ class HeatingEnv:
         profile = d["bar_temperature"] + d["profile_gradient"] * (u - 0.5) + d["profile_ripple"] * jnp.sin(
             2 * jnp.pi * periods * u + phase)
         line_state = self.line.initial_state(lp, temperature_c=profile[None, :], head_position=d["head_position"])
-        upstream_scale = jnp.stack([jnp.ones_like(d["zone2_power_scale"]), d["zone2_power_scale"]])
+        upstream_scale = jnp.ones(len(self.config.fixed), jnp.float32)
         state = EnvState(line=line_state, params=lp, upstream_scale=upstream_scale, step=jnp.asarray(0, jnp.int32),
-                         episode_return=jnp.asarray(0.0, jnp.float32))
+                         extras={})
         return self.observation(state, params), state
 
     # ------------------------------------------------------------------------------ observation
@@ -347,35 +382,39 @@ class HeatingEnv:
         return jnp.where(present, temps[i], lp.ambient_temperature), present
 
     # -------------------------------------------------------------------------------------- step
-    def action_to_power(self, action, params: EnvParams):
-        """Map policy actions in [-1, 1] to zone 3-5 powers in [0, P_max] W; clip and flag bad actions."""
+    def action_fault(self, action):
+        """True for every action entry that is NaN or outside [-1, 1]."""
         action = jnp.asarray(action, jnp.float32)
-        fault = jnp.isnan(action) | (action < -1.0) | (action > 1.0)
+        return jnp.isnan(action) | (action < -1.0) | (action > 1.0)
+
+    def action_to_power(self, action, params: EnvParams):
+        """Map policy actions in [-1, 1] to the controlled zones' powers in [0, P_max] W; clip and flag bad
+        actions."""
+        action = jnp.asarray(action, jnp.float32)
+        fault = self.action_fault(action)
         a = jnp.clip(jnp.where(jnp.isnan(action), -1.0, action), -1.0, 1.0)
-        p_max = params.line.zone_max_power[2:]
+        p_max = _pick(params.line.zone_max_power, self.config.controlled)
         return 0.5 * (a + 1.0) * p_max, fault
 
-    def shield_mask(self, lp: LineParams, ls: LineState, margin):
-        """1 for zones 3-5 that may be powered, 0 where a segment inside the zone is near the limit."""
-        cpz = self.config.line.coils_per_zone
-        zone_lo = lp.coil_start[::cpz][2:]
-        zone_hi = lp.coil_end[cpz - 1::cpz][2:]
-        centres = self.line.segment_centres(lp, ls.tail)[0]
-        hot = (self.line.temperature(lp, ls)[0] >= SPEC.max_temperature - margin) & ~ls.sheared[0]
-        inside = (centres[None, :] >= zone_lo[:, None]) & (centres[None, :] <= zone_hi[:, None])
-        return ~jnp.any(inside & hot[None, :], axis=1)
+    def power_to_action(self, zone_power, params: EnvParams):
+        """Inverse of :meth:`action_to_power`: the controlled zones' powers (W) as actions in [-1, 1]."""
+        p_max = _pick(params.line.zone_max_power, self.config.controlled)
+        return jnp.clip(2.0 * jnp.asarray(zone_power, jnp.float32) / p_max - 1.0, -1.0, 1.0)
 
-    def _shield_on(self, lp: LineParams):
-        if self.config.shield == "on":
-            return jnp.asarray(True)
-        if self.config.shield == "off":
-            return jnp.asarray(False)
-        return lp.bar_length > 10.0
+    def controlled_power(self, zone_power):
+        """The controlled zones' entries of a (..., n_zones) array of zone powers."""
+        return _pick(zone_power, self.config.controlled)
 
-    def _zone_powers(self, state: EnvState, params: EnvParams, controlled):
+    def zone_powers(self, state: EnvState, params: EnvParams, controlled):
+        """All zones' powers (W): the fixed zones at their production or warm-hold power (times this
+        episode's converter drift), the controlled zones at ``controlled``."""
         holding = self.is_holding(state)
         upstream = jnp.where(holding, params.hold_power, params.production_power) * state.upstream_scale
-        return jnp.concatenate([upstream, controlled])
+        fixed, ctrl = self.config.fixed, self.config.controlled
+        if fixed + ctrl == tuple(range(self.config.plant.n_zones)):
+            return jnp.concatenate([upstream, controlled])
+        order = np.argsort(np.asarray(fixed + ctrl))
+        return jnp.concatenate([upstream, controlled])[order]
 
     def reward(self, state_old: EnvState, state: EnvState, params: EnvParams):
         lp, ls = state.params, state.line
@@ -391,7 +430,8 @@ class HeatingEnv:
         n_cut = jnp.sum(cut)
         exit_err = jnp.sum(jnp.where(cut, jnp.abs(ls.exit_temperature[0] - params.target), 0.0)) / jnp.maximum(n_cut, 1)
         r_exit = jnp.where(n_cut > 0, jnp.clip(-jnp.log10(jnp.maximum(exit_err, 1e-6)), -2.0, 1.0), 0.0)
-        overheated = jnp.max(jnp.where(~state_old.line.sheared[0], ls.max_temperature[0], -jnp.inf)) > SPEC.max_temperature
+        overheated = jnp.max(jnp.where(~state_old.line.sheared[0], ls.max_temperature[0], -jnp.inf)) > \
+            self.spec.max_temperature
         r_heat = jnp.where(overheated, -w.heat_penalty, 0.0)
         head = ls.tail[0] + lp.bar_length
         r_move = w.move_scale * jnp.clip(head / lp.line_length, 0.0, 1.0)
@@ -404,7 +444,7 @@ class HeatingEnv:
         ls, old = state.line, state_old.line
         cut = ls.sheared[0] & ~old.sheared[0]
         t_exit = jnp.where(cut, ls.exit_temperature[0], params.target)  # no NaN reaches the gradient
-        limit = SPEC.max_temperature - OVERHEAT_MARGIN
+        limit = self.spec.max_temperature - OVERHEAT_MARGIN
         excess = lambda t: jnp.sum(jax.nn.relu(t - limit) ** 2)  # noqa: E731
         return {
             "exit_sq_error": jnp.sum(jnp.where(cut, ((t_exit - params.target) / EXIT_ERROR_SCALE) ** 2, 0.0)),
@@ -417,68 +457,41 @@ class HeatingEnv:
         ls, lp = state.line, state.params
         return (ls.mode == WARM_HOLD) | ((ls.time >= lp.hold_start) & ~ls.hold_done)
 
-    def power_to_action(self, zone_power, params: EnvParams):
-        """Inverse of :meth:`action_to_power`: zone 3-5 powers (W) as actions in [-1, 1]."""
-        p_max = params.line.zone_max_power[2:]
-        return jnp.clip(2.0 * jnp.asarray(zone_power, jnp.float32) / p_max - 1.0, -1.0, 1.0)
-
-    def step_env(self, key, state: EnvState, action, params: EnvParams):
-        """One control period without the automatic reset (gymnax's ``step_env``).
-
-        Same outputs as :meth:`step`; after the episode's end the returned state simply goes on (the
-        bar is past the shear), which is what an evaluation or a gradient through a whole episode wants.
-        ``key`` is unused: the twin is deterministic once the episode is drawn.
-        """
+    def step(self, key, state: EnvState, action, params: EnvParams):
+        """One control period (gymnax's ``step_env``): never resets, never truncates (``truncated`` is
+        False; the TimeLimit wrapper sets it).  After the episode's end the state simply goes on (the bar
+        is past the shear), which is what an evaluation or a gradient through a whole episode wants.
+        ``key`` is unused: the twin is deterministic once the episode is drawn."""
         del key
         controlled, fault = self.action_to_power(action, params)
-        mask = self.shield_mask(state.params, state.line, params.shield_margin)
-        shield_on = self._shield_on(state.params)
-        shielded = shield_on & ~mask
-        controlled = jnp.where(shielded, 0.0, controlled)
-        zone_power = self._zone_powers(state, params, controlled)
+        zone_power = self.zone_powers(state, params, controlled)
         line_state, _ = self.line.step(state.params, state.line, zone_power)
         stepped = state.replace(line=line_state, step=state.step + 1)
         reward, parts = self.reward(state, stepped, params)
-        stepped = stepped.replace(episode_return=state.episode_return + reward)
         terminated = self.line.bar_done(line_state)
-        truncated = (stepped.step >= params.max_steps) & ~terminated
-        done = terminated | truncated
         obs = self.observation(stepped, params)
 
+        spec = self.spec
         exit_t = line_state.exit_temperature[0]
         cut = line_state.sheared[0]
         info = dict(parts)
         info.update(self.objective_terms(state, stepped, params))
         info.update(
-            final_obs=obs,
             zone_power=zone_power,
             power_fault=fault,
-            shield_active=shielded,
-            done=done,
-            episode_return=stepped.episode_return,
-            episode_length=stepped.step,
             pieces=jnp.sum(cut),
-            pieces_desired=jnp.sum(cut & (exit_t >= SPEC.desired_low) & (exit_t <= SPEC.desired_high)),
-            pieces_required=jnp.sum(cut & (exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
-            episode_overheated=line_state.peak_temperature > SPEC.max_temperature,
+            pieces_desired=jnp.sum(cut & (exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
+            pieces_required=jnp.sum(cut & (exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
+            episode_overheated=line_state.peak_temperature > spec.max_temperature,
             exit_temperature=jnp.where(cut, exit_t, jnp.nan),
             peak_temperature=line_state.peak_temperature,
             energy_kwh_per_tonne=line_state.energy.electrical / 3.6e6 / (state.params.bar_mass / 1000.0),
         )
-        return obs, stepped, reward, terminated, truncated, info
+        return obs, stepped, reward, terminated, jnp.asarray(False), info
 
-    def step(self, key, state: EnvState, action, params: EnvParams, reset_to=None):
-        """:meth:`step_env`, then a reset where the episode ended (``info["final_obs"]`` keeps the last
-        observation of the ended episode).
-
-        ``reset_to``: the ``(obs, state)`` of a fresh episode (from :meth:`reset`) to start where this one
-        ends.  By default a fresh episode is drawn from ``key`` at every step, as gymnax does; a trainer
-        can instead draw one per environment ahead, once per rollout, and save most of that work (the
-        reset is about a fifth of a vmapped env step).
-        """
-        obs_final, stepped, reward, terminated, truncated, info = self.step_env(key, state, action, params)
-        done = info["done"]
-        obs_reset, state_reset = self.reset(key, params) if reset_to is None else reset_to
-        state_next = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_reset, stepped)
-        obs = jnp.where(done, obs_reset, obs_final)
-        return obs, state_next, reward, terminated, truncated, info
+    def episode_metrics(self, info) -> dict:
+        """Per-episode figures to log at an episode's end (the EpisodeMetrics wrapper reads them from the
+        last step's ``info``): fractions of the pieces in the desired and required windows, overheating."""
+        pieces = jnp.maximum(info["pieces"], 1).astype(jnp.float32)
+        return {"desired": info["pieces_desired"] / pieces, "required": info["pieces_required"] / pieces,
+                "overheated": info["episode_overheated"].astype(jnp.float32)}

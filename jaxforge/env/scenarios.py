@@ -27,7 +27,7 @@ class Scenario:
     efficiency_scale: jnp.ndarray  # x nominal coil efficiency above the Curie point (coil wear, air gap)
     emissivity: jnp.ndarray  # open-air emissivity (scale state)
     ambient_temperature: jnp.ndarray  # C
-    zone2_power_scale: jnp.ndarray  # x zone 2 power actually delivered (converter drift)
+    upstream_power_scale: jnp.ndarray  # x the power delivered by the fixed zones marked power_drift in the line file (converter drift)
     hold_head_position: jnp.ndarray  # m, head position at which the downstream stop starts the warm hold
 
     @staticmethod
@@ -36,7 +36,7 @@ class Scenario:
         nominal = dict(
             bar_temperature=20.0, profile_gradient=0.0, profile_ripple=0.0, head_position=0.0,
             diameter_scale=1.0, cp_scale=1.0, efficiency_scale=1.0, emissivity=0.8, ambient_temperature=20.0,
-            zone2_power_scale=1.0, hold_head_position=22.0,
+            upstream_power_scale=1.0, hold_head_position=22.0,
         )
         nominal.update(values)
         return Scenario(**{k: jnp.asarray([v, v], jnp.float32) for k, v in nominal.items()})
@@ -74,7 +74,7 @@ SCENARIOS = {
         efficiency_scale=(0.97, 1.03),
         emissivity=(0.7, 0.9),
         ambient_temperature=(10.0, 35.0),
-        zone2_power_scale=(0.99, 1.01),
+        upstream_power_scale=(0.99, 1.01),
         hold_head_position=(16.0, 28.0),
     ),
     # Held out: wider everything (warmer and colder stock, stronger profiles, more drift).
@@ -88,7 +88,7 @@ SCENARIOS = {
         efficiency_scale=(0.96, 1.04),
         emissivity=(0.6, 0.95),
         ambient_temperature=(0.0, 40.0),
-        zone2_power_scale=(0.985, 1.015),
+        upstream_power_scale=(0.985, 1.015),
         hold_head_position=(14.0, 28.5),
     ),
     # The nominal line with no randomisation (the calibration case).

@@ -7,8 +7,18 @@ from jaxforge.twin.config import (
     LineConfig,
     LineParams,
     default_params,
+    line_config,
+    line_params,
     validate_params,
-    zone_layout,
+)
+from jaxforge.twin.description import (
+    DEFAULT_LINE_FILE,
+    LineDescription,
+    LineFileError,
+    Zone,
+    default_line,
+    load_line,
+    resolve_line,
 )
 from jaxforge.twin.line import (
     MODE_NAMES,
@@ -43,5 +53,13 @@ __all__ = [
     "sanitize_zone_powers",
     "validate_params",
     "warm_hold_travel",
-    "zone_layout",
+    "line_config",
+    "line_params",
+    "DEFAULT_LINE_FILE",
+    "LineDescription",
+    "LineFileError",
+    "Zone",
+    "default_line",
+    "load_line",
+    "resolve_line",
 ]

@@ -1,4 +1,5 @@
-"""``python -m jaxforge.twin``: one bar through the line at constant zone powers, summarised."""
+"""``python -m jaxforge.twin [--line FILE] --powers P ...``: one bar through the line at constant zone
+powers, summarised (one power per controlled zone, in MW; the fixed zones run at their line-file powers)."""
 
 from __future__ import annotations
 
@@ -9,25 +10,26 @@ import sys
 import jax
 import numpy as np
 
-from jaxforge.twin.config import DEFAULT_ZONE_POWER, MW, LineConfig
+from jaxforge.twin.config import MW, line_config, line_params
+from jaxforge.twin.description import LineDescription, resolve_line
 from jaxforge.twin.line import HeatingLine, constant_schedule
-from jaxforge.twin.spec import SPEC
 
 KWH = 3.6e6
 
 
-def where_on_line(params, position: float, coils_per_zone: int) -> str:
+def where_on_line(params, position: float, coils_per_zone: int, zone_names=None) -> str:
     """A readable location: the zone and coil (or gap) at ``position`` (m)."""
     start, end = np.asarray(params.coil_start), np.asarray(params.coil_end)
+    name = lambda z: zone_names[z] if zone_names else f"zone {z + 1}"  # noqa: E731
     for j, (a, b) in enumerate(zip(start, end)):
         if a <= position <= b:
-            return f"zone {j // coils_per_zone + 1}, coil {j % coils_per_zone + 1}"
+            return f"{name(j // coils_per_zone)}, coil {j % coils_per_zone + 1}"
     if position < start[0]:
-        return "before zone 1"
+        return f"before {name(0)}"
     if position > end[-1]:
         return "after the last coil"
     j = int(np.searchsorted(end, position)) - 1
-    return f"gap after zone {j // coils_per_zone + 1}, coil {j % coils_per_zone + 1}"
+    return f"gap after {name(j // coils_per_zone)}, coil {j % coils_per_zone + 1}"
 
 
 def run_constant(line: HeatingLine, params, zone_power_w, head_position: float = 0.0):
@@ -38,14 +40,15 @@ def run_constant(line: HeatingLine, params, zone_power_w, head_position: float =
     return final, history
 
 
-def summarise(line: HeatingLine, params, final, history) -> dict:
+def summarise(line: HeatingLine, params, final, history, plant: LineDescription | None = None) -> dict:
     """The figures of one run as plain Python values (temperatures in C, energies in kWh)."""
     exit_t = np.asarray(final.exit_temperature, dtype=np.float64)
     sheared = np.asarray(final.sheared)
     pieces = exit_t[sheared]
     mass = float(params.bar_mass) * line.config.n_bars
     e = final.energy
-    frac = SPEC.fractions(pieces)
+    plant = plant or resolve_line(None)
+    frac = plant.spec.fractions(pieces)
     peak_pos = float(final.peak_position)
     return {
         "exit_temperatures": [round(float(t), 3) for t in exit_t.reshape(-1)],
@@ -58,7 +61,7 @@ def summarise(line: HeatingLine, params, final, history) -> dict:
         "fraction_required": frac["required"],
         "peak_temperature": float(final.peak_temperature),
         "peak_position": peak_pos,
-        "peak_location": where_on_line(params, peak_pos, line.config.coils_per_zone),
+        "peak_location": where_on_line(params, peak_pos, line.config.coils_per_zone, plant.zone_names),
         "electrical_kwh": float(e.electrical) / KWH,
         "absorbed_kwh": float(e.absorbed) / KWH,
         "convection_kwh": float(e.convection) / KWH,
@@ -70,16 +73,17 @@ def summarise(line: HeatingLine, params, final, history) -> dict:
     }
 
 
-def _format(summary: dict, zone_power_mw) -> str:
+def _format(summary: dict, zone_power_mw, plant: LineDescription) -> str:
     s = summary
+    SPEC = plant.spec
     lines = [
-        "zone powers (MW): " + ", ".join(f"Z{i + 1} {p:.3g}" for i, p in enumerate(zone_power_mw)),
+        "zone powers (MW): " + ", ".join(f"{n} {p:.3g}" for n, p in zip(plant.zone_names, zone_power_mw)),
         f"pieces at the shear: {s['pieces']} of {s['pieces_total']}   (after {s['duration_s']:.0f} s)",
         f"exit temperature (C): min {s['exit_min']:.1f}  mean {s['exit_mean']:.1f}  max {s['exit_max']:.1f}",
         f"in desired {SPEC.desired_low:.0f}-{SPEC.desired_high:.0f} C: {100 * s['fraction_desired']:.1f} %   "
         f"in required {SPEC.required_low:.0f}-{SPEC.required_high:.0f} C: {100 * s['fraction_required']:.1f} %",
         f"peak temperature: {s['peak_temperature']:.1f} C at {s['peak_position']:.2f} m ({s['peak_location']})"
-        + ("   ** above the 1100 C limit **" if s["peak_temperature"] > SPEC.max_temperature else ""),
+        + (f"   ** above the {SPEC.max_temperature:.0f} C limit **" if s["peak_temperature"] > SPEC.max_temperature else ""),
         f"energy (kWh): electrical {s['electrical_kwh']:.1f}, absorbed {s['absorbed_kwh']:.1f}, "
         f"convection {s['convection_kwh']:.2f}, radiation {s['radiation_kwh']:.2f}",
         f"specific energy: {s['kwh_per_tonne']:.1f} kWh/t   energy-balance residual: {s['energy_balance_residual']:.2e}",
@@ -91,10 +95,14 @@ def _format(summary: dict, zone_power_mw) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m jaxforge.twin", description=__doc__)
-    ap.add_argument("--powers", nargs=3, type=float, metavar=("P3", "P4", "P5"), required=True,
-                    help="constant powers of zones 3, 4, 5 in MW (clipped to [0, 0.4] as documented)")
-    ap.add_argument("--zone1", type=float, default=DEFAULT_ZONE_POWER[0] / MW, help="zone 1 power, MW (default 2)")
-    ap.add_argument("--zone2", type=float, default=DEFAULT_ZONE_POWER[1] / MW, help="zone 2 power, MW (default 4.2)")
+    ap.add_argument("--line", default=None, metavar="FILE",
+                    help="line description file (TOML; default: jaxforge/data/lines/default.toml)")
+    ap.add_argument("--powers", nargs="+", type=float, metavar="MW", required=True,
+                    help="constant power of each controlled zone in MW, in line order (clipped to [0, max_power_mw] "
+                         "as documented; the default line: zones 3, 4, 5)")
+    ap.add_argument("--fixed", nargs="+", type=float, metavar="MW", default=None,
+                    help="powers of the fixed zones in MW, in line order (default: the line file's "
+                         "production_power_mw; the default line: zone 1 = 2, zone 2 = 4.2)")
     ap.add_argument("--segments", type=int, default=40, help="segments per bar (default 40)")
     ap.add_argument("--substeps", type=int, default=2, help="sub-steps per 5 s control period (default 2)")
     ap.add_argument("--bars", type=int, default=1, help="bars end to end (continuous production; default 1)")
@@ -106,15 +114,25 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        config = LineConfig(n_segments=args.segments, n_substeps=args.substeps, n_bars=args.bars)
+        plant = resolve_line(args.line)
+        config = line_config(plant, n_segments=args.segments, n_substeps=args.substeps, n_bars=args.bars)
         line = HeatingLine(config)
-        params = line.default_params()
+        params = line_params(plant, config)
+        zone_power_mw = (plant.recipe_power / MW).tolist()
+        for flag, zones, values in (("--powers", plant.controlled_zones, args.powers),
+                                    ("--fixed", plant.fixed_zones, args.fixed)):
+            if values is None:
+                continue
+            if len(values) != len(zones):
+                raise ValueError(f"{flag} takes {len(zones)} value(s) for this line "
+                                 f"({', '.join(plant.zone_names[z] for z in zones)}), got {len(values)}")
+            for z, v in zip(zones, values):
+                zone_power_mw[z] = v
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    zone_power_mw = [args.zone1, args.zone2, *args.powers]
     final, history = run_constant(line, params, np.asarray(zone_power_mw) * MW)
-    summary = summarise(line, params, final, history)
+    summary = summarise(line, params, final, history, plant)
     summary["zone_powers_mw"] = zone_power_mw
     if args.plot:
         from jaxforge.twin.plot import plot_position_time
@@ -123,12 +141,12 @@ def main(argv=None) -> int:
         plot_position_time(args.plot, np.asarray(history.time), np.asarray(centres), np.asarray(history.temperature),
                            np.asarray(params.coil_start), np.asarray(params.coil_end), float(params.line_length),
                            config.coils_per_zone,
-                           title=f"Zones 3-5 at {args.powers[0]:g} / {args.powers[1]:g} / {args.powers[2]:g} MW")
+                           title="Controlled zones at " + " / ".join(f"{p:g}" for p in args.powers) + " MW")
         summary["plot"] = args.plot
     if args.json:
         print(json.dumps(summary))
     else:
-        print(_format(summary, zone_power_mw))
+        print(_format(summary, zone_power_mw, plant))
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
-
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -84,6 +82,7 @@ class LineParams:
     line_length: jnp.ndarray  # m, from the entry (x = 0) to the shear
     coil_start: jnp.ndarray  # (n_coils,) m
     coil_end: jnp.ndarray  # (n_coils,) m
+    pyrometer_position: jnp.ndarray  # (n_pyrometers,) m, where each pyrometer looks at the bar
     liner_emissivity: jnp.ndarray  # effective emissivity of the bar inside a refractory-lined coil
     ambient_temperature: jnp.ndarray  # C
     convection_coefficient: jnp.ndarray  # W/m^2/K^n (1.86)
@@ -117,96 +116,65 @@ class LineParams:
 
 
 
-def zone_layout(
-    coil_lengths: Sequence[float],
-    coil_gaps: Sequence[float],
-    zone_gaps: Sequence[float],
-    entry: float,
-    coils_per_zone: int = 4,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Coil start and end positions (m) from per-zone coil lengths and gaps.
-
-    ``coil_lengths[z]`` is the length of each coil of zone ``z``, ``coil_gaps[z]`` the gap between its
-    coils (where the pyrometers sit), ``zone_gaps[z]`` the gap between zone ``z`` and zone ``z + 1``,
-    ``entry`` the distance from the line entry to the first coil.
-    """
-    starts, ends = [], []
-    x = float(entry)
-    for z, (length, gap) in enumerate(zip(coil_lengths, coil_gaps)):
-        for c in range(coils_per_zone):
-            starts.append(x)
-            ends.append(x + length)
-            x += length + (gap if c < coils_per_zone - 1 else 0.0)
-        if z < len(coil_lengths) - 1:
-            x += zone_gaps[z]
-    return np.asarray(starts), np.asarray(ends)
+def generic_layout(config: LineConfig) -> dict:
+    """Evenly spaced coils for a zone and coil count that has no line file (tests of other shapes):
+    ``LineParams`` fields that depend on the layout."""
+    pitch = 27.0 / config.n_coils
+    start = 1.0 + pitch * np.arange(config.n_coils)
+    end = start + 0.85 * pitch
+    start32, end32 = start.astype(np.float32), end.astype(np.float32)
+    next_start = np.concatenate([start32[1:], np.asarray([DEFAULT_LINE_LENGTH], np.float32)])
+    return dict(coil_start=start, coil_end=end, pyrometer_position=np.float32(0.5) * (end32 + next_start),
+                zone_max_power=(0.4 * MW,) * config.n_zones, efficiency_above_curie=(0.28,) * config.n_zones)
 
 
-#: Default layout (m): see docs/physics.md for the calibration.
-DEFAULT_COIL_LENGTHS = (1.4, 3.0, 0.45, 0.45, 0.45)
-DEFAULT_COIL_GAPS = (0.1, 0.1, 0.1, 0.1, 0.1)
-DEFAULT_ZONE_GAPS = (0.2, 0.2, 0.2, 0.2)
 DEFAULT_LINE_LENGTH = 30.0
-#: Distance from the last coil's end to the shear.
-DEFAULT_EXIT_GAP = 0.2
-#: Zone powers of the training setup (paper 4.1), W: zone 1 = 2 MW, zone 2 = 4.2 MW, zones 3-5 controlled.
-DEFAULT_ZONE_POWER = (2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW)
-#: Coil-bar efficiency above the Curie point, per zone (calibrated, docs/physics.md).
-DEFAULT_EFFICIENCY_ABOVE_CURIE = (0.28, 0.25, 0.44, 0.44, 0.44)
-DEFAULT_ZONE_MAX_POWER = (2.0 * MW, 5.0 * MW, 0.4 * MW, 0.4 * MW, 0.4 * MW)
+
+
+def line_params(line, config: LineConfig, **overrides) -> LineParams:
+    """The physical parameters of a line description (:class:`~jaxforge.twin.description.LineDescription`)
+    for a static ``config``, with any field overridden by keyword.  Validated (:func:`validate_params`)
+    on plain numpy values first: a bad configuration fails before JAX compiles anything."""
+    if (config.n_zones, config.coils_per_zone) != (line.n_zones, line.coils_per_zone):
+        raise ValueError(f"LineConfig has {config.n_zones} zones x {config.coils_per_zone} coils, the line "
+                         f"{line.source} {line.n_zones} x {line.coils_per_zone}: build the config with "
+                         f"line_config(line)")
+    values = line.param_values()
+    if config.n_hold_turns != len(values["hold_turns"]) and "hold_turns" not in overrides:
+        values["hold_turns"] = (float(values["hold_duration"]) / config.n_hold_turns,) * config.n_hold_turns
+    return _params(values, config, overrides)
+
+
+def line_config(line, **static) -> LineConfig:
+    """The static configuration of a line description's twin (zones and coils from the line; segments,
+    bars, sub-steps and the like from ``static``)."""
+    static.setdefault("n_hold_turns", len(line.hold_turns))
+    return LineConfig(n_zones=line.n_zones, coils_per_zone=line.coils_per_zone, **static)
 
 
 def default_params(config: LineConfig = LineConfig(), **overrides) -> LineParams:
-    """The calibrated default line (docs/physics.md), with any field overridden by keyword.
+    """The calibrated default line (``jaxforge/data/lines/default.toml``, docs/physics.md), with any field
+    overridden by keyword.  A config with another zone or coil count gets an evenly spaced generic layout.
 
     The result is validated (see :func:`validate_params`).
     """
-    if (config.n_zones, config.coils_per_zone) == (5, 4):
-        start, end = zone_layout(DEFAULT_COIL_LENGTHS, DEFAULT_COIL_GAPS, DEFAULT_ZONE_GAPS, 0.0)
-        entry = DEFAULT_LINE_LENGTH - DEFAULT_EXIT_GAP - end[-1]
-        start, end = start + entry, end + entry
-        zone_max = DEFAULT_ZONE_MAX_POWER
-    else:
-        # A generic evenly spaced layout for other zone counts (used by tests and experiments).
-        pitch = 27.0 / config.n_coils
-        start = 1.0 + pitch * np.arange(config.n_coils)
-        end = start + 0.85 * pitch
-        zone_max = (0.4 * MW,) * config.n_zones
-    if config.n_hold_turns == len(PAPER_HOLD_TURNS):
-        turns = PAPER_HOLD_TURNS
-    else:
-        turns = (540.0 / config.n_hold_turns,) * config.n_hold_turns
-    values = dict(
-        bar_length=4.0,
-        diameter=0.13,
-        density=7850.0,
-        cp_scale=1.0,
-        emissivity=0.8,
-        line_length=DEFAULT_LINE_LENGTH,
-        coil_start=start,
-        coil_end=end,
-        liner_emissivity=0.1,
-        ambient_temperature=20.0,
-        convection_coefficient=1.86,
-        convection_exponent=1.33,
-        efficiency_below_curie=0.9,
-        efficiency_above_curie=DEFAULT_EFFICIENCY_ABOVE_CURIE if (config.n_zones == 5) else (0.28,) * config.n_zones,
-        curie_temperature=770.0,
-        curie_width=0.0,
-        zone_max_power=zone_max,
-        line_speed=0.04,
-        hold_speed=0.04,
-        hold_turns=turns,
-        hold_start=math.inf,
-        hold_duration=PAPER_HOLD_DURATION,
-        bar_gap=0.5,
-        control_period=5.0,
-    )
+    from jaxforge.twin.description import default_line
+
+    line = default_line()
+    if (config.n_zones, config.coils_per_zone) == (line.n_zones, line.coils_per_zone):
+        return line_params(line, config, **overrides)
+    values = line.param_values()
+    values.update(generic_layout(config))
+    if config.n_hold_turns != len(values["hold_turns"]):
+        values["hold_turns"] = (float(values["hold_duration"]) / config.n_hold_turns,) * config.n_hold_turns
+    return _params(values, config, overrides)
+
+
+def _params(values: dict, config: LineConfig, overrides: dict) -> LineParams:
     unknown = set(overrides) - set(values)
     if unknown:
         raise ValueError(f"unknown LineParams field(s): {sorted(unknown)}; known: {sorted(values)}")
-    values.update(overrides)
-    # Validate the plain numpy values first: a bad configuration fails before JAX compiles anything.
+    values = dict(values, **overrides)
     validate_params(LineParams(**{k: np.asarray(v, dtype=np.float64) for k, v in values.items()}), config)
     return LineParams(**{k: jnp.asarray(v, dtype=jnp.result_type(float)) for k, v in values.items()})
 
@@ -265,6 +233,9 @@ def validate_params(params: LineParams, config: LineConfig) -> None:
     if np.any(start[..., 1:] < end[..., :-1]):
         fail("coil_start", "sorted along the line with no overlap (coil_start[j+1] >= coil_end[j])", start)
     line_length = _values(params, "line_length")
+    pyro = _values(params, "pyrometer_position")
+    if pyro.shape[-1] < 1 or not np.all(np.isfinite(pyro)) or np.any(pyro < 0) or np.any(pyro > line_length[..., None]):
+        fail("pyrometer_position", f"at least one position in [0, line_length = {line_length}] m", pyro)
     if np.any(end[..., -1] > line_length):
         fail("coil_end", f"<= line_length ({line_length} m): coils past the line end", end)
     bar_length = _values(params, "bar_length")

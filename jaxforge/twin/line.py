@@ -142,9 +142,8 @@ class HeatingLine:
         return tail[..., :, None] + offsets
 
     def pyrometer_positions(self, params: LineParams):
-        """One pyrometer after every coil: midway to the next coil, the last midway to the shear."""
-        next_start = jnp.concatenate([params.coil_start[1:], params.line_length[None]])
-        return 0.5 * (params.coil_end + next_start)
+        """(n_pyrometers,) m: where the line's pyrometers look at the bar (the line file's ``[pyrometers]``)."""
+        return params.pyrometer_position
 
     def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0) -> LineState:
         """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.
