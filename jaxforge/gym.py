@@ -7,9 +7,10 @@
     vec = gym.make_vec("jaxforge/HeatingLine-v0", num_envs=512)      # one jitted vmapped call per step
     hold = gym.make("jaxforge/HeatingLineWarmHold-v0")
 
-Keyword arguments (all optional): ``observation`` ("full" | "pyrometer"), ``shield`` ("auto" | "on" |
-"off"), ``scenario`` ("train" | "held-out" | "nominal"), ``segments`` (40), ``hold_pattern``
-("searched" | "paper" | a JSON file) and, for ``make``, ``render_mode="rgb_array"``.
+Keyword arguments (all optional): ``line`` (a line description file, default the shipped line),
+``observation`` ("full" | "pyrometer"), ``shield`` ("auto" | "on" | "off"), ``scenario`` ("train" |
+"held-out" | "nominal"), ``segments`` (40), ``hold_pattern`` ("searched" | "paper" | a JSON file) and, for
+``make``, ``render_mode="rgb_array"``.
 
 * :class:`HeatingLineEnv`: one environment; ``step`` is the env's jitted ``step_env`` (no automatic
   reset: Gymnasium's caller resets).  ``reset(seed=s)`` makes the episode sequence reproducible.
@@ -30,19 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.twin.spec import SPEC
+from jaxforge.experiment import Experiment, build_env
+from jaxforge.twin import default_line
 
 ENV_ID = "jaxforge/HeatingLine-v0"
 WARM_HOLD_ID = "jaxforge/HeatingLineWarmHold-v0"
 
 
-def _build(mode, observation, shield, scenario, segments, hold_pattern):
-    from jaxforge.training import TrainConfig, make_env
-
-    cfg = TrainConfig(mode=mode, observation=observation, shield=shield, scenario=scenario, segments=segments,
-                      hold_pattern=hold_pattern)
-    cfg.validate()
-    return make_env(cfg)
+def _build(mode, observation, shield, scenario, segments, hold_pattern, line="default"):
+    exp = Experiment().replace(line=dict(file=str(line), segments=segments),
+                               env=dict(mode=mode, observation=observation, shield=shield, scenario=scenario,
+                                        hold_pattern=hold_pattern))
+    return build_env(exp.validate())
 
 
 def _spaces(env, params):
@@ -65,7 +65,7 @@ def _info(info) -> dict:
 
 def _colour(t):
     """Temperature (C) to RGB in [0, 1]: black at 20 C through red, orange and yellow to white at 1100 C."""
-    stops = np.array([20.0, 500.0, 800.0, 1000.0, SPEC.max_temperature])
+    stops = np.array([20.0, 500.0, 800.0, 1000.0, default_line().spec.max_temperature])
     rgb = np.array([[0.05, 0.05, 0.1], [0.6, 0.0, 0.0], [0.95, 0.35, 0.0], [1.0, 0.85, 0.1], [1.0, 1.0, 0.9]])
     t = np.clip(np.asarray(t, np.float64), stops[0], stops[-1])
     return np.stack([np.interp(t, stops, rgb[:, c]) for c in range(3)], -1)
@@ -97,10 +97,10 @@ class HeatingLineEnv(gym.Env):
 
     def __init__(self, mode: str = "normal", observation: str = "full", shield: str = "auto",
                  scenario: str = "train", segments: int = 40, hold_pattern: str = "searched",
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, line: str = "default"):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.jax_env, self.params = _build(mode, observation, shield, scenario, segments, hold_pattern)
+        self.jax_env, self.params = _build(mode, observation, shield, scenario, segments, hold_pattern, line)
         self.observation_space, self.action_space = _spaces(self.jax_env, self.params)
         self.render_mode = render_mode
         self._reset = jax.jit(self.jax_env.reset)
@@ -136,11 +136,12 @@ class HeatingLineVectorEnv(gym.vector.VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, mode: str = "normal", observation: str = "full", shield: str = "auto",
-                 scenario: str = "train", segments: int = 40, hold_pattern: str = "searched", **_ignored):
+                 scenario: str = "train", segments: int = 40, hold_pattern: str = "searched", line: str = "default",
+                 **_ignored):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = num_envs
-        self.jax_env, self.params = _build(mode, observation, shield, scenario, segments, hold_pattern)
+        self.jax_env, self.params = _build(mode, observation, shield, scenario, segments, hold_pattern, line)
         self.single_observation_space, self.single_action_space = _spaces(self.jax_env, self.params)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)

@@ -37,11 +37,12 @@ import numpy as np
 
 from jaxforge.devices import batch_mesh, mesh_size
 from jaxforge.env import EnvConfig, HeatingEnv
-from jaxforge.twin import MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, HeatingLine, LineConfig, constant_schedule
+from jaxforge.twin import (MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, SEARCHED_PATTERN_FILE, HeatingLine, LineConfig,
+                           constant_schedule, substeps_for)
 from jaxforge.twin.spec import SPEC
 
 #: Where the best pattern is written by default, and read by ``train.py --mode warm-hold``.
-DEFAULT_PATTERN_FILE = Path(__file__).parent / "data" / "warm_hold_pattern.json"
+DEFAULT_PATTERN_FILE = SEARCHED_PATTERN_FILE
 MAX_TURNS = 12
 
 AXES = ("base", "delta", "n_turns", "hold_speed", "hold_power", "zone2_hold_power")
@@ -118,13 +119,6 @@ def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
     grid = dataclasses.replace(base, **values)
     grid.validate()
     return grid
-
-
-def substeps_for(speed: float, n_segments: int, bar_length: float = 4.0, control_period: float = 5.0,
-                 line_speed: float = 0.04) -> int:
-    """Sub-steps per control period so that no segment moves more than its length in one sub-step."""
-    dx = bar_length / n_segments
-    return max(2, int(math.ceil(max(speed, line_speed) * control_period / dx - 1e-9)))
 
 
 def stroke_durations(base, delta, n_turns, max_turns=MAX_TURNS):

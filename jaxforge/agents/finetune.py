@@ -40,27 +40,37 @@ from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 WARM_HOLD_FINETUNE_STEPS = 800
 
 
+def _f(default, help, **kw):
+    return dataclasses.field(default=default, metadata=dict(help=help, **kw))
+
+
 @dataclasses.dataclass(frozen=True)
 class FinetuneConfig:
-    steps: int = WARM_HOLD_FINETUNE_STEPS
-    episodes: int = 64  # episodes per gradient step
-    lr: float = 1e-4  # Adam, cosine-decayed to a tenth over the steps
-    max_grad_norm: float = 1.0
-    overheat_weight: float = 10.0
-    steps_per_chunk: int = 10
+    """Gradient fine-tuning settings: one declaration, documented per field (train.py's ``--finetune-*``)."""
+
+    steps: int = _f(-1, "gradient steps that fine-tune the policy through the differentiable twin after PPO "
+                        f"(docs/training.md); -1: {WARM_HOLD_FINETUNE_STEPS} in warm-hold mode, 0 (none) in normal "
+                        "mode (resolved by the experiment before make_finetune)")
+    episodes: int = _f(64, "episodes per fine-tuning step")
+    lr: float = _f(1e-4, "Adam learning rate of the fine-tuning (cosine-decayed to a tenth)")
+    max_grad_norm: float = _f(1.0, "global gradient-norm clip of the fine-tuning")
+    overheat_weight: float = _f(10.0, "weight of the overheating term of the process objective")
+    steps_per_chunk: int = _f(10, "fine-tuning steps per jitted chunk (progress and checkpoints between chunks)")
 
     def validate(self) -> None:
         """ValueError naming the field (the names are train.py's flags)."""
         for name in ("steps", "episodes", "steps_per_chunk"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "steps" else 1):
-                raise ValueError(f"finetune_{name} must be an integer >= {0 if name == 'steps' else 1}, got {v!r}")
+            low = -1 if name == "steps" else 1
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                allowed = "an integer >= 0, or -1 (by mode)" if name == "steps" else "an integer >= 1"
+                raise ValueError(f"finetune_{name} must be {allowed}, got {v!r}")
         if not 0 < self.lr < 1:
             raise ValueError(f"finetune_lr must be in (0, 1), got {self.lr}")
         if not self.max_grad_norm > 0:
-            raise ValueError(f"finetune max_grad_norm must be > 0, got {self.max_grad_norm}")
+            raise ValueError(f"finetune_max_grad_norm must be > 0, got {self.max_grad_norm}")
         if not self.overheat_weight >= 0:
-            raise ValueError(f"finetune overheat_weight must be >= 0, got {self.overheat_weight}")
+            raise ValueError(f"finetune_overheat_weight must be >= 0, got {self.overheat_weight}")
 
 
 class FinetuneState(struct.PyTreeNode):
@@ -80,6 +90,8 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
     """Pure ``init`` and ``chunk`` for one seed; ``normalize(obs_norm, obs)`` is the trainer's observation
     normalisation and ``network`` its :class:`~jaxforge.agents.networks.ActorCritic`."""
     config.validate()
+    if config.steps < 0:
+        raise ValueError("FinetuneConfig.steps = -1 (by mode) must be resolved to a count before make_finetune")
     n_steps = int(env_params.max_steps)
     schedule = optax.cosine_decay_schedule(config.lr, max(config.steps, 1), alpha=0.1)
     optimizer = optax.chain(
@@ -98,17 +110,16 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
             action = mean[0] + std * jax.random.normal(k, std.shape)
             obs, state, _, _, _, info = env.step_env(None, state, action, env_params)
             sums = tuple(s + info[t] for s, t in zip(sums, OBJECTIVE_TERMS))
-            # info counts every piece cut so far, so the last step's counts are the episode's.
-            counts = (info["pieces_desired"], info["pieces"], info["episode_overheated"])
+            # The episode figures so far (EpisodeMetrics wrapper): the last step's are the episode's.
+            counts = (info["episode"]["desired"], info["episode"]["overheated"])
             return (obs, state, sums, counts), None
 
         zero = jnp.zeros((), jnp.float32)
-        counts = (jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32), jnp.asarray(False))
-        carry = (obs, state, (zero, zero, zero), counts)
-        (_, _, sums, (desired, pieces, overheated)), _ = jax.lax.scan(
+        carry = (obs, state, (zero, zero, zero), (zero, zero))
+        (_, _, sums, (desired, overheated)), _ = jax.lax.scan(
             jax.checkpoint(body), carry, jax.random.split(k_noise, n_steps))
         loss = episode_objective(*sums, overheat_weight=config.overheat_weight)
-        return loss, (desired / jnp.maximum(pieces, 1), overheated)
+        return loss, (desired, overheated)
 
     def batch_loss(params, obs_norm, keys):
         loss, (desired, overheated) = jax.vmap(episode, in_axes=(None, None, 0))(params, obs_norm, keys)

@@ -1,4 +1,5 @@
-"""Actor-critic networks and the running observation normaliser.
+"""Actor-critic networks, the Gaussian policy's log-probability and entropy, the running observation
+normaliser, and a finiteness check of a parameter tree.
 
 The policy is a Gaussian with a state-independent log standard deviation (paper: Spinning Up PPO);
 actor and critic are separate MLPs.
@@ -72,7 +73,3 @@ class ObsNormalizer:
 def all_finite(tree) -> jnp.ndarray:
     """True when every leaf of ``tree`` is finite (a jnp bool, usable inside jit)."""
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
-
-
-def count_params(params) -> int:
-    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))

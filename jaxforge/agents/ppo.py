@@ -8,13 +8,15 @@ vmapped over seeds.  The host only sees the state between chunks (progress, chec
 Time-limit truncations are not endings: the value of the observation before the auto-reset
 (``info["final_obs"]``) is bootstrapped into GAE.
 
-The agent layer knows environments only through the gymnax-shaped interface.
+The agent layer knows environments only through the gymnax-shaped interface and the wrappers'
+conventions: ``info["done"]``, ``info["final_obs"]``, ``info["episode"]`` (a dict of per-episode figures,
+read where an episode ended; its keys are ``env.metric_names``), optionally ``info["shield_active"]``, and
+``env.supports_reset_to`` for the reset pool.  It knows no heating-specific key.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import inspect
 
 import jax
 import jax.numpy as jnp
@@ -26,32 +28,38 @@ from jaxforge.agents.networks import ActorCritic, ObsNormalizer, all_finite, gau
 HISTORY = 100  # episodes in the running statistics ("mean of the last 100 episode returns")
 
 
+def _f(default, help, **kw):
+    """A config field with its documentation (the CLI's help text) in the metadata."""
+    return dataclasses.field(default=default, metadata=dict(help=help, **kw))
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    num_envs: int = 2048
-    num_steps: int = 16
-    total_timesteps: int = 30_000_000
-    updates_per_chunk: int = 10
-    update_epochs: int = 4
-    num_minibatches: int = 4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    lr: float = 3e-4
-    anneal_lr: bool = True
-    hidden: tuple = (64, 64)
-    activation: str = "tanh"
-    log_std_init: float = -1.0
-    normalize_obs: bool = True
-    normalize_advantages: bool = True
-    reset_pool: bool = True
-    """Draw each environment's next episode once per rollout (``env.step(..., reset_to=...)``) instead of
-    at every step.  An environment whose episodes are shorter than ``num_steps`` would start two episodes
-    of one rollout from the same draw; the heating line's episodes last 150 steps and more.  Needs an
-    env whose ``step`` takes ``reset_to`` (``HeatingEnv``); turn it off for other gymnax envs."""
+    """PPO's settings: one declaration, documented per field (train.py's flags are generated from it)."""
+
+    num_envs: int = _f(2048, "environments stepped side by side (vmapped)")
+    num_steps: int = _f(16, "steps per environment in each rollout")
+    total_timesteps: int = _f(25_000_000, "environment steps of the whole run")
+    updates_per_chunk: int = _f(10, "PPO updates per jitted chunk (progress and checkpoints between chunks)")
+    update_epochs: int = _f(4, "passes over each rollout")
+    num_minibatches: int = _f(4, "minibatches per pass (num_envs * num_steps must be divisible by it)")
+    gamma: float = _f(0.99, "discount factor")
+    gae_lambda: float = _f(0.95, "GAE lambda")
+    clip_eps: float = _f(0.2, "PPO clip ratio")
+    ent_coef: float = _f(0.0, "entropy bonus coefficient")
+    vf_coef: float = _f(0.5, "value loss coefficient")
+    max_grad_norm: float = _f(0.5, "global gradient-norm clip")
+    lr: float = _f(3e-4, "Adam learning rate (annealed linearly to 0 unless --no-anneal-lr)")
+    anneal_lr: bool = _f(True, "anneal the learning rate linearly to 0")
+    hidden: tuple = _f((64, 64), "hidden layer widths of actor and critic", nargs="+", type=int)
+    activation: str = _f("tanh", "activation of the hidden layers", choices=("tanh", "relu", "elu"))
+    log_std_init: float = _f(-1.0, "initial log standard deviation of the Gaussian policy")
+    normalize_obs: bool = _f(True, "running observation normalisation (statistics saved in the checkpoint)")
+    normalize_advantages: bool = _f(True, "normalise the advantages per minibatch")
+    reset_pool: bool = _f(True, "draw each env's next episode once per rollout instead of at every step "
+                                "(about a fifth of the env step saved; needs env.supports_reset_to)")
+    """An environment whose episodes are shorter than ``num_steps`` would start two episodes of one rollout
+    from the same draw; the heating line's episodes last 150 steps and more."""
 
     @property
     def batch_size(self) -> int:
@@ -109,19 +117,15 @@ class Transition(struct.PyTreeNode):
 
 
 class EpisodeStats(struct.PyTreeNode):
-    """The last HISTORY finished episodes (stamp < 0: empty slot)."""
+    """The last HISTORY finished episodes (stamp < 0: empty slot): one (HISTORY,) array per figure of
+    ``info["episode"]``."""
 
     stamp: jnp.ndarray
-    episode_return: jnp.ndarray
-    pieces: jnp.ndarray
-    desired: jnp.ndarray
-    required: jnp.ndarray
-    overheated: jnp.ndarray
+    values: dict
 
     @staticmethod
-    def empty() -> "EpisodeStats":
-        z = jnp.zeros(HISTORY)
-        return EpisodeStats(jnp.full(HISTORY, -1, jnp.int32), z, z, z, z, z)
+    def empty(names=("return",)) -> "EpisodeStats":
+        return EpisodeStats(jnp.full(HISTORY, -1, jnp.int32), {k: jnp.zeros(HISTORY) for k in names})
 
 
 class TrainState(struct.PyTreeNode):
@@ -155,7 +159,7 @@ def compute_gae(transitions: Transition, last_value, gamma: float, lam: float):
     return advantages, advantages + transitions.value
 
 
-def _merge_stats(stats: EpisodeStats, episodes, done, info) -> tuple[EpisodeStats, jnp.ndarray]:
+def _merge_stats(stats: EpisodeStats, episodes, done, episode: dict) -> tuple[EpisodeStats, jnp.ndarray]:
     """Write the episodes that ended in this rollout into the ring of the last HISTORY episodes.
 
     Episode number ``episodes + order`` goes to slot ``(episodes + order) % HISTORY``; of the episodes
@@ -167,24 +171,18 @@ def _merge_stats(stats: EpisodeStats, episodes, done, info) -> tuple[EpisodeStat
     n_done = jnp.sum(done)
     stamp = (episodes + order).astype(jnp.int32)
     slot = jnp.where(done & (order >= n_done - HISTORY), stamp % HISTORY, HISTORY)  # HISTORY: dropped
-    cols = ("episode_return", "pieces", "pieces_desired", "pieces_required", "episode_overheated")
-    new = [info[c].reshape(-1).astype(jnp.float32) for c in cols]
-    old = (stats.stamp, stats.episode_return, stats.pieces, stats.desired, stats.required, stats.overheated)
-    merged = [o.at[slot].set(n, mode="drop") for o, n in zip(old, [stamp] + new)]
-    return EpisodeStats(*merged), episodes + n_done
+    values = {k: v.at[slot].set(episode[k].reshape(-1).astype(jnp.float32), mode="drop")
+              for k, v in stats.values.items()}
+    return EpisodeStats(stats.stamp.at[slot].set(stamp, mode="drop"), values), episodes + n_done
 
 
 def summarize_stats(stats: EpisodeStats) -> dict:
+    """``<name>_100``: the mean of every episode figure over the last HISTORY episodes (NaN before the first)."""
     valid = stats.stamp >= 0
     any_valid = jnp.any(valid)
     n = jnp.maximum(jnp.sum(valid), 1)
-    pieces = jnp.maximum(jnp.sum(jnp.where(valid, stats.pieces, 0.0)), 1.0)
-    return {
-        "return_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.episode_return, 0.0)) / n, jnp.nan),
-        "desired_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.desired, 0.0)) / pieces, jnp.nan),
-        "required_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.required, 0.0)) / pieces, jnp.nan),
-        "overheated_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, stats.overheated, 0.0)) / n, jnp.nan),
-    }
+    return {f"{k}_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, v, 0.0)) / n, jnp.nan)
+            for k, v in stats.values.items()}
 
 
 def minibatch_order(key, n: int):
@@ -224,13 +222,33 @@ def initial_params(network, obs_size: int, key):
     return network.init(jax.random.split(key, 3)[0], jnp.zeros((1, obs_size)))
 
 
+def make_network(config: PPOConfig, num_actions: int) -> ActorCritic:
+    """The actor-critic of a PPO config for an env with ``num_actions`` actions."""
+    return ActorCritic(num_actions, tuple(config.hidden), config.activation, config.log_std_init)
+
+
+def make_policy(network, normalize_obs: bool):
+    """``policy(params, obs_norm, obs, key=None)``: actions for raw observations; the mean (deterministic)
+    when ``key`` is None, a Gaussian sample otherwise."""
+    norm = normalizer(normalize_obs)
+
+    def policy(params, obs_norm, obs, key=None):
+        mean, log_std, _ = network.apply(params, norm(obs_norm, obs))
+        if key is None:
+            return mean
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+    return policy
+
+
 def make_train(config: PPOConfig, env, env_params):
     """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
     config.validate()
-    if config.reset_pool and "reset_to" not in inspect.signature(env.step).parameters:
-        raise ValueError("PPOConfig.reset_pool needs an env whose step(key, state, action, params, reset_to) "
-                         "takes the next episode (HeatingEnv does); set reset_pool=False for this env")
-    network = ActorCritic(env.num_actions, tuple(config.hidden), config.activation, config.log_std_init)
+    if config.reset_pool and not getattr(env, "supports_reset_to", False):
+        raise ValueError("PPOConfig.reset_pool needs an env that declares supports_reset_to (its step takes "
+                         "reset_to=(obs, state): jaxforge.env.AutoReset does); set reset_pool=False for this env")
+    metric_names = tuple(getattr(env, "metric_names", ("return",)))
+    network = make_network(config, env.num_actions)
     n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
     lr = optax.linear_schedule(config.lr, 0.0, n_opt_steps) if config.anneal_lr else config.lr
     optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
@@ -248,14 +266,9 @@ def make_train(config: PPOConfig, env, env_params):
         obs_norm = ObsNormalizer.create(obs_size).update(obs) if config.normalize_obs else ObsNormalizer.create(obs_size)
         zero = jnp.asarray(0, jnp.int32)
         return TrainState(params, optimizer.init(params), obs_norm, env_state, obs, k_run, zero, zero, zero,
-                          EpisodeStats.empty())
+                          EpisodeStats.empty(metric_names))
 
-    def policy(params, obs_norm, obs, key=None):
-        """Actions for raw observations; deterministic (the mean) when ``key`` is None."""
-        mean, log_std, _ = network.apply(params, norm(obs_norm, obs))
-        if key is None:
-            return mean
-        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    policy = make_policy(network, config.normalize_obs)
 
     def _update(state: TrainState, _):
         # ------------------------------------------------------------------ rollout
@@ -274,8 +287,8 @@ def make_train(config: PPOConfig, env, env_params):
                 jax.random.split(k_env, config.num_envs), env_state, action, env_params, *pool)
             final_value = network.apply(state.params, norm(state.obs_norm, info["final_obs"]))[2]
             t = Transition(obs_n, action, log_prob, value, reward, term, trunc, final_value)
-            keep = {k: info[k] for k in ("done", "episode_return", "pieces", "pieces_desired", "pieces_required",
-                                         "episode_overheated", "shield_active")}
+            keep = {"done": info["done"], "episode": {k: info["episode"][k] for k in metric_names},
+                    "shield_active": info.get("shield_active", jnp.zeros_like(info["done"]))}
             return (env_state, next_obs, rng), (t, keep, obs)
 
         (env_state, last_obs, rng), (traj, infos, raw_obs) = jax.lax.scan(
@@ -312,7 +325,7 @@ def make_train(config: PPOConfig, env, env_params):
                 params, opt_state = carry
                 (loss, aux), grads = jax.value_and_grad(_loss, has_aux=True)(params, batch)
                 updates, opt_state = optimizer.update(grads, opt_state, params)
-                aux = dict(aux, loss=loss, grad_norm=optax.global_norm(grads))
+                aux = dict(aux, loss=loss, grad_norm=optax.tree.norm(grads))
                 return (optax.apply_updates(params, updates), opt_state), aux
 
             (params, opt_state), aux = jax.lax.scan(_minibatch, (params, opt_state), mini)
@@ -324,7 +337,7 @@ def make_train(config: PPOConfig, env, env_params):
         finite = all_finite(params) & jnp.isfinite(aux["loss"])
 
         obs_norm = state.obs_norm.update(raw_obs) if config.normalize_obs else state.obs_norm
-        stats, episodes = _merge_stats(state.stats, state.episodes, infos["done"], infos)
+        stats, episodes = _merge_stats(state.stats, state.episodes, infos["done"], infos["episode"])
         env_steps = state.env_steps + config.batch_size
         new_state = TrainState(params, opt_state, obs_norm, env_state, last_obs, rng, state.update + 1,
                                env_steps, episodes, stats)

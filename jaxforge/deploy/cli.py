@@ -25,18 +25,25 @@ def build_parser():
     s.add_argument("--mode", choices=("normal", "warm-hold"), default="normal",
                    help="'warm-hold': every bar goes through a downstream stop and warm hold")
     s.add_argument("--scenario", default="train", help="distribution the bars are drawn from (default train)")
+    s.add_argument("--line", default="default", metavar="FILE",
+                   help="line description file of the line the twin plays (default: the shipped line)")
     s.add_argument("--seed", type=int, default=0, help="seed of the bar draws")
     s.add_argument("--bars", type=int, default=None, help="stop after this many bars (default: run until Ctrl-C)")
-    s.add_argument("--recipe", type=float, nargs=3, default=(0.2, 0.2, 0.2), metavar=("P3", "P4", "P5"),
-                   help="recipe powers (MW) the PLC runs at start and when its watchdog trips")
+    s.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
+                   help="recipe powers (MW), one per controlled zone, the PLC runs at start and when its watchdog "
+                        "trips (default: the line file's production_power_mw)")
     c = sub.add_parser("control", help="drive the line's OPC-UA server with trained policies")
     c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
     c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
     c.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
     c.add_argument("--log", type=Path, default=Path("deploy_log.csv"), help="per-cycle CSV log")
     c.add_argument("--bars", type=int, default=None, help="stop after this many finished bars (default: never)")
-    c.add_argument("--recipe", type=float, nargs=3, default=(0.2, 0.2, 0.2), metavar=("P3", "P4", "P5"),
-                   help="fallback recipe powers (MW) for stale data")
+    c.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
+                   help="fallback recipe powers (MW), one per controlled zone, for stale data (default: the line "
+                        "file's production_power_mw)")
+    c.add_argument("--line", default=None, metavar="FILE",
+                   help="line description file of the line to drive; must have the layout the run was trained "
+                        "for (default: the run's own line)")
     c.add_argument("--stale-periods", type=float, default=3.0, help="control periods without data before the fallback")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
     g.add_argument("log", type=Path, help="CSV written by `control --log`")
@@ -44,15 +51,18 @@ def build_parser():
     return p
 
 
-def _serve(args) -> int:
-    from jaxforge import training
-    from jaxforge.deploy.plc import TwinPLC
+def _mw(values):
+    return None if values is None else np.asarray(values) * 1e6
 
-    cfg = training.TrainConfig(mode=args.mode, scenario=args.scenario)
-    cfg.validate()
-    env, params = training.make_env(cfg)
+
+def _serve(args) -> int:
+    from jaxforge.deploy.plc import TwinPLC
+    from jaxforge.experiment import Experiment, build_env
+
+    exp = Experiment().replace(line={"file": args.line}, env={"mode": args.mode, "scenario": args.scenario})
+    env, params = build_env(exp.validate())
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
-                  recipe_w=np.asarray(args.recipe) * 1e6)
+                  recipe_w=_mw(args.recipe))
 
     async def main():
         await plc.start_server()
@@ -71,8 +81,17 @@ def _control(args) -> int:
 
     normal = PolicyModel.load(args.run_dir)
     hold = PolicyModel.load(args.hold_run) if args.hold_run else None
-    ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=np.asarray(args.recipe) * 1e6,
-                         log_csv=args.log, stale_periods=args.stale_periods)
+    if args.line is not None:
+        from jaxforge.twin import load_line
+
+        line = load_line(args.line)
+        trained = normal.plant
+        if (line.controlled_zones, line.n_pyrometers, line.n_zones) != (trained.controlled_zones,
+                                                                         trained.n_pyrometers, trained.n_zones):
+            raise ValueError(f"--line {args.line}: {line.summary()}, but {args.run_dir} was trained for "
+                             f"{trained.summary()}")
+    ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
+                         stale_periods=args.stale_periods)
     try:
         summary = asyncio.run(ctl.run(bars=args.bars))
     except KeyboardInterrupt:
@@ -102,7 +121,8 @@ def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
         t = np.array([float(r["wall_time"]) for r in rows])
         t = t - t[0]
         fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, layout="constrained")
-        for z in (3, 4, 5):
+        zones = [int(k[len("power"):-len("_w")]) for k in rows[0] if k.startswith("power") and k.endswith("_w")]
+        for z in zones:
             a0.plot(t, [float(r[f"power{z}_w"]) / 1e6 for r in rows], label=f"zone {z}")
             a1.plot(t, [float(r[f"pyrometer_zone{z}"]) for r in rows], label=f"pyrometer after zone {z}")
         a0.set_ylabel("setpoint (MW)")

@@ -2,8 +2,10 @@
 
 It subscribes to the line's cycle counter over OPC-UA, reads the measurements in one call when a new
 cycle is published, builds the policy's observation from them (the same function the env uses),
-runs the trained policy deterministically (jitted on the host), applies the safety shield on the
-pyrometers, clips to ``[0, P_max]`` and writes the three setpoints in one call.
+runs the trained policy deterministically (jitted on the host), applies the safety shield (the env's
+:func:`jaxforge.env.hot_zones`, on the segment temperatures a full-observation policy reads, else on the
+pyrometers inside each controlled zone's coils), clips to ``[0, P_max]`` and writes one setpoint per
+controlled zone of the line file in one call.
 
 * Models: DRL_n in normal production; DRL_wh (``--hold-run``) from the moment a warm hold starts until
   the bar that was held has left the line.
@@ -29,14 +31,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MEASUREMENTS, NAMESPACE_URI, OBJECT, SETPOINTS
-from jaxforge.twin.spec import SPEC
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MEASUREMENTS, NAMESPACE_URI, OBJECT, setpoint_names
+from jaxforge.env import hot_zones
+from jaxforge.env.wrappers import controlled_zone_bounds
+from jaxforge.experiment import load_policy
 
 log = logging.getLogger("jaxforge.deploy.edge")
 
-LOG_FIELDS = ("wall_time", "cycle", "bar", "mode", "model", "head_position", "pyrometer_zone3", "pyrometer_zone4",
-              "pyrometer_zone5", "power3_w", "power4_w", "power5_w", "shielded", "latency_ms", "status")
-PYROMETER_AFTER_ZONE = (11, 15, 19)
+
+def log_fields(plant) -> tuple:
+    """Columns of the per-cycle log: a pyrometer after and a power of each controlled zone (1-based numbers)."""
+    zones = [z + 1 for z in plant.controlled_zones]
+    return (("wall_time", "cycle", "bar", "mode", "model", "head_position")
+            + tuple(f"pyrometer_zone{k}" for k in zones) + tuple(f"power{k}_w" for k in zones)
+            + ("shielded", "latency_ms", "status"))
 
 
 @dataclasses.dataclass
@@ -47,45 +55,44 @@ class PolicyModel:
     decide: callable  # (temperature, present, tail, time, in_hold, hold_time, pyrometers) -> (powers W, shielded)
     observation: str
     p_max: np.ndarray
+    plant: object  # the line description the policy was trained for
+    n_segments: int
 
     @staticmethod
     def load(run_dir: Path, shield_margin: float = 10.0) -> "PolicyModel":
-        from jaxforge import training
-
-        run_dir = Path(run_dir)
-        if not (run_dir / "config.json").is_file() or not (run_dir / training.CHECKPOINT).is_file():
-            raise ValueError(f"run directory {run_dir} must hold config.json and {training.CHECKPOINT}")
-        cfg = training.TrainConfig.from_json(json.loads((run_dir / "config.json").read_text()))
-        trainer = training.Trainer(cfg)  # seed 0 of a multi-seed run drives the line
-        state, _, _ = training.load_checkpoint(run_dir, trainer.initial_state())
-        net = jax.tree.map(lambda x: x[0], state.params)
-        norm = jax.tree.map(lambda x: x[0], state.obs_norm)
-        env, params = trainer.env, trainer.env_params
+        art = load_policy(run_dir)  # seed 0 of a multi-seed run drives the line
+        env, params = art.env, art.env_params
         lp = params.line
-        cpz = env.config.line.coils_per_zone
-        n_coils = env.config.line.n_coils
+        plant = env.config.plant
+        limit = plant.spec.max_temperature - shield_margin
+        lo, hi = controlled_zone_bounds(env, lp)
+        pyro_pos = env.line.pyrometer_positions(lp)
+        full = env.config.observation == "full"
 
         @jax.jit
         def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers):
             obs = env.observation_from_measurements(params, lp, temperature, present, tail, time_s, in_hold,
                                                     hold_time)
-            action = trainer.policy(net, norm, obs[None])[0]
+            action = art.act(obs[None])[0]
             power, _ = env.action_to_power(action, params)
-            # Shield on the pyrometers: a zone whose pyrometers (one after each of its coils) read within
-            # the margin of the maximum temperature gets no power.
-            zone_of = jnp.arange(n_coils) // cpz
-            hot = pyrometers >= SPEC.max_temperature - shield_margin
-            zone_hot = jnp.stack([jnp.any(hot & (zone_of == z)) for z in (2, 3, 4)])
-            return jnp.where(zone_hot, 0.0, power), zone_hot
+            # The env's shield: on the segments a full-observation policy is given, else on the pyrometers.
+            if full:
+                points = env.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
+                hot = hot_zones(points, temperature, present, lo, hi, limit)
+            else:
+                hot = hot_zones(pyro_pos, pyrometers, jnp.isfinite(pyrometers), lo, hi, limit)
+            return jnp.where(hot, 0.0, power), hot
 
-        model = PolicyModel(run_dir.name, decide, cfg.observation, np.asarray(lp.zone_max_power[2:], np.float64))
-        model.warm_up(env.config.line.n_segments, n_coils)
+        model = PolicyModel(run_dir.name, decide, env.config.observation,
+                            np.asarray(env.controlled_power(lp.zone_max_power), np.float64), plant,
+                            env.config.line.n_segments)
+        model.warm_up()
         return model
 
-    def warm_up(self, n_segments, n_coils):
-        n = n_coils if self.observation == "pyrometer" else n_segments
+    def warm_up(self):
+        n = self.plant.n_pyrometers if self.observation == "pyrometer" else self.n_segments
         jax.block_until_ready(self.decide(np.zeros(n, np.float32), np.zeros(n, bool), 0.0, 0.0, False, 0.0,
-                                          np.zeros(n_coils, np.float32)))
+                                          np.zeros(self.plant.n_pyrometers, np.float32)))
 
     def setpoints(self, m: dict):
         if self.observation == "pyrometer":
@@ -111,12 +118,26 @@ class _CycleHandler:
 
 class EdgeController:
     def __init__(self, normal: PolicyModel, hold: PolicyModel | None = None, endpoint: str = DEFAULT_ENDPOINT,
-                 recipe_w=(0.2e6, 0.2e6, 0.2e6), log_csv: Path | None = None, stale_periods: float = 3.0,
+                 recipe_w=None, log_csv: Path | None = None, stale_periods: float = 3.0,
                  request_timeout: float = 2.0, max_backoff: float = 5.0):
         self.models = {"normal": normal, "hold": hold}
         self.endpoint = endpoint
+        self.plant = normal.plant
+        if hold is not None and (hold.plant.controlled_zones, hold.plant.n_pyrometers) != (
+                self.plant.controlled_zones, self.plant.n_pyrometers):
+            raise ValueError(f"--hold-run was trained for another line ({hold.plant.summary()}) than the normal run "
+                             f"({self.plant.summary()})")
+        self.setpoint_names = setpoint_names(self.plant.controlled_zones)
+        self.pyrometer_after_zone = self.plant.pyrometer_after_zone()
+        self.log_fields = log_fields(self.plant)
+        n = len(self.setpoint_names)
         self.p_max = normal.p_max if hold is None else np.minimum(normal.p_max, hold.p_max)
-        self.recipe_w = np.clip(np.broadcast_to(np.asarray(recipe_w, np.float64), (3,)), 0.0, self.p_max)
+        if recipe_w is None:
+            recipe_w = self.plant.recipe_power[list(self.plant.controlled_zones)]
+        recipe_w = np.asarray(recipe_w, np.float64)
+        if recipe_w.size not in (1, n):
+            raise ValueError(f"recipe_w must have {n} entries (one per controlled zone), got {recipe_w.size}")
+        self.recipe_w = np.clip(np.broadcast_to(recipe_w, (n,)), 0.0, self.p_max)
         self.stale_periods, self.request_timeout, self.max_backoff = stale_periods, request_timeout, max_backoff
         self.log_csv = Path(log_csv) if log_csv else None
         self.latencies_ms = []
@@ -129,7 +150,7 @@ class EdgeController:
         if self.log_csv:
             self.log_csv.parent.mkdir(parents=True, exist_ok=True)
             with open(self.log_csv, "w", newline="") as fh:
-                csv.writer(fh).writerow(LOG_FIELDS)
+                csv.writer(fh).writerow(self.log_fields)
 
     # ---------------------------------------------------------------------------------- helpers
     def _event(self, text: str):
@@ -142,7 +163,7 @@ class EdgeController:
         pyro = m.get("PyrometerTemperature") if m else None
         row = [f"{time.time():.3f}", m.get("Cycle", "") if m else "", m.get("BarNumber", "") if m else "",
                m.get("Mode", "") if m else "", model, f"{m['HeadPosition']:.3f}" if m else ""]
-        row += [f"{pyro[i]:.2f}" if pyro else "" for i in PYROMETER_AFTER_ZONE]
+        row += [f"{pyro[i]:.2f}" if pyro else "" for i in self.pyrometer_after_zone]
         row += [f"{p:.1f}" for p in powers] + [int(np.sum(shielded)), f"{latency_ms:.2f}", status]
         with open(self.log_csv, "a", newline="") as fh:
             csv.writer(fh).writerow(row)
@@ -185,14 +206,14 @@ class EdgeController:
         try:
             idx = await client.get_namespace_index(NAMESPACE_URI)
             obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
-            nodes = {n: await obj.get_child(f"{idx}:{n}") for n in MEASUREMENTS + SETPOINTS
+            nodes = {n: await obj.get_child(f"{idx}:{n}") for n in MEASUREMENTS + self.setpoint_names
                      + ("ControlPeriod", "Speedup")}
             period = float(await nodes["ControlPeriod"].read_value()) / float(await nodes["Speedup"].read_value())
             queue: asyncio.Queue = asyncio.Queue()
             sub = await client.create_subscription(max(1.0, 200.0 * period), _CycleHandler(queue))
             await sub.subscribe_data_change(nodes["Cycle"])
             read_nodes = [nodes[n] for n in MEASUREMENTS]
-            write_nodes = [nodes[n] for n in SETPOINTS]
+            write_nodes = [nodes[n] for n in self.setpoint_names]
             last_cycle = None
             while not self._stop.is_set():
                 try:
@@ -201,7 +222,7 @@ class EdgeController:
                     self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; "
                                 f"writing the recipe powers")
                     await client.write_values(write_nodes, [float(p) for p in self.recipe_w])  # raises if gone
-                    self._row({}, "recipe", self.recipe_w, np.zeros(3), 0.0, "stale: recipe")
+                    self._row({}, "recipe", self.recipe_w, np.zeros(len(self.recipe_w)), 0.0, "stale: recipe")
                     continue
                 while not queue.empty():  # only the newest cycle matters
                     cycle = queue.get_nowait()
@@ -242,7 +263,8 @@ class EdgeController:
             except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
                 self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}); "
                             f"new client in {delay:.1f} s")
-                self._row({}, "none", self.recipe_w, np.zeros(3), 0.0, f"disconnected: {type(err).__name__}")
+                self._row({}, "none", self.recipe_w, np.zeros(len(self.recipe_w)), 0.0,
+                          f"disconnected: {type(err).__name__}")
                 await asyncio.sleep(delay)
                 delay = min(2.0 * delay, self.max_backoff)
         return self.summary()
@@ -253,7 +275,7 @@ class EdgeController:
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([np.nan])
         pieces = np.concatenate(list(self.pieces.values())) if self.pieces else np.array([])
-        frac = SPEC.fractions(pieces) if pieces.size else {"desired": float("nan"), "required": float("nan")}
+        frac = self.plant.spec.fractions(pieces) if pieces.size else {"desired": float("nan"), "required": float("nan")}
         return {"cycles": len(self.latencies_ms), "latency_ms_median": float(np.median(lat)),
                 "latency_ms_p95": float(np.percentile(lat, 95)), "latency_ms_max": float(np.max(lat)),
                 "connections": self.connections, "faults": len(self.events), "bars": len(self.pieces),

@@ -15,16 +15,18 @@ BarTime                    Double                  R      s since this bar enter
 Mode                       String                  R      "normal", "warm hold" or "stopped"
 HoldTime                   Double                  R      s into the current warm hold (0 outside one)
 HeadPosition, TailPosition Double                  R      m from the line entry
-PyrometerTemperature       Double[n_coils]         R      C, one pyrometer after every coil (ambient if no bar)
-PyrometerBarPresent        Boolean[n_coils]        R      a bar is under the pyrometer
+PyrometerTemperature       Double[n_pyrometers]    R      C, the line file's pyrometers (ambient if no bar)
+PyrometerBarPresent        Boolean[n_pyrometers]   R      a bar is under the pyrometer
 SegmentTemperature         Double[n_segments]      R      C, the twin's estimate of the bar (soft sensor)
 SegmentOnLine              Boolean[n_segments]     R      segment not yet sheared
-ZonePowerSetpoint3..5      Double                  R/W    W, in [0, P_max]; bad writes are rejected
-ZonePower                  Double[5]               R      W, power applied per zone (zones 1-2 fixed)
+ZonePowerSetpoint<k>       Double                  R/W    W, in [0, P_max], one per controlled zone k (1-based
+                                                          zone number; 3, 4, 5 on the default line); bad
+                                                          writes are rejected
+ZonePower                  Double[n_zones]         R      W, power applied per zone (fixed zones included)
 PieceExitTemperature       Double[n_segments]      R      C, exit temperature of each piece of the last
                                                           finished bar (NaN before the first)
 PiecesCut                  Int64                   R      pieces of the current bar past the shear
-AlarmOverTemperature       Boolean                 R      an element of the current bar is above 1100 C
+AlarmOverTemperature       Boolean                 R      an element of the current bar is above the limit
 AlarmWatchdog              Boolean                 R      no setpoint written for ``watchdog`` s: the PLC
                                                           runs the recipe powers
 AlarmText                  String                  R      the active alarms, human readable
@@ -37,7 +39,15 @@ NAMESPACE_URI = "urn:jaxforge:forging-line"
 OBJECT = "HeatingLine"
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/jaxforge/"
 
-SETPOINTS = ("ZonePowerSetpoint3", "ZonePowerSetpoint4", "ZonePowerSetpoint5")
+
+
+def setpoint_names(controlled_zones) -> tuple:
+    """The setpoint nodes of a line's controlled zones (0-based indices): ``ZonePowerSetpoint<k>``, k 1-based."""
+    return tuple(f"ZonePowerSetpoint{z + 1}" for z in controlled_zones)
+
+
+#: The setpoints of the default line (zones 3, 4, 5).
+SETPOINTS = setpoint_names((2, 3, 4))
 
 MODE_NAMES = {0: "normal", 1: "warm hold", 2: "stopped"}  # the twin's NORMAL, WARM_HOLD, STOPPED
 

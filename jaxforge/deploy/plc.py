@@ -1,7 +1,8 @@
 """``python -m jaxforge.deploy serve-twin``: the twin as the line's PLC behind an OPC-UA server.
 
-The twin advances one control period per cycle, in (accelerated) real time, with the zone 3-5 powers
-last written to ``ZonePowerSetpoint3..5``, and publishes what the line's PLC would (see
+The twin advances one control period per cycle, in (accelerated) real time, with the controlled zones'
+powers last written to their ``ZonePowerSetpoint<k>`` nodes (one per controlled zone of the line file), and
+publishes what the line's PLC would (see
 :mod:`jaxforge.deploy.nodes`).  Bars follow each other: when one has left the line the next one starts,
 drawn from the scenario.
 
@@ -25,9 +26,8 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, SETPOINTS
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
 from jaxforge.twin import WARM_HOLD
-from jaxforge.twin.spec import SPEC
 
 log = logging.getLogger("jaxforge.deploy.plc")
 
@@ -44,15 +44,24 @@ class TwinPLC:
     """The twin behind an OPC-UA server.  ``await start_server()``, then ``await run(...)``."""
 
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
-                 recipe_w=(0.2e6, 0.2e6, 0.2e6), watchdog_periods: float = 3.0):
+                 recipe_w=None, watchdog_periods: float = 3.0):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
             raise ValueError(f"watchdog_periods must be > 0, got {watchdog_periods}")
         self.env, self.params = env, env_params
         self.endpoint, self.speedup = endpoint, float(speedup)
-        self.p_max = np.asarray(env_params.line.zone_max_power[2:], np.float64)
-        self.recipe_w = np.broadcast_to(np.asarray(recipe_w, np.float64), (3,)).copy()
+        plant = env.config.plant
+        self.spec = plant.spec
+        self.setpoint_names = setpoint_names(plant.controlled_zones)
+        n = len(self.setpoint_names)
+        self.p_max = np.asarray(env.controlled_power(env_params.line.zone_max_power), np.float64)
+        if recipe_w is None:
+            recipe_w = plant.recipe_power[list(plant.controlled_zones)]
+        recipe_w = np.asarray(recipe_w, np.float64)
+        if recipe_w.size not in (1, n):
+            raise ValueError(f"recipe_w must have {n} entries (one per controlled zone), got {recipe_w.size}")
+        self.recipe_w = np.broadcast_to(recipe_w, (n,)).copy()
         if np.any(self.recipe_w < 0) or np.any(self.recipe_w > self.p_max):
             raise ValueError(f"recipe_w must be within [0, {self.p_max.tolist()}] W, got {self.recipe_w.tolist()}")
         self.period = float(env_params.line.control_period)
@@ -68,7 +77,7 @@ class TwinPLC:
         self.rejected = 0
         self._state = self._new_bar()
         # Compile the step now, not in the first cycle.
-        jax.block_until_ready(self._step(None, self._state, np.zeros(3, np.float32), self.params)[1])
+        jax.block_until_ready(self._step(None, self._state, np.zeros(n, np.float32), self.params)[1])
         self.server = None
         self.nodes = {}
         self._last_exit = np.full(env.config.line.n_segments, np.nan)
@@ -109,10 +118,10 @@ class TwinPLC:
         m = jax.device_get(self._measure(self._state))
         readings, present, temps = m["readings"], m["present"], np.asarray(m["temperature"], np.float64)
         mode = int(m["mode"])
-        over = bool(m["max_temperature"] > SPEC.max_temperature)
+        over = bool(m["max_temperature"] > self.spec.max_temperature)
         alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped))
                   if on]
-        zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(5))
+        zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
         return {
             "Cycle": self.cycle, "ControlPeriod": self.period, "Speedup": self.speedup, "SimTime": self.sim_time,
             "BarNumber": self.bar, "BarTime": float(m["time"]), "Mode": MODE_NAMES.get(mode, str(mode)),
@@ -124,7 +133,7 @@ class TwinPLC:
             "ZonePower": np.asarray(zone_power, np.float64).tolist(),
             "PieceExitTemperature": self._last_exit.tolist(), "PiecesCut": int(np.sum(m["sheared"])),
             "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
-            **{name: float(v) for name, v in zip(SETPOINTS, self.setpoints)},
+            **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
         }
 
     # ----------------------------------------------------------------------------------- server
@@ -155,7 +164,7 @@ class TwinPLC:
             self._types[name] = vtype
             self.nodes[name] = await obj.add_variable(idx, name, ua.Variant(value, vtype))
         self._setpoint_ids = {}
-        for i, name in enumerate(SETPOINTS):
+        for i, name in enumerate(self.setpoint_names):
             await self.nodes[name].set_writable()
             self._setpoint_ids[self.nodes[name].nodeid] = i
         service = server.iserver.attribute_service
@@ -172,7 +181,7 @@ class TwinPLC:
                     bad = self._check_setpoint(i, wv.Value)
                     if bad is not None:
                         self.rejected += 1
-                        log.warning("rejected write to %s: %s (%s)", SETPOINTS[i], wv.Value.Value, bad.name)
+                        log.warning("rejected write to %s: %s (%s)", self.setpoint_names[i], wv.Value.Value, bad.name)
                         results[k] = bad
                         continue
                 forward.append(k)
@@ -214,7 +223,7 @@ class TwinPLC:
             return
         _, ua = _ua()
         for name, value in self.values().items():
-            if name in SETPOINTS:
+            if name in self.setpoint_names:
                 continue  # written by clients; the server side never overwrites them
             await self.server.write_attribute_value(self.nodes[name].nodeid,
                                                     ua.DataValue(ua.Variant(value, self._types[name])))

@@ -1,8 +1,8 @@
 """The controllers a trained policy is compared with, and how their settings are found.
 
 * :func:`policy` - a trained PPO policy (stochastic as in the paper, or deterministic: the mean action).
-* :func:`recipe` - what the line does today: constant zone 3-5 powers in production, the warm-hold
-  recipe power during a hold.  :func:`search_recipe` finds the best constant on a grid.
+* :func:`recipe` - what the line does today: constant powers of the controlled zones in production, the
+  warm-hold recipe power during a hold.  :func:`search_recipe` finds the best constant on a grid.
 * :func:`pid` - a PID loop per zone on the pyrometer after the zone, feed-forward from the recipe,
   output limits ``[0, P_max]`` and conditional-integration anti-windup.  :func:`tune_pid` grid-searches
   the gains on training episodes.
@@ -38,14 +38,16 @@ def policy(policy_fn, net_params, obs_norm, deterministic: bool, name: str | Non
 
 # ------------------------------------------------------------------------------------------ recipe
 def recipe(env, env_params, production_w, hold_w=0.0, name: str = "recipe") -> Controller:
-    """Constant zone 3-5 powers (W): ``production_w`` in production, ``hold_w`` during a warm hold."""
+    """Constant powers of the controlled zones (W): ``production_w`` in production, ``hold_w`` during a
+    warm hold."""
 
     def act(params, memory, obs, env_state, key):
         power = jnp.where(env.is_holding(env_state), params["hold"], params["production"])
         return env.power_to_action(power, env_params), memory
 
-    params = {"production": jnp.broadcast_to(jnp.asarray(production_w, jnp.float32), (3,)),
-              "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (3,))}
+    n = env.num_actions
+    params = {"production": jnp.broadcast_to(jnp.asarray(production_w, jnp.float32), (n,)),
+              "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (n,))}
     return Controller(name, act, params)
 
 
@@ -54,7 +56,7 @@ def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batc
     episodes = run_episodes_jax(env, env_params, controller)
 
     def score(params):
-        return cost(episodes(params, keys))
+        return cost(episodes(params, keys), env.spec)
 
     n = next(iter(jax.tree.leaves(grid))).shape[0]
     costs = jax.jit(lambda g: jax.lax.map(score, g, batch_size=min(batch, n)))(grid)
@@ -62,27 +64,29 @@ def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batc
 
 
 def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements: int = 2):
-    """Best constant zone 3-5 powers (W), scored by :func:`~.rollout.cost` on the episodes of ``keys``.
+    """Best constant powers of the n controlled zones (W), scored by :func:`~.rollout.cost` on the episodes
+    of ``keys``.
 
-    First the grid ``levels_w`` ^ 3 (default 0 to P_max in 5 levels, 0.1 MW apart), then ``refinements``
-    times a 5 x 5 x 5 grid around the best so far with a quarter of the previous spacing (0.025 MW,
-    then 0.00625 MW).  Returns ``(best (3,) W, cost, constants evaluated)``.
+    First the grid ``levels_w`` ^ n (default 0 to P_max in 5 levels: 0.1 MW apart on the default line), then
+    ``refinements`` times a 5^n grid around the best so far with a quarter of the previous spacing
+    (0.025 MW, then 0.00625 MW).  Returns ``(best (n,) W, cost, constants evaluated)``.
     """
-    p_max = float(np.max(np.asarray(env_params.line.zone_max_power[2:])))
+    n = env.num_actions
+    p_max = float(np.max(np.asarray(env.controlled_power(env_params.line.zone_max_power))))
     levels = np.asarray(levels_w if levels_w is not None else np.linspace(0.0, p_max, 5), np.float64)
     base = recipe(env, env_params, 0.0, hold_w)
 
     def run(points):
         grid = {"production": jnp.asarray(points, jnp.float32),
-                "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (len(points), 3))}
+                "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (len(points), n))}
         return _grid_search(env, env_params, base, grid, keys)
 
-    points = np.array(list(itertools.product(levels, repeat=3)))
+    points = np.array(list(itertools.product(levels, repeat=n)))
     costs = run(points)
     n_eval = len(points)
     best, best_cost = points[int(np.argmin(costs))], float(np.min(costs))
     step = float(np.min(np.diff(np.sort(levels)))) if len(levels) > 1 else 0.0
-    offsets = np.array(list(itertools.product(range(-2, 3), repeat=3)), np.float64)
+    offsets = np.array(list(itertools.product(range(-2, 3), repeat=n)), np.float64)
     for _ in range(refinements if step > 0 else 0):
         step /= 4.0
         fine = np.clip(best[None, :] + step * offsets, 0.0, p_max)
@@ -94,9 +98,6 @@ def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements:
 
 
 # --------------------------------------------------------------------------------------------- PID
-PYROMETER_AFTER_ZONE = (11, 15, 19)  # pyrometer index after the last coil of zones 3, 4 and 5
-
-
 def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid") -> Controller:
     """A PID loop per controlled zone on the pyrometer after it (parallel form, in SI units).
 
@@ -108,16 +109,17 @@ def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid
     ``u_ff + ki integral``; during a warm hold it outputs ``hold_w`` (the movement pattern's power) and
     holds its integral, as an operator would switch the loop to manual.
     """
-    idx = jnp.asarray(PYROMETER_AFTER_ZONE)
+    idx = jnp.asarray(env.config.plant.pyrometer_after_zone())  # the line file's pyrometer after each zone
+    n = env.num_actions
 
     def init(params, env_state):
-        z = jnp.zeros(3, jnp.float32)
-        return {"integral": z, "last": z, "have_last": jnp.zeros(3, bool)}
+        z = jnp.zeros(n, jnp.float32)
+        return {"integral": z, "last": z, "have_last": jnp.zeros(n, bool)}
 
     def act(params, memory, obs, env_state, key):
         lp = env_state.params
         dt = lp.control_period
-        p_max = env_params.line.zone_max_power[2:]
+        p_max = env.controlled_power(env_params.line.zone_max_power)
         reading, present = env.pyrometer_readings(lp, env_state.line)
         setpoint = env.target_at(env.line.pyrometer_positions(lp)[idx], lp, env_params)
         y, seen = reading[idx], present[idx]
@@ -139,8 +141,8 @@ def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid
 
     f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     params = {"kp": f(kp), "ki": f(ki), "kd": f(kd),
-              "feedforward": jnp.broadcast_to(f(feedforward_w), (3,)),
-              "hold": jnp.broadcast_to(f(hold_w), (3,))}
+              "feedforward": jnp.broadcast_to(f(feedforward_w), (n,)),
+              "hold": jnp.broadcast_to(f(hold_w), (n,))}
     return Controller(name, act, params, init=init)
 
 
@@ -159,8 +161,8 @@ def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None
     n = len(points)
     stacked = {"kp": jnp.asarray(points[:, 0], jnp.float32), "ki": jnp.asarray(points[:, 1], jnp.float32),
                "kd": jnp.asarray(points[:, 2], jnp.float32),
-               "feedforward": jnp.broadcast_to(base.params["feedforward"], (n, 3)),
-               "hold": jnp.broadcast_to(base.params["hold"], (n, 3))}
+               "feedforward": jnp.broadcast_to(base.params["feedforward"], (n,) + base.params["feedforward"].shape),
+               "hold": jnp.broadcast_to(base.params["hold"], (n,) + base.params["hold"].shape)}
     costs = _grid_search(env, env_params, base, stacked, keys)
     i = int(np.argmin(costs))
     return {"kp": float(points[i, 0]), "ki": float(points[i, 1]), "kd": float(points[i, 2])}, float(costs[i]), n
@@ -168,7 +170,7 @@ def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None
 
 # ---------------------------------------------------------------------------------------- schedule
 def schedule(actions, name: str = "optimum") -> Controller:
-    """Open-loop actions per episode: ``actions`` (episodes, steps, 3) in [-1, 1]."""
+    """Open-loop actions per episode: ``actions`` (episodes, steps, n_controlled) in [-1, 1]."""
 
     def act(params, memory, obs, env_state, key):
         return params[env_state.step], memory

@@ -58,7 +58,7 @@ def plot_training_curve(csv_path: Path, out_png: Path):
     return out_png
 
 
-def plot_exit_per_piece(records: dict, out_png: Path, title: str = ""):
+def plot_exit_per_piece(records: dict, out_png: Path, title: str = "", spec=SPEC):
     """``records``: controller name -> (episodes, pieces) exit temperatures (C, NaN where not cut)."""
     plt = _pyplot()
     names = list(records)
@@ -66,8 +66,8 @@ def plot_exit_per_piece(records: dict, out_png: Path, title: str = ""):
     rows = int(np.ceil(len(names) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), sharey=True, squeeze=False,
                              layout="constrained")
-    lo = SPEC.required_low - 25
-    hi = SPEC.required_high + 25
+    lo = spec.required_low - 25
+    hi = spec.required_high + 25
     for ax, name in zip(axes.flat, names):
         t = np.asarray(records[name], np.float64)
         piece = np.arange(1, t.shape[1] + 1)
@@ -76,9 +76,9 @@ def plot_exit_per_piece(records: dict, out_png: Path, title: str = ""):
             p5, p95 = np.nanpercentile(t, 5, 0), np.nanpercentile(t, 95, 0)
         ax.fill_between(piece, p5, p95, color="tab:orange", alpha=0.3, label="5-95 %")
         ax.plot(piece, med, color="tab:orange", lw=1.6, label="median")
-        for v in (SPEC.required_low, SPEC.required_high):
+        for v in (spec.required_low, spec.required_high):
             ax.axhline(v, color="tab:red", ls="--", lw=1)
-        for v in (SPEC.desired_low, SPEC.desired_high):
+        for v in (spec.desired_low, spec.desired_high):
             ax.axhline(v, color="tab:blue", ls="--", lw=1)
         outside = np.sum(np.isfinite(t) & ((t < lo) | (t > hi)))
         ax.set_title(name + (f"  ({outside} pieces off the axis)" if outside else ""), fontsize=10)

@@ -1,4 +1,4 @@
-"""The gradient optimum: per episode, the open-loop zone 3-5 schedule found by gradient descent
+"""The gradient optimum: per episode, the open-loop schedule of the controlled zones found by gradient descent
 through the differentiable twin.
 
 It knows the episode (the randomised bar, material and line of that episode are drawn from the same
@@ -31,7 +31,7 @@ from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 class OptimumConfig:
     iterations: int = 160
     learning_rate: float = 0.05  # in action units (0.01 MW), cosine-decayed to a fifth over the iterations
-    overheat_weight: float = 10.0  # of the objective's overheat term (margin: 3 K below 1100 C, set by the env)
+    overheat_weight: float = 10.0  # of the objective's overheat term (margin: 3 K below the limit, set by the env)
     batch_size: int = 250  # episodes per compiled batch (memory of the backward pass)
 
     def validate(self):
@@ -44,7 +44,7 @@ class OptimumConfig:
 
 
 def episode_loss(env, env_params, cfg: OptimumConfig):
-    """``loss(actions (steps, 3), key) -> scalar`` for the episode drawn from ``key``: the env's process
+    """``loss(actions (steps, n_controlled), key) -> scalar`` for the episode drawn from ``key``: the env's process
     objective (:func:`~jaxforge.env.episode_objective`) summed over the episode's steps."""
 
     def loss(actions, key):
@@ -64,9 +64,9 @@ def episode_loss(env, env_params, cfg: OptimumConfig):
 
 
 def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = OptimumConfig()):
-    """Optimised schedules (episodes, steps, 3) in [-1, 1] for the episodes of ``keys``.
+    """Optimised schedules (episodes, steps, n_controlled) in [-1, 1] for the episodes of ``keys``.
 
-    ``initial_actions`` is (steps, 3) (the same start for all, e.g. the recipe) or (episodes, steps, 3).
+    ``initial_actions`` is (steps, n) (the same start for all, e.g. the recipe) or (episodes, steps, n).
     Returns ``(actions, {"initial_loss", "final_loss"})`` with per-episode losses.
     """
     cfg.validate()
@@ -75,8 +75,9 @@ def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = Optimu
     init = jnp.asarray(initial_actions, jnp.float32)
     if init.ndim == 2:
         init = jnp.broadcast_to(init, (n,) + init.shape)
-    if init.shape != (n, n_steps, 3):
-        raise ValueError(f"initial_actions must be ({n_steps}, 3) or ({n}, {n_steps}, 3), got {init.shape}")
+    na = env.num_actions
+    if init.shape != (n, n_steps, na):
+        raise ValueError(f"initial_actions must be ({n_steps}, {na}) or ({n}, {n_steps}, {na}), got {init.shape}")
     loss = episode_loss(env, env_params, cfg)
     value_and_grad = jax.value_and_grad(loss)
     opt = optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, max(cfg.iterations, 1), alpha=0.2))

@@ -102,30 +102,30 @@ def run_episodes_jax(env, env_params, controller: Controller):
     return jax.vmap(one, in_axes=(0 if controller.per_episode else None, 0))
 
 
-def cost(record) -> jnp.ndarray:
+def cost(record, spec=SPEC) -> jnp.ndarray:
     """One number to minimise when tuning a controller on training episodes (jnp, vmappable).
 
     ``(1 - desired) + 2 (1 - required) + 10 overheated + mean |T_exit - 1070| / 100``: the fraction of
     pieces in the desired window first, scrap (outside the required window) counted twice, an overheated
-    episode ten times, and the mean error only to break ties.
+    episode ten times, and the mean error only to break ties.  ``spec``: the line's windows (``env.spec``).
     """
     t = record["exit_temperature"]
     ok = jnp.isfinite(t)
     t0 = jnp.where(ok, t, 0.0)
     n = jnp.maximum(jnp.sum(ok), 1)
-    desired = jnp.sum(ok & (t0 >= SPEC.desired_low) & (t0 <= SPEC.desired_high)) / n
-    required = jnp.sum(ok & (t0 >= SPEC.required_low) & (t0 <= SPEC.required_high)) / n
-    overheated = jnp.mean(record["peak_temperature"] > SPEC.max_temperature)
-    err = jnp.sum(jnp.where(ok, jnp.abs(t0 - SPEC.target), 0.0)) / n
+    desired = jnp.sum(ok & (t0 >= spec.desired_low) & (t0 <= spec.desired_high)) / n
+    required = jnp.sum(ok & (t0 >= spec.required_low) & (t0 <= spec.required_high)) / n
+    overheated = jnp.mean(record["peak_temperature"] > spec.max_temperature)
+    err = jnp.sum(jnp.where(ok, jnp.abs(t0 - spec.target), 0.0)) / n
     return (1.0 - desired) + 2.0 * (1.0 - required) + 10.0 * overheated + err / 100.0
 
 
-def metrics(record: dict) -> dict:
-    """Process figures from :func:`run_episodes` output (temperatures in C)."""
+def metrics(record: dict, spec=SPEC) -> dict:
+    """Process figures from :func:`run_episodes` output (temperatures in C) against the windows ``spec``."""
     exit_t = np.asarray(record["exit_temperature"], np.float64)
     pieces = exit_t[np.isfinite(exit_t)]
-    err = np.abs(pieces - SPEC.target)
-    frac = SPEC.fractions(pieces)
+    err = np.abs(pieces - spec.target)
+    frac = spec.fractions(pieces)
     n_missing = int(np.sum(~np.isfinite(exit_t)))
     return {
         "episodes": int(exit_t.shape[0]),
@@ -133,8 +133,8 @@ def metrics(record: dict) -> dict:
         "pieces_not_sheared": n_missing,
         "fraction_desired": frac["desired"],
         "fraction_required": frac["required"],
-        "pieces_scrapped": int(np.sum((pieces < SPEC.required_low) | (pieces > SPEC.required_high))),
-        "episodes_overheated": int(np.sum(np.asarray(record["peak_temperature"]) > SPEC.max_temperature)),
+        "pieces_scrapped": int(np.sum((pieces < spec.required_low) | (pieces > spec.required_high))),
+        "episodes_overheated": int(np.sum(np.asarray(record["peak_temperature"]) > spec.max_temperature)),
         "max_peak_temperature": float(np.max(record["peak_temperature"])),
         "mean_abs_error": float(err.mean()) if err.size else float("nan"),
         "worst_abs_error": float(err.max()) if err.size else float("nan"),

@@ -31,24 +31,29 @@ TABLE_METRICS = (("fraction_desired", "desired %", 100.0, "{:7.2f}"), ("fraction
                  "{:6.1f}"), ("kwh_per_tonne", "kWh/t", 1, "{:6.1f}"), ("mean_return", "return", 1, "{:7.1f}"))
 
 
+def _f(default, help, **kw):
+    return dataclasses.field(default=default, metadata=dict(help=help, **kw))
+
+
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    episodes: int = 1000
-    """evaluation episodes per scenario (every controller runs on the same ones)"""
-    scenarios: tuple = ("train", "held-out")
-    """scenarios to evaluate on; the first is the primary one (``controllers`` in eval.json)"""
-    seed: int = 0
-    """seed of the evaluation episodes (tuning episodes use a different stream)"""
-    tune_episodes: int = 16
-    """training-scenario episodes on which the recipe and the PID gains are searched"""
-    optimum_episodes: int = 100
-    """first N evaluation episodes on which the gradient optimum is computed (0: skip it)"""
-    optimum_iterations: int = 160
-    figures: bool = True
+    """The evaluation's settings: one declaration, documented per field (train.py's ``--eval-*`` flags and
+    ``python -m jaxforge.evaluate``'s flags are generated from it)."""
+
+    episodes: int = _f(1000, "evaluation episodes per scenario and controller (every controller runs on the same "
+                             "ones; 0 in train.py: no evaluation at the end)")
+    scenarios: tuple = _f(("train", "held-out"), "scenarios to evaluate on; the first is the primary one",
+                          nargs="+")
+    seed: int = _f(-1, "seed of the evaluation episodes (-1: the run's seed + 1000003, never its training stream)")
+    tune_episodes: int = _f(16, "training-scenario episodes on which the recipe and the PID gains are searched")
+    optimum_episodes: int = _f(32, "first N evaluation episodes on which the gradient optimum is computed (0: skip)")
+    optimum_iterations: int = _f(160, "Adam steps of the gradient optimum")
+    figures: bool = _f(True, "write the PNG figures")
 
     def validate(self):
-        checks = (("episodes", self.episodes >= 1, ">= 1"), ("tune_episodes", self.tune_episodes >= 1, ">= 1"),
-                  ("optimum_episodes", 0 <= self.optimum_episodes <= self.episodes, f"in [0, episodes={self.episodes}]"),
+        checks = (("episodes", self.episodes >= 0, ">= 0"), ("tune_episodes", self.tune_episodes >= 1, ">= 1"),
+                  ("optimum_episodes", self.optimum_episodes >= 0, ">= 0 (capped at episodes)"),
+                  ("seed", self.seed >= -1, ">= 0, or -1 (the run's seed + 1000003)"),
                   ("optimum_iterations", self.optimum_iterations >= 1, ">= 1"),
                   ("scenarios", len(self.scenarios) >= 1, "at least one scenario name"))
         for name, ok, allowed in checks:
@@ -76,6 +81,9 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
     ``hold_w``: the warm-hold recipe power of zones 3-5 (W) used by the recipe and PID during a hold.
     """
     cfg.validate()
+    if cfg.episodes < 1 or cfg.seed < 0:
+        raise ValueError(f"evaluate needs episodes >= 1 and a resolved seed >= 0, got {cfg.episodes}, {cfg.seed}")
+    cfg = dataclasses.replace(cfg, optimum_episodes=min(cfg.optimum_episodes, cfg.episodes))
     t_start = time.time()
     root = jax.random.PRNGKey(cfg.seed)
     eval_keys = episode_keys(jax.random.fold_in(root, 0), cfg.episodes)
@@ -87,7 +95,7 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
     tune_env, tune_params = make_env("train")
     t0 = time.time()
     recipe_w, recipe_cost, n_recipe = ctl.search_recipe(tune_env, tune_params, tune_keys, hold_w=hold_w)
-    log(f"recipe: best constant zone 3-5 powers {np.round(recipe_w / 1e6, 4).tolist()} MW "
+    log(f"recipe: best constant powers of the controlled zones {np.round(recipe_w / 1e6, 4).tolist()} MW "
         f"({n_recipe} constants x {cfg.tune_episodes} training episodes, {time.time() - t0:.0f} s)")
     t0 = time.time()
     gains, pid_cost, n_pid = ctl.tune_pid(tune_env, tune_params, tune_keys, recipe_w, hold_w)
@@ -113,28 +121,29 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         for c in list(policies) + classical(env, env_params):
             t0 = time.time()
             records[c.name] = run_episodes(env, env_params, c, eval_keys)
-            per[c.name] = metrics(records[c.name])
+            per[c.name] = metrics(records[c.name], env.spec)
             log(f"{scenario}: {c.name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s)")
         entry = {"controllers": per}
         if cfg.optimum_episodes:
             n = cfg.optimum_episodes
             t0 = time.time()
             recipe_traj = run_episodes(env, env_params, classical(env, env_params)[0], eval_keys[:n], trajectory=True)[1]
-            start = np.asarray(env.power_to_action(recipe_traj["zone_power"][..., 2:], env_params))
+            start = np.asarray(env.power_to_action(env.controlled_power(recipe_traj["zone_power"]), env_params))
             actions, losses = optimise(env, env_params, eval_keys[:n], start,
                                        OptimumConfig(iterations=cfg.optimum_iterations))
             rec = run_episodes(env, env_params, ctl.schedule(actions), eval_keys[:n])
             records["optimum"] = rec
-            per["optimum"] = dict(metrics(rec), initial_loss=float(np.mean(losses["initial_loss"])),
+            per["optimum"] = dict(metrics(rec, env.spec), initial_loss=float(np.mean(losses["initial_loss"])),
                                   final_loss=float(np.mean(losses["final_loss"])))
             # Every controller on exactly the optimum's episodes, for a paired comparison.
-            entry["optimum_episodes"] = {name: metrics(jax.tree.map(lambda x: x[:n], r))
+            entry["optimum_episodes"] = {name: metrics(jax.tree.map(lambda x: x[:n], r), env.spec)
                                          for name, r in records.items()}
             log(f"{scenario}: optimum on the first {n} episodes, {cfg.optimum_iterations} Adam steps "
                 f"(loss {per['optimum']['initial_loss']:.3g} -> {per['optimum']['final_loss']:.3g}, "
                 f"{time.time() - t0:.0f} s)")
         result["scenarios"][scenario] = entry
         exit_records[scenario] = {name: r["exit_temperature"] for name, r in records.items()}
+        spec = env.spec
         log(_table(per, f"\n{scenario} scenario, {cfg.episodes} episodes"
                         + (f" (optimum: first {cfg.optimum_episodes})" if cfg.optimum_episodes else "")))
     result["controllers"] = result["scenarios"][primary]["controllers"]
@@ -145,12 +154,12 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         out_dir.mkdir(parents=True, exist_ok=True)
         if cfg.figures:
             result["figures"] = _figures(out_dir, make_env, policies, primary, eval_keys, exit_records,
-                                         training_csv, log)
+                                         training_csv, log, spec)
         (out_dir / "eval.json").write_text(json.dumps(result, indent=2))
     return result
 
 
-def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, training_csv, log):
+def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, training_csv, log, spec=SPEC):
     try:
         from jaxforge.evaluate.figures import plot_exit_per_piece, plot_finetune_curve, plot_training_curve
         from jaxforge.twin.plot import plot_position_time
@@ -161,8 +170,8 @@ def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, trai
     for scenario, recs in exit_records.items():
         path = out_dir / f"exit_per_piece_{scenario}.png"
         plot_exit_per_piece(recs, path, f"Exit temperature per piece, {scenario} scenario "
-                            f"(red: required {SPEC.required_low:.0f}-{SPEC.required_high:.0f} C, "
-                            f"blue: desired {SPEC.desired_low:.0f}-{SPEC.desired_high:.0f} C)")
+                            f"(red: required {spec.required_low:.0f}-{spec.required_high:.0f} C, "
+                            f"blue: desired {spec.desired_low:.0f}-{spec.desired_high:.0f} C)", spec=spec)
         written.append(path.name)
     if training_csv is not None and Path(training_csv).is_file():
         if plot_training_curve(training_csv, out_dir / "training_curve.png"):

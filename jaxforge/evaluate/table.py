@@ -6,11 +6,14 @@ markers of the README (or printed).  The README's numbers are never typed by han
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
-from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS
+from jaxforge.evaluate.suite import EvalConfig
+from jaxforge.experiment import Experiment, load_config
+from jaxforge.experiment.cli import flag_name
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 COLUMNS = (("fraction_desired", "1060-1080 C", lambda v: f"{100 * v:.2f} %"),
@@ -44,35 +47,35 @@ def block(paths: list[Path]) -> str:
 
 
 def _eval_flags(ev: dict) -> str:
-    """The evaluation flags that differ from the CLI's defaults, from eval.json's settings."""
+    """The evaluation flags that differ from the defaults (:class:`EvalConfig`), from eval.json's settings."""
+    default = EvalConfig()
     settings = ev.get("settings", {})
     flags = ""
-    if ev.get("episodes", 1000) != 1000:
+    if ev.get("episodes", default.episodes) != default.episodes:
         flags += f" --episodes {ev['episodes']}"
-    if settings.get("optimum_episodes", 100) != 100:
-        flags += f" --optimum-episodes {settings['optimum_episodes']}"
-    if settings.get("optimum_iterations", 160) != 160:
-        flags += f" --optimum-iterations {settings['optimum_iterations']}"
+    for key in ("optimum_episodes", "optimum_iterations"):
+        if settings.get(key, getattr(default, key)) != getattr(default, key):
+            flags += f" --{key.replace('_', '-')} {settings[key]}"
     return flags
 
 
 def _train_command(run_dir: Path) -> str:
     """The train.py command of a run, from its config.json (the flags that differ from the defaults)."""
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.is_file():
+    if not (run_dir / "config.json").is_file():
         return f"# {run_dir}: no config.json"
-    cfg = json.loads(cfg_path.read_text())
+    exp, default = load_config(run_dir), Experiment()
     flags = [f"--name {run_dir.name}"]
-    for key in ("mode", "hold_pattern", "observation", "preset", "total_timesteps", "seed"):
-        defaults = {"mode": "normal", "hold_pattern": "searched", "observation": "full", "preset": "default",
-                    "total_timesteps": 25_000_000, "seed": 0}
-        if key in cfg and cfg[key] != defaults[key] and not (key == "hold_pattern" and cfg.get("mode") != "warm-hold"):
-            flags.append(f"--{key.replace('_', '-')} {cfg[key]}")
-    steps = cfg.get("finetune_steps", 0)  # a config without the key predates the fine-tuning: none ran
-    by_mode = WARM_HOLD_FINETUNE_STEPS if cfg.get("mode") == "warm-hold" and cfg.get("preset") != "paper" else 0
-    if steps not in (-1, by_mode):
+    shown = {("env", "mode"), ("env", "hold_pattern"), ("env", "observation"), ("run", "preset"),
+             ("ppo", "total_timesteps"), ("run", "seed"), ("line", "file")}
+    for section, field in sorted(shown):
+        value, base = getattr(getattr(exp, section), field), getattr(getattr(default, section), field)
+        if value != base and not (field == "hold_pattern" and exp.env.mode != "warm-hold"):
+            f = next(f for f in dataclasses.fields(type(getattr(exp, section))) if f.name == field)
+            flags.append(f"--{flag_name(section, f).replace('_', '-')} {value}")
+    steps = exp.finetune.steps
+    if steps != -1 and steps != exp.replace(finetune={"steps": -1}).finetune_resolved().steps:
         flags.append(f"--finetune-steps {steps}")
-    return f"python train.py --num-envs {cfg.get('num_envs', 2048)} " + " ".join(flags)
+    return f"python train.py --num-envs {exp.ppo.num_envs} " + " ".join(flags)
 
 
 def write_readme(readme: Path, text: str) -> None:

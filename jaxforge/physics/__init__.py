@@ -1,4 +1,5 @@
-"""Physics layer: material properties and heat terms as pure functions of arrays (no line, no time)."""
+"""Physics layer: material properties and heat terms as pure functions of arrays (no line, no time), and
+the scheduling hint :func:`materialise`."""
 
 from jaxforge.physics.material import (
     KELVIN,

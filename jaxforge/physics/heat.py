@@ -31,9 +31,9 @@ def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
 
     The coverage goes through a product with the identity over the zones.  It changes no value; it makes
     XLA:CPU compute the 20-coil sum once and write it to memory.  Without it the sum is fused into every
-    consumer of the amounts (the twin's heat balance reads them in several fusions) and computed several
-    times over: the twin step was 5x slower.  A loop over the sub-steps does the same on the default two
-    sub-steps but stops vectorising at three (bench/NOTES.md).
+    consumer of the amounts (the twin's heat balance reads them in several fusions) and computed once in
+    each.  A loop over the sub-steps would keep the sum apart too, but XLA:CPU stops vectorising its body
+    at three sub-steps (bench/NOTES.md).
     """
     edges = jnp.asarray(edges)
     n_zones = coil_start.shape[-2]
@@ -53,9 +53,9 @@ def coil_amounts_per_segment(edges, coil_start, coil_end, densities):
 def convective_loss(temperature_c, ambient_c, area, coefficient, exponent):
     """Free convection ``A * h * (Ts - Ta)^n`` in W (paper eq. 2; h = 1.86, n = 1.33 from Rudnev).
 
-    The power is taken as ``exp(n log |dT|)``: XLA's general ``pow`` (any base, any exponent) made the
-    twin's step 10 % and the warm-hold search 20 % slower; the values agree to 1e-6 relative.  The
-    inner ``where`` keeps the gradient finite at ``dT = 0``.
+    The power is taken as ``exp(n log |dT|)`` because XLA's general ``pow`` handles any base and any
+    exponent element by element and is slower (bench/NOTES.md); the values agree with the power law to
+    1e-6 relative.  The inner ``where`` keeps the gradient finite at ``dT = 0``.
     """
     dt = temperature_c - ambient_c
     mag = jnp.abs(dt)
@@ -86,8 +86,11 @@ def advance_across_curie(h, h_curie, rate_below, rate_above, dt):
     independent of the step size.  When the rate on the far side pushes back (the bar is held at the
     Curie point: more loss above it than gain), the enthalpy stays at ``h_curie``.
 
-    Returns ``(h_new, time_below)``: the new enthalpy and the time spent below the Curie point, from
-    which the caller computes the energy absorbed.
+    Returns ``(h_new, time_below, time_above, held_time)``: the new enthalpy, and how the step's ``dt``
+    splits into time below the Curie point, time above it and time held at it (the three add up to
+    ``dt``), from which the caller computes the energy absorbed: the gain below the Curie point times
+    ``time_below``, the gain above it times ``time_above``, and the losses times ``held_time`` (while held,
+    the absorbed power exactly balances the losses).
     """
     below = h < h_curie
     rate_now = jnp.where(below, rate_below, rate_above)
@@ -99,8 +102,8 @@ def advance_across_curie(h, h_curie, rate_below, rate_above, dt):
     held = jnp.where(below, rate_next <= 0.0, rate_next >= 0.0)
     h_crossed = jnp.where(held, h_curie, h_curie + rate_next * (dt - t_cross))
     h_new = jnp.where(crosses, h_crossed, h_free)
-    # Time below the Curie point, for the energy account.  While held at the Curie point the
-    # absorbed power exactly balances the losses; the caller handles that via `held_time`.
+    # The split of dt for the energy account: the time before the crossing (or all of dt) on the starting
+    # side, then, after a crossing, either held at the Curie point or moving on the far side.
     time_first = jnp.where(crosses, t_cross, dt)
     time_rest = dt - time_first
     held_time = jnp.where(crosses & held, time_rest, 0.0)

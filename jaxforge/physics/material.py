@@ -21,7 +21,8 @@ KELVIN = 273.15
 #: extrapolate with the end values of c (the twin never gets there in valid operation).
 TABLE_T_MIN = 0.0
 TABLE_T_MAX = 1500.0
-#: Table sizes.  The T(h) table is uniform in h so that a look-up is one multiply and one gather.
+#: Table sizes: h(T) on a uniform grid in T (0.1 K steps), T(h) on a uniform grid in h, so that either
+#: look-up is an index computation and two gathers.
 _N_T = 15001
 _N_H = 8192
 
@@ -70,7 +71,7 @@ def enthalpy_numpy(temperature_c, cp_scale=1.0):
 
 
 def temperature_numpy(enthalpy, cp_scale=1.0):
-    """Reference (float64 numpy) inverse of :func:`enthalpy_numpy`, using the same uniform table."""
+    """Reference (float64 numpy) inverse of :func:`enthalpy_numpy`, on the T(h) table of :func:`temperature`."""
     h = np.asarray(enthalpy, dtype=np.float64) / cp_scale
     t = np.interp(h, _H_UNIFORM, _T_OF_H_UNIFORM)
     t = np.where(h < 0.0, TABLE_T_MIN + h / C_LOW, t)

@@ -9,10 +9,12 @@ from jaxforge.twin.config import (
     default_params,
     line_config,
     line_params,
+    substeps_for,
     validate_params,
 )
 from jaxforge.twin.description import (
     DEFAULT_LINE_FILE,
+    SEARCHED_PATTERN_FILE,
     LineDescription,
     LineFileError,
     Zone,
@@ -56,6 +58,8 @@ __all__ = [
     "line_config",
     "line_params",
     "DEFAULT_LINE_FILE",
+    "SEARCHED_PATTERN_FILE",
+    "substeps_for",
     "LineDescription",
     "LineFileError",
     "Zone",

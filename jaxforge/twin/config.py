@@ -116,6 +116,13 @@ class LineParams:
 
 
 
+def substeps_for(speed: float, n_segments: int, bar_length: float = 4.0, control_period: float = 5.0,
+                 line_speed: float = 0.04) -> int:
+    """Sub-steps per control period so that no segment moves more than its length in one sub-step."""
+    dx = bar_length / n_segments
+    return max(2, int(math.ceil(max(speed, line_speed) * control_period / dx - 1e-9)))
+
+
 def generic_layout(config: LineConfig) -> dict:
     """Evenly spaced coils for a zone and coil count that has no line file (tests of other shapes):
     ``LineParams`` fields that depend on the layout."""

@@ -33,6 +33,8 @@ from jaxforge.twin.spec import ProcessSpec
 
 MW = 1.0e6
 DEFAULT_LINE_FILE = Path(__file__).resolve().parent.parent / "data" / "lines" / "default.toml"
+#: The warm-hold pattern found by ``python -m jaxforge.search`` on the default line (``--hold-pattern searched``).
+SEARCHED_PATTERN_FILE = Path(__file__).resolve().parent.parent / "data" / "warm_hold_pattern.json"
 PYROMETER_PLACEMENTS = ("after_each_coil",)
 
 

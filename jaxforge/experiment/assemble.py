@@ -1,0 +1,106 @@
+"""The environment of an experiment, assembled from its configuration (validated, nothing compiled).
+
+``build_env(exp, scenario=None) -> (env, env_params)``: the line file, the twin's static configuration,
+the warm-hold pattern of a warm-hold run, the MDP core and the standard wrappers
+(:func:`jaxforge.env.wrap`), the reward weights and the scenario.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from jaxforge.env import EnvConfig, HeatingEnv, wrap
+from jaxforge.experiment.config import Experiment
+from jaxforge.twin import MW, SEARCHED_PATTERN_FILE, LineDescription, line_config, line_params, resolve_line, substeps_for
+
+
+def load_hold_pattern(path: str | Path, plant: LineDescription) -> tuple[dict, dict]:
+    """Line and env overrides from a pattern file written by ``python -m jaxforge.search``.
+
+    ``zone2_hold_power_mw`` (what the search writes) is the warm-hold power of the last fixed zone before
+    the controlled ones (zone 2 on the default line); ``fixed_hold_power_mw`` gives every fixed zone's."""
+    data = json.loads(Path(path).read_text())
+    pattern = data.get("best") or data
+    line = {"hold_turns": [float(x) for x in pattern["hold_turns"]]}
+    for key in ("hold_speed", "hold_duration"):
+        if key in pattern:
+            line[key] = float(pattern[key])
+    env = {}
+    hold = plant.hold_power[list(plant.fixed_zones)].copy()
+    if "fixed_hold_power_mw" in pattern:
+        values = [float(v) * MW for v in pattern["fixed_hold_power_mw"]]
+        if len(values) != len(hold):
+            raise ValueError(f"{path}: fixed_hold_power_mw must have {len(hold)} entries (the fixed zones of "
+                             f"{plant.source}), got {len(values)}")
+        env["hold_power"] = tuple(values)
+    elif "zone2_hold_power_mw" in pattern and len(hold):
+        hold[-1] = float(pattern["zone2_hold_power_mw"]) * MW
+        env["hold_power"] = tuple(hold)
+    return line, env
+
+
+def hold_pattern_file(exp: Experiment) -> str | None:
+    """The pattern file of a warm-hold run (None: the line file's own pattern, or normal mode)."""
+    if exp.env.mode != "warm-hold":
+        return None  # normal production never holds
+    return {"paper": None, "": None, "searched": str(SEARCHED_PATTERN_FILE)}.get(exp.env.hold_pattern,
+                                                                               exp.env.hold_pattern)
+
+
+def hold_recipe_power(exp: Experiment) -> float:
+    """Controlled-zone power (W) of the warm-hold recipe: the pattern file's ``hold_power_mw`` (the searched
+    pattern: 0.15 MW), else the line file's ``hold_power_mw`` of the first controlled zone; 0 in normal mode."""
+    if exp.env.mode != "warm-hold":
+        return 0.0
+    plant = resolve_line(exp.line.file)
+    pattern_file = hold_pattern_file(exp)
+    fallback = float(plant.hold_power[plant.controlled_zones[0]])
+    if pattern_file is None:
+        return fallback
+    data = json.loads(Path(pattern_file).read_text())
+    pattern = data.get("best") or data
+    return float(pattern["hold_power_mw"]) * MW if "hold_power_mw" in pattern else fallback
+
+
+def env_config(exp: Experiment) -> tuple[EnvConfig, dict, dict]:
+    """The env's static configuration and the line and env overrides of the warm-hold pattern."""
+    plant = resolve_line(exp.line.file)
+    pattern_file = hold_pattern_file(exp)
+    line_overrides, overrides = load_hold_pattern(pattern_file, plant) if pattern_file else ({}, {})
+    static = dict(n_segments=exp.line.segments)
+    if line_overrides:
+        # A faster warm-hold stroke than the roller speed needs more sub-steps (validated by the twin).
+        static["n_hold_turns"] = len(line_overrides["hold_turns"])
+        static["n_substeps"] = max(2, substeps_for(line_overrides.get("hold_speed", 0.0), exp.line.segments,
+                                                   plant.bar_length, plant.control_period, plant.line_speed))
+    cfg = EnvConfig(line=line_config(plant, **static), mode=exp.env.mode, observation=exp.env.observation,
+                    shield=exp.env.shield, plant=plant)
+    return cfg, line_overrides, overrides
+
+
+def build_env(exp: Experiment, scenario: str | None = None):
+    """The wrapped environment and its parameters for an experiment (validated, nothing compiled)."""
+    cfg, line_overrides, overrides = env_config(exp)
+    env = wrap(HeatingEnv(cfg))
+    lp = line_params(cfg.plant, cfg.line, **line_overrides)
+    e = exp.env
+    overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit)
+    if exp.run.preset == "paper":
+        overrides["zone_weights"] = (1.0,) * cfg.plant.n_zones
+    params = env.default_params(scenario or e.scenario, line=lp, **overrides)
+    return env, params
+
+
+def describe(exp: Experiment) -> dict:
+    """What the env looks like from outside (sizes and names), for the run directory and artifacts."""
+    cfg, _, _ = env_config(exp)
+    plant = cfg.plant
+    core = HeatingEnv(cfg)
+    return {"line": plant.name, "line_file": plant.source, "zones": list(plant.zone_names),
+            "controlled_zones": [plant.zone_names[i] for i in plant.controlled_zones],
+            "num_actions": core.num_actions, "observation_size": core.observation_size(),
+            "observation": cfg.observation, "mode": cfg.mode, "n_segments": cfg.line.n_segments,
+            "n_pyrometers": plant.n_pyrometers}
+
+

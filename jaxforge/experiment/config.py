@@ -1,0 +1,230 @@
+"""The configuration of an experiment: nested frozen dataclasses, each field documented, each section
+validated before anything compiles.
+
+``Experiment(run, line, env, ppo, finetune, eval)``: ``ppo`` is :class:`jaxforge.agents.PPOConfig`,
+``finetune`` :class:`jaxforge.agents.finetune.FinetuneConfig` and ``eval``
+:class:`jaxforge.evaluate.EvalConfig`, each declared once where it is used; ``run``, ``line`` and
+``env`` are declared here.  :mod:`jaxforge.experiment.cli` makes every field a command-line flag; the
+run directory holds the experiment as ``config.json`` (nested by section).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
+from jaxforge.agents.ppo import PPOConfig
+from jaxforge.env import SCENARIOS
+from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
+from jaxforge.evaluate.suite import EvalConfig
+from jaxforge.twin import LineFileError, resolve_line
+
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes come from seed + this: never the training stream
+PRESETS = ("default", "paper")
+
+
+def _f(default, help, **kw):
+    return dataclasses.field(default=default, metadata=dict(help=help, **kw))
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """Where the run lives and how it is executed."""
+
+    name: str = _f("", "run name: the run directory is RUNS_DIR/NAME (default: MODE-SEED)")
+    runs_dir: str = _f("runs", "folder holding the run directories")
+    seed: int = _f(0, "random seed (training); evaluation uses seeds held out from it")
+    num_seeds: int = _f(1, "independent runs vmapped over seeds in the same jitted call")
+    resume: bool = _f(False, "continue the run in RUNS_DIR/NAME from its checkpoint")
+    devices: int = _f(0, "local devices to shard the environments over (0: all; num_envs must divide evenly)")
+    tensorboard: bool = _f(False, "also write TensorBoard event files to RUN_DIR/tensorboard/seed<N> "
+                                  "(the CSV's scalars; needs the 'tensorboard' extra: tensorboardX)")
+    distributed: bool = _f(False, "multi-host run: call jax.distributed.initialize() first (docs/training.md)")
+    preset: str = _f("default", "'default' (tuned here) or 'paper' (Spinning Up PPO, clip 0.02, lr 1e-4)",
+                     choices=PRESETS)
+
+    def validate(self):
+        for name in ("seed", "num_seeds", "devices"):
+            v = getattr(self, name)
+            low = 1 if name == "num_seeds" else 0
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.tensorboard:
+            import importlib.util
+
+            if importlib.util.find_spec("tensorboardX") is None:
+                raise ValueError("tensorboard: --tensorboard needs tensorboardX (pip install 'jaxforge[tensorboard]')")
+
+
+@dataclasses.dataclass(frozen=True)
+class LineSection:
+    """The plant: its line description file, and the twin's resolution."""
+
+    file: str = _f("default", "line description file (TOML; 'default': jaxforge/data/lines/default.toml)",
+                   flag="line")
+    segments: int = _f(40, "segments per bar")
+
+    def validate(self):
+        if not isinstance(self.segments, int) or isinstance(self.segments, bool) or self.segments < 1:
+            raise ValueError(f"segments must be an integer >= 1, got {self.segments!r}")
+        try:
+            resolve_line(self.file)
+        except LineFileError as err:
+            raise ValueError(f"line: {err}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSection:
+    """The task: mode, what the policy observes, the training scenario, shield, warm-hold movement, reward."""
+
+    mode: str = _f("normal", "'normal' trains DRL_n; 'warm-hold' trains DRL_wh (hold and restart)", choices=MODES)
+    observation: str = _f("full", "'full' (segment temperatures, paper) or 'pyrometer' (measurable only)",
+                          choices=OBSERVATIONS)
+    scenario: str = _f("train", "scenario distribution of the training episodes", choices=tuple(SCENARIOS))
+    shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
+    hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
+                                       "jaxforge/data/warm_hold_pattern.json), 'paper' (the line file's pattern: the "
+                                       "paper's 540 s), or a JSON file written by `python -m jaxforge.search`")
+    w_even: float = _f(1.0, "weight of R_even (unevenness against the zone targets)")
+    w_heat: float = _f(1.0, "weight of R_heat (-5 when any element exceeds the limit)")
+    w_move: float = _f(1.0, "weight of R_move (head position scaled to [0, 3])")
+    w_exit: float = _f(1.0, "weight of R_exit (error of the pieces cut in the step; not in the paper)")
+
+    def validate(self):
+        for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("scenario", tuple(SCENARIOS)),
+                              ("shield", SHIELDS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("w_even", "w_heat", "w_move", "w_exit"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        if self.hold_pattern not in ("searched", "paper", "") and not Path(self.hold_pattern).is_file():
+            raise ValueError(f"hold_pattern must be 'searched', 'paper' or an existing JSON file, "
+                             f"got {self.hold_pattern!r}")
+
+
+#: The paper's setting (``--preset paper``): Spinning Up PPO as in the paper, no R_exit, every zone in R_even.
+PAPER_PRESET = {
+    "ppo": dict(clip_eps=0.02, lr=1e-4, gae_lambda=0.97, update_epochs=80, num_minibatches=1, num_steps=2,
+                anneal_lr=False, normalize_obs=False, max_grad_norm=1e6, hidden=(64, 64), activation="tanh",
+                log_std_init=-0.5, ent_coef=0.0),
+    "env": dict(w_exit=0.0),
+    "finetune": dict(steps=0),
+}
+
+SECTIONS = ("run", "line", "env", "ppo", "finetune", "eval")
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """Everything a run is made of.  Saved as config.json (by section) in the run directory."""
+
+    run: RunConfig = RunConfig()
+    line: LineSection = LineSection()
+    env: EnvSection = EnvSection()
+    ppo: PPOConfig = PPOConfig()
+    finetune: FinetuneConfig = FinetuneConfig()
+    eval: EvalConfig = EvalConfig()
+
+    # --------------------------------------------------------------------------------- derived
+    @property
+    def run_name(self) -> str:
+        return self.run.name or f"{self.env.mode}-{self.run.seed}"
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run.runs_dir) / self.run_name
+
+    def finetune_resolved(self) -> FinetuneConfig:
+        """The fine-tuning settings with ``steps = -1`` resolved by the mode, a chunk no longer than the run."""
+        steps = self.finetune.steps
+        if steps == -1:
+            steps = WARM_HOLD_FINETUNE_STEPS if self.env.mode == "warm-hold" else 0
+        return dataclasses.replace(self.finetune, steps=steps,
+                                   steps_per_chunk=max(1, min(self.finetune.steps_per_chunk, steps)))
+
+    def eval_resolved(self) -> EvalConfig:
+        """The evaluation settings with the seed resolved (-1: the run's seed + EVAL_SEED_OFFSET) and the
+        training scenario first."""
+        scenarios = tuple(dict.fromkeys((self.env.scenario,) + tuple(self.eval.scenarios)))
+        seed = self.run.seed + EVAL_SEED_OFFSET if self.eval.seed == -1 else self.eval.seed
+        return dataclasses.replace(self.eval, scenarios=scenarios, seed=seed)
+
+    def validate(self) -> "Experiment":
+        """All checks that need no compilation; ValueError names the field.  Returns self."""
+        self.run.validate()
+        self.line.validate()
+        self.env.validate()
+        self.ppo.validate()
+        self.finetune.validate()
+        self.eval.validate()
+        for name in self.eval.scenarios:
+            if name not in SCENARIOS:
+                raise ValueError(f"eval_scenarios must be names from {sorted(SCENARIOS)}, got {name!r}")
+        if self.run.devices and self.ppo.num_envs % self.run.devices:
+            raise ValueError(f"num_envs ({self.ppo.num_envs}) must be divisible by devices ({self.run.devices})")
+        return self
+
+    def replace(self, **sections) -> "Experiment":
+        """A copy with fields replaced per section: ``exp.replace(ppo=dict(num_envs=64))``."""
+        new = {}
+        for name, values in sections.items():
+            if name not in SECTIONS:
+                raise ValueError(f"unknown section {name!r}; sections: {SECTIONS}")
+            new[name] = dataclasses.replace(getattr(self, name), **values)
+        return dataclasses.replace(self, **new)
+
+    def with_preset(self) -> "Experiment":
+        """The preset's values (``run.preset``) applied (the CLI applies them before explicit flags)."""
+        return self.replace(**PAPER_PRESET) if self.run.preset == "paper" else self
+
+    # ------------------------------------------------------------------------------------ JSON
+    def to_json(self) -> dict:
+        def plain(v):
+            return list(v) if isinstance(v, tuple) else v
+
+        return {name: {k: plain(v) for k, v in dataclasses.asdict(getattr(self, name)).items()} for name in SECTIONS}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Experiment":
+        """From :meth:`to_json` output; a flat config.json of an older run (one table of fields) is read
+        too, each key going to the section that has it."""
+        if "run" not in d:
+            d = _sections_from_flat(d)
+        out = {}
+        for name in SECTIONS:
+            klass = type(getattr(cls(), name))
+            fields = {f.name: f for f in dataclasses.fields(klass)}
+            unknown = set(d.get(name, {})) - set(fields)
+            if unknown:
+                raise ValueError(f"config.json [{name}] has unknown field(s) {sorted(unknown)}")
+            values = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get(name, {}).items()}
+            out[name] = klass(**values)
+        return cls(**out)
+
+
+#: Flat names of the older train.py config (and of the flags) that are not ``<section field>``.
+_FLAT = {"segments": ("line", "segments"), "finetune_steps": ("finetune", "steps"),
+         "finetune_episodes": ("finetune", "episodes"), "finetune_lr": ("finetune", "lr"),
+         "eval_episodes": ("eval", "episodes"), "eval_scenarios": ("eval", "scenarios"),
+         "eval_optimum_episodes": ("eval", "optimum_episodes")}
+
+
+def _sections_from_flat(flat: dict) -> dict:
+    owners = {}
+    for name in SECTIONS:
+        for f in dataclasses.fields(type(getattr(Experiment(), name))):
+            owners.setdefault(f.name, (name, f.name))
+    owners.update(_FLAT)
+    out = {name: {} for name in SECTIONS}
+    for key, value in flat.items():
+        if key in owners:
+            section, field = owners[key]
+            out[section][field] = value
+    out["finetune"].setdefault("steps", 0)  # a run saved before the fine-tuning existed had none
+    return out
