@@ -1,14 +1,22 @@
-"""The environment: spaces, action mapping, reward parts, auto-reset and truncation, shield, scenarios."""
+"""The environment: spaces, action mapping, reward parts, auto-reset and truncation, shield, scenarios (the MDP
+core inside the standard wrappers), and the reference rollouts of the env before the wrapper redesign."""
+
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv, Scenario
+from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv, Scenario, wrap
 from jaxforge.twin import MW, LineConfig
 
 CFG = EnvConfig(line=LineConfig(n_segments=20))
+
+
+def make(cfg=CFG):
+    """The core inside the standard stack of wrappers (what training uses)."""
+    return wrap(HeatingEnv(cfg))
 
 
 def rollout(env, params, action, n_steps, n_envs=8, seed=0):
@@ -27,7 +35,7 @@ def rollout(env, params, action, n_steps, n_envs=8, seed=0):
 
 @pytest.mark.parametrize("observation", ["full", "pyrometer"])
 def test_spaces_state_their_bounds_and_hold_every_observation(observation):
-    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=20), observation=observation))
+    env = make(EnvConfig(line=LineConfig(n_segments=20), observation=observation))
     params = env.default_params()
     a_space, o_space = env.action_space(params), env.observation_space(params)
     assert a_space.shape == (3,) and np.all(a_space.low == -1) and np.all(a_space.high == 1)
@@ -40,7 +48,7 @@ def test_spaces_state_their_bounds_and_hold_every_observation(observation):
 
 
 def test_actions_map_to_zone_powers_and_bad_actions_are_clipped_and_reported():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params()
     power, fault = env.action_to_power(jnp.array([-1.0, 0.0, 1.0]), params)
     np.testing.assert_allclose(power, [0.0, 0.2 * MW, 0.4 * MW], rtol=1e-6)
@@ -56,7 +64,7 @@ def test_actions_map_to_zone_powers_and_bad_actions_are_clipped_and_reported():
 
 
 def test_episode_terminates_when_the_bar_has_left_and_resets_itself():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("nominal")
     _, final, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 200, n_envs=2)
     term, trunc = np.asarray(term), np.asarray(trunc)
@@ -74,7 +82,7 @@ def test_episode_terminates_when_the_bar_has_left_and_resets_itself():
 def test_a_fresh_episode_given_ahead_is_what_the_auto_reset_starts():
     # The trainer draws each env's next episode once per rollout and passes it as reset_to: the step is
     # then the same as with the reset drawn in the step, and a running episode is left alone.
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("train", max_steps=3)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     _, state = jax.vmap(env.reset, (0, None))(keys, params)
@@ -100,7 +108,7 @@ def test_a_fresh_episode_given_ahead_is_what_the_auto_reset_starts():
 
 
 def test_time_limit_truncates_instead_of_terminating():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("nominal", max_steps=30)
     _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 65, n_envs=2)
     trunc = np.asarray(trunc)
@@ -110,7 +118,7 @@ def test_time_limit_truncates_instead_of_terminating():
 
 
 def test_reward_parts_follow_the_paper():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("nominal")
     _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), 172, n_envs=1)
     r_even, r_move, r_exit = (np.asarray(info[k])[:, 0] for k in ("r_even", "r_move", "r_exit"))
@@ -126,7 +134,7 @@ def test_reward_parts_follow_the_paper():
 
 
 def test_target_and_zone_weight_lookups_match_interp_and_searchsorted():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("nominal")
     lp = params.line
     x = np.concatenate([np.linspace(-2.0, 33.0, 2001), np.asarray(lp.coil_start),
@@ -144,7 +152,7 @@ def test_target_and_zone_weight_lookups_match_interp_and_searchsorted():
 def test_objective_terms_sum_to_the_episode_exit_error_and_overheat():
     from jaxforge.env import episode_objective
 
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("nominal")
     for action, hot in ((jnp.zeros(3), False), (jnp.full(3, 0.8), True)):
         keys = jax.random.split(jax.random.PRNGKey(3), 1)
@@ -167,25 +175,25 @@ def test_objective_terms_sum_to_the_episode_exit_error_and_overheat():
 
 
 def test_shield_cuts_a_zone_near_the_limit_and_is_on_by_default_for_long_bars():
-    long_bar = HeatingEnv(EnvConfig(line=LineConfig(n_segments=60)))
+    long_bar = make(EnvConfig(line=LineConfig(n_segments=60)))
     line = long_bar.line.default_params(bar_length=12.0, line_length=30.0)
     params = long_bar.default_params("nominal", line=line)
     _, _, (_, r, term, trunc, info) = rollout(long_bar, params, jnp.ones(3), 200, n_envs=1)
     shielded = np.asarray(info["shield_active"])[:, 0]
     assert shielded.any()
     # The shield holds the elements it sees below the limit for long bars (what reaches zone 5 at full power).
-    off = HeatingEnv(EnvConfig(line=LineConfig(n_segments=60), shield="off"))
+    off = make(EnvConfig(line=LineConfig(n_segments=60), shield="off"))
     _, _, (_, _, _, _, info_off) = rollout(off, params, jnp.ones(3), 200, n_envs=1)
     assert not np.asarray(info_off["shield_active"]).any()
     assert float(np.asarray(info["peak_temperature"]).max()) < float(np.asarray(info_off["peak_temperature"]).max())
     # 4 m bars: off unless asked for
-    short = HeatingEnv(CFG)
+    short = make()
     _, _, (_, _, _, _, info_short) = rollout(short, short.default_params("nominal"), jnp.ones(3), 172, n_envs=1)
     assert not np.asarray(info_short["shield_active"]).any()
 
 
 def test_scenarios_randomise_within_their_ranges_and_held_out_is_wider():
-    env = HeatingEnv(CFG)
+    env = make()
     params = env.default_params("train")
     keys = jax.random.split(jax.random.PRNGKey(3), 256)
     _, states = jax.vmap(env.reset, (0, None))(keys, params)
@@ -204,7 +212,7 @@ def test_bad_env_configuration_is_rejected_with_the_field_named():
         EnvConfig(mode="turbo")
     with pytest.raises(ValueError, match="observation"):
         EnvConfig(observation="camera")
-    env = HeatingEnv(CFG)
+    env = make()
     with pytest.raises(ValueError, match="scenario"):
         env.default_params("nowhere")
     with pytest.raises(ValueError, match="max_steps"):
@@ -216,7 +224,7 @@ def test_bad_env_configuration_is_rejected_with_the_field_named():
 
 
 def test_warm_hold_mode_holds_then_restarts_until_the_bar_has_left():
-    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=20), mode="warm-hold"))
+    env = make(EnvConfig(line=LineConfig(n_segments=20), mode="warm-hold"))
     params = env.default_params("nominal")
     _, _, (obs, r, term, trunc, info) = rollout(env, params, jnp.zeros(3), int(params.max_steps), n_envs=1)
     hold_flag = np.asarray(obs)[:, 0, -2]
@@ -224,3 +232,41 @@ def test_warm_hold_mode_holds_then_restarts_until_the_bar_has_left():
     t_end = int(np.argmax(np.asarray(term)[:, 0]))
     assert np.asarray(term)[:, 0].any() and int(info["pieces"][t_end, 0]) == 20
     assert np.all(np.asarray(info["zone_power"])[hold_flag > 0, 0, 0] == 0.0)  # zone 1 off while holding
+
+
+REFERENCE = Path(__file__).parent / "data" / "reference_rollouts.npz"
+
+
+def test_the_wrapped_env_reproduces_the_reference_rollouts_bit_for_bit():
+    """4 configurations x 4 envs x 260 steps with auto-reset, made on commit 9835aa1 (before the env was
+    split into a core and wrappers) by tests/data/make_reference_rollouts_9835aa1.py; the same actions now."""
+    from jaxforge.experiment import Experiment, build_env
+
+    ref = np.load(REFERENCE)
+    configs = {"normal_full": {}, "normal_pyrometer": dict(observation="pyrometer"),
+               "warm_hold_full": dict(mode="warm-hold"), "normal_shield_on": dict(shield="on")}
+    for tag, kw in configs.items():
+        env, params = build_env(Experiment().replace(env=kw))
+        n_envs, n_steps = 4, 260
+        keys = jax.random.split(jax.random.PRNGKey(7), n_envs)
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+        def body(carry, k):
+            obs, state = carry
+            ka, ks = jax.random.split(k)
+            action = jnp.tanh(jax.random.normal(ka, (n_envs, env.num_actions)) * 0.8 + 0.3)
+            obs2, state2, r, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(ks, n_envs), state, action, params)
+            return (obs2, state2), dict(obs=obs2, reward=r, terminated=term, truncated=trunc,
+                                        final_obs=info["final_obs"], zone_power=info["zone_power"],
+                                        exit_sq_error=info["exit_sq_error"], overheat_sq=info["overheat_sq"],
+                                        peak=info["peak_temperature"], shield=info["shield_active"],
+                                        episode_return=info["episode_return"])
+
+        _, rec = jax.jit(lambda c, ks: jax.lax.scan(body, c, ks))(
+            (obs, state), jax.random.split(jax.random.PRNGKey(3), n_steps))
+        np.testing.assert_array_equal(np.asarray(obs), ref[f"{tag}/reset_obs"], err_msg=tag)
+        for name, value in rec.items():
+            np.testing.assert_array_equal(np.asarray(value), ref[f"{tag}/{name}"], err_msg=f"{tag}/{name}")
+        if tag != "warm_hold_full":
+            assert np.asarray(rec["terminated"]).sum() == 4  # the reference crosses an auto-reset in each env

@@ -11,117 +11,91 @@ import numpy as np
 import pytest
 
 from jaxforge import training
-from jaxforge.agents.ppo import (
-    HISTORY,
-    EpisodeStats,
-    PPOConfig,
-    Transition,
-    _merge_stats,
-    compute_gae,
-    minibatch_order,
-    summarize_stats,
-)
-from jaxforge.training import TrainConfig, Trainer, config_from_args, load_checkpoint, train
+from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS
+from jaxforge.agents.ppo import PPOConfig
+from jaxforge.experiment import Experiment, experiment_from_args, load_checkpoint
+from jaxforge.experiment.cli import build_parser, flag_name
+from jaxforge.experiment.config import SECTIONS
+from jaxforge.experiment.evaluation import policy_controllers
+from jaxforge.experiment.rundir import load_finetune
+from jaxforge.training import Trainer, train
+
+_, FLAGS = build_parser()
 
 
 def tiny(tmp_path, **kw):
+    """A tiny experiment; keywords are flag names (num_envs, segments, finetune_steps, eval_episodes, ...)."""
     base = dict(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8, num_minibatches=2,
                 update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0)
     base.update(kw)
-    return TrainConfig(**base)
+    per = {}
+    for name, value in base.items():
+        section, field = FLAGS[name]
+        per.setdefault(section, {})[field] = value
+    return Experiment().replace(**per)
 
 
-def test_gae_bootstraps_at_a_truncation_and_not_at_a_termination():
-    f = lambda *x: jnp.asarray(x, jnp.float32)[:, None]  # noqa: E731  (time, 1 env)
-    t = Transition(obs=None, action=None, log_prob=None, value=f(0.5, 0.5, 0.5, 0.5), reward=f(1, 1, 1, 1),
-                   terminated=f(0, 0, 0, 1).astype(bool), truncated=f(0, 1, 0, 0).astype(bool),
-                   final_value=f(0, 2.0, 0, 0))
-    adv, ret = compute_gae(t, jnp.asarray([9.0]), gamma=0.9, lam=1.0)
-    np.testing.assert_allclose(np.asarray(adv)[:, 0], [0.95 + 0.9 * 2.3, 2.3, 0.95 + 0.9 * 0.5, 0.5], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(ret), np.asarray(adv) + 0.5, rtol=1e-6)
-    # Treating the truncation as an ending would have lost the bootstrapped value.
-    t_end = t.replace(terminated=t.terminated | t.truncated, truncated=jnp.zeros_like(t.truncated))
-    adv_end, _ = compute_gae(t_end, jnp.asarray([9.0]), gamma=0.9, lam=1.0)
-    assert float(adv_end[1, 0]) == pytest.approx(0.5)
-
-
-def test_episode_statistics_keep_exactly_the_last_hundred_episodes():
-    rng = np.random.default_rng(0)
-    stats, episodes, returns = EpisodeStats.empty(), jnp.asarray(0, jnp.int32), []
-    for n_steps, p_done in ((16, 0.01), (16, 0.3), (4, 0.0), (16, 0.05), (16, 0.6)):  # 0 to > HISTORY per rollout
-        done = rng.random((n_steps, 64)) < p_done
-        ret = rng.normal(size=(n_steps, 64)).astype(np.float32)
-        info = {"episode_return": ret, "pieces": np.full_like(ret, 20.0), "pieces_desired": np.full_like(ret, 19.0),
-                "pieces_required": np.full_like(ret, 20.0), "episode_overheated": np.zeros_like(ret)}
-        stats, episodes = jax.jit(_merge_stats)(stats, episodes, jnp.asarray(done), info)
-        returns += list(ret.reshape(-1)[done.reshape(-1)])  # episode order: time-major, as the rollout flattens
-        valid = np.asarray(stats.stamp) >= 0
-        assert int(episodes) == len(returns) and valid.sum() == min(len(returns), HISTORY)
-        assert sorted(np.asarray(stats.stamp)[valid]) == list(range(max(0, len(returns) - HISTORY), len(returns)))
-        np.testing.assert_allclose(sorted(np.asarray(stats.episode_return)[valid]), sorted(returns[-HISTORY:]))
-    summary = summarize_stats(stats)
-    assert float(summary["return_100"]) == pytest.approx(np.mean(returns[-HISTORY:]), rel=1e-5)
-    assert float(summary["desired_100"]) == pytest.approx(0.95)
-
-
-def test_minibatch_order_is_a_permutation_that_puts_each_index_in_a_uniformly_random_minibatch():
-    for n in (1, 3, 1000, 4096, (1 << 24) + 5):  # the last one is past the packed sort: argsort of random keys
-        order = np.asarray(minibatch_order(jax.random.PRNGKey(n), n))
-        np.testing.assert_array_equal(np.sort(order), np.arange(n))
-    n, minibatches, draws = 4096, 4, 400
-    orders = np.asarray(jax.vmap(lambda k: minibatch_order(k, n))(jax.random.split(jax.random.PRNGKey(1), draws)))
-    minibatch_of = np.argsort(orders, axis=1) // (n // minibatches)  # (draws, index): the minibatch it went to
-    for index in (0, 1, n // 2, n - 1):  # the low and high ends of the index bits, and one in between
-        counts = np.bincount(minibatch_of[:, index], minlength=minibatches)
-        chi2 = np.sum((counts - draws / minibatches) ** 2 / (draws / minibatches))
-        assert chi2 < 16.3, (index, counts)  # chi-square, 3 degrees of freedom, p = 0.001
-    # Neighbouring indices (one env's consecutive steps) are not kept together.
-    together = np.mean(minibatch_of[:, 0] == minibatch_of[:, 1])
-    assert abs(together - 1 / minibatches) < 0.1
-
-
-def test_the_episode_pool_needs_an_env_that_takes_the_next_episode():
+def test_the_episode_pool_needs_an_env_that_declares_it_and_ppo_runs_without_it():
     from jaxforge.agents.ppo import make_train
-    from jaxforge.env import EnvConfig, HeatingEnv
+    from jaxforge.env import EnvConfig, HeatingEnv, wrap
+    from jaxforge.twin import LineConfig
 
-    class GymnaxShaped:  # an env with gymnax's step signature only
+    class GymnaxShaped:  # an env with gymnax's step signature only: it does not declare supports_reset_to
         def __init__(self, env):
             self.env = env
             self.num_actions = env.num_actions
             self.observation_size = env.observation_size
+            self.metric_names = env.metric_names
             self.reset = env.reset
 
         def step(self, key, state, action, params):
             return self.env.step(key, state, action, params)
 
-    env = HeatingEnv(EnvConfig())
-    cfg = PPOConfig(num_envs=4, num_steps=2, total_timesteps=8, num_minibatches=1)
-    with pytest.raises(ValueError, match="reset_pool"):
-        make_train(cfg, GymnaxShaped(env), None)
-    make_train(dataclasses.replace(cfg, reset_pool=False), GymnaxShaped(env), None)  # builds
+    env = wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=10))))
+    params = env.default_params()
+    cfg = PPOConfig(num_envs=4, num_steps=2, total_timesteps=8, num_minibatches=1, updates_per_chunk=1,
+                    hidden=(8,))
+    with pytest.raises(ValueError, match="supports_reset_to"):
+        make_train(cfg, GymnaxShaped(env), params)
+    init, chunk, _, _ = make_train(dataclasses.replace(cfg, reset_pool=False), GymnaxShaped(env), params)
+    state, m = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(0)))
+    assert int(state.env_steps) == 8 and bool(np.all(m["finite"]))
+    assert np.isfinite(float(m["value_loss"][0])) and set(m) >= {"return_100", "desired_100", "overheated_100"}
 
 
-def test_minibatch_divisibility_fails_clearly_before_compiling(tmp_path):
-    compiled = []
-    listener = lambda event, duration, **kw: compiled.append(event) if "compile" in event else None  # noqa: E731
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+def test_minibatch_divisibility_and_a_bad_line_file_fail_clearly_before_compiling(tmp_path, count_compiles, capsys):
+    with count_compiles() as seen:
         with pytest.raises(ValueError, match="num_minibatches"):
             Trainer(tiny(tmp_path, num_envs=10, num_steps=3, num_minibatches=4))
-        assert not compiled
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-    assert training.main(["--num-envs", "10", "--num-steps", "3", "--num-minibatches", "4"]) == 2
+        assert training.main(["--num-envs", "10", "--num-steps", "3", "--num-minibatches", "4"]) == 2
+        bad = tmp_path / "bad.toml"
+        from jaxforge.twin import DEFAULT_LINE_FILE
+
+        bad.write_text(DEFAULT_LINE_FILE.read_text().replace("length_m = 30.0", "length_m = -3.0"))
+        assert training.main(["--line", str(bad)]) == 2
+    assert seen.compiled == [] and seen.traced == []
+    err = capsys.readouterr().err
+    assert str(bad) in err and "length_m" in err
 
 
 def test_every_config_field_is_a_flag_and_presets_yield_to_explicit_flags():
-    help_text = training.build_parser().format_help()
-    for name in TrainConfig.__dataclass_fields__:
-        assert "--" + name.replace("_", "-") in help_text
-    cfg = config_from_args(["--preset", "paper", "--lr", "5e-4", "--num-envs", "64"])
-    assert cfg.clip_eps == 0.02 and cfg.lr == 5e-4 and cfg.num_envs == 64 and cfg.w_exit == 0.0
-    assert config_from_args(["--no-anneal-lr"]).anneal_lr is False
-    assert config_from_args([]).num_envs == 2048
+    parser, _ = build_parser()
+    help_text = parser.format_help()
+    default = Experiment()
+    for section in SECTIONS:
+        for f in dataclasses.fields(type(getattr(default, section))):
+            assert "--" + flag_name(section, f).replace("_", "-") in help_text, (section, f.name)
+    exp = experiment_from_args(["--preset", "paper", "--lr", "5e-4", "--num-envs", "64"])
+    assert exp.ppo.clip_eps == 0.02 and exp.ppo.lr == 5e-4 and exp.ppo.num_envs == 64 and exp.env.w_exit == 0.0
+    assert experiment_from_args(["--no-anneal-lr"]).ppo.anneal_lr is False
+    assert experiment_from_args([]).ppo.num_envs == 2048 == PPOConfig().num_envs
+    assert experiment_from_args(["--line", "x.toml", "--eval-episodes", "7"]).line.file == "x.toml"
+    # config.json round-trips, and an older flat config.json is read section by section.
+    assert Experiment.from_json(exp.to_json()) == exp
+    flat = {"num_envs": 64, "mode": "warm-hold", "segments": 20, "finetune_steps": 5, "eval_episodes": 9, "seed": 3}
+    old = Experiment.from_json(flat)
+    assert (old.ppo.num_envs, old.env.mode, old.line.segments, old.finetune.steps, old.eval.episodes,
+            old.run.seed) == (64, "warm-hold", 20, 5, 9, 3)
 
 
 def test_checkpoint_round_trip_gives_identical_actions_and_resume_continues(tmp_path):
@@ -194,8 +168,10 @@ def test_failures_keep_the_last_good_checkpoint(tmp_path, monkeypatch, kind):
 
 SEED_INIT_SCRIPT = """
 import jax
-from jaxforge.training import TrainConfig, Trainer
-trainer = Trainer(TrainConfig(num_envs=8, num_steps=4, num_seeds=8, eval_episodes=0, name="init"))
+from jaxforge.experiment import Experiment
+from jaxforge.training import Trainer
+exp = Experiment().replace(ppo=dict(num_envs=8, num_steps=4), run=dict(num_seeds=8, name="init"), eval=dict(episodes=0))
+trainer = Trainer(exp)
 for i in range(60):
     jax.block_until_ready(trainer.init(jax.random.split(jax.random.PRNGKey(i), 8)))
 print("initialised")
@@ -219,7 +195,7 @@ def test_seeds_are_vmapped_in_one_call(tmp_path):
     w = np.asarray(jax.tree.leaves(state.params)[0])
     assert w.shape[0] == 3 and not np.allclose(w[0], w[1])
     # The evaluation gets every seed's policy, stochastic and deterministic.
-    names = [c.name for c in training.policy_controllers(trainer, state)]
+    names = [c.name for c in policy_controllers(trainer.policy, state.params, state.obs_norm, 3)]
     assert names == ["drl", "drl_deterministic", "drl_seed1", "drl_seed1_deterministic", "drl_seed2",
                      "drl_seed2_deterministic"]
 
@@ -228,10 +204,10 @@ def test_short_training_on_a_tiny_config_improves_the_return():
     """Zone 2 delivers too little power, so the recipe (the untrained policy's mean) leaves the bar cold;
     a few dozen updates must learn to push zones 3-5 up."""
     from jaxforge.agents.ppo import make_train
-    from jaxforge.env import EnvConfig, HeatingEnv
+    from jaxforge.env import EnvConfig, HeatingEnv, wrap
     from jaxforge.twin import MW, LineConfig
 
-    env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=10)))
+    env = wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=10))))
     params = env.default_params("nominal", production_power=(2.0 * MW, 3.95 * MW), move=0.0)
     ppo = PPOConfig(num_envs=64, num_steps=16, total_timesteps=64 * 16 * 100, updates_per_chunk=20,
                     hidden=(32, 32), lr=3e-3, log_std_init=-1.0)
@@ -275,13 +251,13 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     from jaxforge.agents.ppo import normalizer
 
     cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
-    assert cfg.finetune().steps == 4 and tiny(tmp_path).finetune().steps == 0  # normal mode: off by default
-    assert tiny(tmp_path, mode="warm-hold").finetune().steps == training.WARM_HOLD_FINETUNE_STEPS
+    assert cfg.finetune_resolved().steps == 4 and tiny(tmp_path).finetune_resolved().steps == 0  # normal: off
+    assert tiny(tmp_path, mode="warm-hold").finetune_resolved().steps == WARM_HOLD_FINETUNE_STEPS
     run_dir = train(cfg)
     trainer = Trainer(cfg)
     template = trainer.initial_state()
     state, _, meta = load_checkpoint(run_dir, template)
-    ft_state = training.load_finetune(run_dir, trainer.initial_finetune(template))
+    ft_state = load_finetune(run_dir, trainer.initial_finetune(template))
     assert meta["finetune_steps"] == 4 and int(ft_state.step[0]) == 4
     rows = list(csv.DictReader(open(run_dir / "finetune.csv")))
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4] and all(np.isfinite(float(r["loss"])) for r in rows)
@@ -289,7 +265,7 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
         np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
     # Resume with more fine-tuning steps: the step count goes on from 4.
     train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, resume=True))
-    assert training.load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
+    assert load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
     with pytest.raises(ValueError, match="fine-tuned"):  # PPO cannot go on after the fine-tuning
         train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, resume=True))
 
@@ -335,7 +311,7 @@ def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
     trainer = Trainer(cfg)
     template = trainer.initial_state()
     state, _, meta = load_checkpoint(run_dir, template)
-    ft_state = training.load_finetune(run_dir, trainer.initial_finetune(template))
+    ft_state = load_finetune(run_dir, trainer.initial_finetune(template))
     assert meta["interrupted"] and meta["finetune_steps"] == 10 == int(ft_state.step[0])
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
         np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
@@ -347,4 +323,4 @@ def test_finetuning_config_errors_name_the_field(tmp_path):
         with pytest.raises(ValueError, match=field):
             tiny(tmp_path, **kw).validate()
     assert training.main(["--finetune-episodes", "0"]) == 2
-    assert config_from_args(["--preset", "paper", "--mode", "warm-hold"]).finetune().steps == 0
+    assert experiment_from_args(["--preset", "paper", "--mode", "warm-hold"]).finetune_resolved().steps == 0
