@@ -28,8 +28,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from jaxforge.env import EnvConfig, HeatingEnv
-from jaxforge.training import TrainConfig, Trainer
+from jaxforge.experiment import Experiment, build_env
+from jaxforge.training import Trainer
 
 #: Trace events that are the runtime's own bookkeeping, not a thunk of the program.
 _RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjRt", "PjRt", "end: ", "start: ")
@@ -40,20 +40,19 @@ _CONTROL_FLOW = re.compile(r"^(while|conditional|call)(\.\d+)?$")
 def _program(kind: str, num_envs: int, steps: int):
     """(compiled, args, env steps per call) of the program to profile."""
     if kind == "train":
-        cfg = TrainConfig(num_envs=num_envs, updates_per_chunk=1, eval_episodes=0,
-                          total_timesteps=num_envs * 16 * 10)
+        cfg = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=1,
+                                            total_timesteps=num_envs * 16 * 10), eval=dict(episodes=0))
         trainer = Trainer(cfg)
         state = trainer.initial_state()
-        return trainer.chunk.lower(state).compile(), (state,), num_envs * cfg.num_steps
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params()
+        return trainer.chunk.lower(state).compile(), (state,), num_envs * cfg.ppo.num_steps
+    env, params = build_env(Experiment())
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
     zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])
 
     def body(s, k):
         if kind == "twin":
             return s.replace(line=jax.vmap(lambda p, l: env.line.step(p, l, zone_power)[0])(s.params, s.line)), None
-        return jax.vmap(env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, jnp.zeros(3), params)[1], None
+        return jax.vmap(env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, jnp.zeros(env.num_actions), params)[1], None
 
     def run(s, key):
         return jax.lax.scan(body, s, jax.random.split(key, steps))[0]

@@ -30,9 +30,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.experiment import Experiment, build_env
 from jaxforge.devices import batch_mesh, mesh_size
-from jaxforge.training import TrainConfig, Trainer, environment_mesh
+from jaxforge.training import Trainer, environment_mesh
 from jaxforge.twin import HeatingLine
 
 
@@ -51,15 +51,14 @@ def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16, device
     the episodes drawn ahead once per ``rollout`` steps (what the trainer does, ``PPOConfig.reset_pool``).
     With several ``devices`` (0: all) the environments are sharded over them, as in training."""
     mesh = environment_mesh(devices, num_envs)
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params()
+    env, params = build_env(Experiment())
     n_seg, n_sub = env.config.line.n_segments, env.config.line.n_substeps
     v_reset = jax.vmap(env.reset, (0, None))
 
     def env_step(state, k, pool=None):
         ahead = () if pool is None else (pool,)
         _, state, r, *_ = jax.vmap(env.step, (0, 0, None, None) + (0,) * len(ahead))(
-            jax.random.split(k, num_envs), state, jnp.zeros(3), params, *ahead)
+            jax.random.split(k, num_envs), state, jnp.zeros(env.num_actions), params, *ahead)
         return state, r
 
     def run(state, key):
@@ -117,26 +116,26 @@ def _median_time(compiled, *args, repeats: int) -> float:
 def bench_e2e(num_envs: int, num_seeds: int, repeats: int, updates: int = 4, devices: int = 1) -> dict:
     """Env steps/s of jitted PPO training chunks (default network and update settings), the environments
     sharded over ``devices`` (0: all) as ``train.py --devices`` does."""
-    cfg = TrainConfig(num_envs=num_envs, num_seeds=num_seeds, updates_per_chunk=updates, eval_episodes=0,
-                      total_timesteps=num_envs * 16 * updates * 10, devices=devices)
+    cfg = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=updates,
+                                        total_timesteps=num_envs * 16 * updates * 10),
+                               run=dict(num_seeds=num_seeds, devices=devices), eval=dict(episodes=0))
     trainer = Trainer(cfg)
     state = trainer.initial_state()
     t0 = time.perf_counter()
     compiled = trainer.chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
     med = _median_time(lambda s: compiled(s)[0].env_steps, state, repeats=repeats)
-    steps = num_envs * cfg.num_steps * updates * num_seeds
+    steps = num_envs * cfg.ppo.num_steps * updates * num_seeds
     return {"num_envs": num_envs, "num_seeds": num_seeds, "updates_per_call": updates, "compile_seconds": compile_s,
             "median_seconds": med, "env_steps_per_second": steps / med, "devices": mesh_size(trainer.mesh)}
 
 
 def profile_step(num_envs: int, steps: int, repeats: int) -> dict:
     """ns per env step of each part of the env step, each jitted on its own over ``num_envs`` envs."""
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params()
+    env, params = build_env(Experiment())
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
-    zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])
-    action = jnp.zeros(3)
+    zone_power = jnp.asarray(env.config.plant.recipe_power, jnp.float32)
+    action = jnp.zeros(env.num_actions)
     pool = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(2), num_envs), params)
 
     def scanned(fn):
@@ -157,9 +156,10 @@ def profile_step(num_envs: int, steps: int, repeats: int) -> dict:
         "env step with auto-reset from episodes drawn ahead (what training runs)": lambda s, k, pool: jax.vmap(
             env.step, (0, 0, None, None, 0))(jax.random.split(k, num_envs), s, action, params, pool)[1],
         "reset alone": lambda s, k, _: jax.vmap(env.reset, (0, None))(jax.random.split(k, num_envs), params)[1],
-        "observation alone": lambda s, k, _: s.replace(
-            episode_return=jax.vmap(env.observation, (0, None))(s, params)[:, 0]),
-        "reward alone": lambda s, k, _: s.replace(episode_return=jax.vmap(env.reward, (0, 0, None))(s, s, params)[0]),
+        "observation alone": lambda s, k, _: s.replace(extras=dict(
+            s.extras, episode_return=jax.vmap(env.observation, (0, None))(s, params)[:, 0])),
+        "reward alone": lambda s, k, _: s.replace(extras=dict(
+            s.extras, episode_return=jax.vmap(env.reward, (0, 0, None))(s, s, params)[0])),
     }
     out = {}
     for name, fn in parts.items():

@@ -34,13 +34,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from numpy_env import NumpyHeatingLine, make_gym_env  # noqa: E402
 from throughput import bench_e2e, bench_env, machine, write_results  # noqa: E402
 
-from jaxforge.env import EnvConfig, HeatingEnv  # noqa: E402
+from jaxforge.experiment import Experiment, build_env  # noqa: E402
 
 
 def agreement(n_steps: int | None = None, batch: int = 4, seed: int = 3) -> dict:
     """Max |difference| of exit temperatures and rewards over a fixed random schedule (nominal bar)."""
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params("nominal")
+    env, params = build_env(Experiment(), "nominal")
     n_steps = n_steps or int(params.max_steps) - 8
     actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (n_steps, batch, 3)).astype(np.float32)
     ref = NumpyHeatingLine(env, params, batch=batch)
@@ -66,8 +65,7 @@ def agreement(n_steps: int | None = None, batch: int = 4, seed: int = 3) -> dict
 
 
 def numpy_env_only(batch: int, steps: int, loop_envs: int = 1, repeats: int = 3) -> dict:
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params()
+    env, params = build_env(Experiment())
     lines = [NumpyHeatingLine(env, params, batch=batch, seed=i) for i in range(loop_envs)]
     action = np.zeros((batch, 3))
     times = []
@@ -86,8 +84,7 @@ def sb3_end_to_end(total_timesteps: int, n_envs: int = 8) -> dict:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    env = HeatingEnv(EnvConfig())
-    params = env.default_params()
+    env, params = build_env(Experiment())
     vec = DummyVecEnv([lambda i=i: make_gym_env(env, params, seed=i) for i in range(n_envs)])
     model = PPO("MlpPolicy", vec, seed=0, device="cpu", verbose=0)
     model.learn(total_timesteps=n_envs * model.n_steps)  # warm-up: one rollout and update

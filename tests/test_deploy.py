@@ -13,10 +13,12 @@ pytest.importorskip("asyncua")
 
 from asyncua import Client, ua  # noqa: E402
 
-from jaxforge import training  # noqa: E402
 from jaxforge.deploy.edge import EdgeController, PolicyModel  # noqa: E402
 from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SETPOINTS  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
+from jaxforge.experiment import Experiment, build_env, describe  # noqa: E402
+from jaxforge.experiment.rundir import save_checkpoint, save_config  # noqa: E402
+from jaxforge.training import Trainer  # noqa: E402
 
 
 def free_endpoint():
@@ -31,18 +33,19 @@ def tiny_run(tmp_path_factory):
     """A run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW per zone,
     which on the nominal line is the calibrated recipe.  The test is of the plumbing, not of learning."""
     root = tmp_path_factory.mktemp("runs")
-    cfg = training.TrainConfig(name="tiny", runs_dir=str(root), segments=10, num_envs=16, num_steps=8,
-                               num_minibatches=2, hidden=(16,), scenario="nominal")
-    trainer = training.Trainer(cfg)
+    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
+                               env=dict(scenario="nominal"))
+    trainer = Trainer(cfg)
     run_dir = root / "tiny"
     run_dir.mkdir()
-    (run_dir / "config.json").write_text(__import__("json").dumps(cfg.to_json()))
-    training.save_checkpoint(run_dir, trainer.initial_state(), cfg, {"env_steps": 0})
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, trainer.initial_state(), cfg, {"env_steps": 0})
     return run_dir, cfg
 
 
 def make_plc(cfg, endpoint, speedup=250.0):
-    env, params = training.make_env(cfg, "nominal")
+    env, params = build_env(cfg, "nominal")
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0)
 
 
