@@ -11,11 +11,15 @@ movement, then restarts production at the recipe until the bar has left.  Scored
 
 * ``unevenness``: mean |T - T_target| over the bar at the end of the hold (T_target: the env's target
   profile at each segment's position), and ``spread``: max - min of T - T_target;
-* ``exit_error``: mean |T_exit - 1070 C| of the pieces after the restart at the recipe, and the fraction
+* ``exit_error``: mean |T_exit - target| of the pieces after the restart at the recipe, and the fraction
   of pieces in the desired window;
 * ``hold_mean_temperature``: the mean bar temperature during the hold (the paper wants it low);
-* constraints: no element above 1100 C (hold and restart), the bar stays inside the line, the strokes fit
-  in the hold.  ``score = unevenness + exit_error`` (K, averaged over the stop positions), lower is better.
+* constraints: no element above the limit (hold and restart), the bar stays inside the line, the strokes
+  fit in the hold.  ``score = unevenness + exit_error`` (K, averaged over the stop positions), lower is better.
+
+The line is the line file's (``--line``): the recipe, the windows, the fixed zones' hold powers; the grid's
+``hold_power`` is the power of every controlled zone during the hold and ``zone2_hold_power`` that of the
+last fixed zone (zone 2 on the default line; the others keep their line-file hold power).
 
 Application layer: uses the twin and the env's target profile.
 """
@@ -37,9 +41,8 @@ import numpy as np
 
 from jaxforge.devices import batch_mesh, mesh_size
 from jaxforge.env import EnvConfig, HeatingEnv
-from jaxforge.twin import (MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, SEARCHED_PATTERN_FILE, HeatingLine, LineConfig,
-                           constant_schedule, substeps_for)
-from jaxforge.twin.spec import SPEC
+from jaxforge.twin import (MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, SEARCHED_PATTERN_FILE, HeatingLine,
+                           LineFileError, constant_schedule, line_config, line_params, resolve_line, substeps_for)
 
 #: Where the best pattern is written by default, and read by ``train.py --mode warm-hold``.
 DEFAULT_PATTERN_FILE = SEARCHED_PATTERN_FILE
@@ -61,9 +64,9 @@ class GridSpec:
     hold_speed: tuple = (0.02, 0.03, 0.04, 0.05)
     """m/s, speed of the strokes"""
     hold_power: tuple = (0.0, 0.05, 0.1, 0.15, 0.2)
-    """MW, constant power of each of zones 3-5 during the hold"""
+    """MW, constant power of each controlled zone during the hold"""
     zone2_hold_power: tuple = (0.3, 0.5, 0.7)
-    """MW, zone 2 power during the hold (zone 1 is off)"""
+    """MW, power of the last fixed zone during the hold (zone 2 on the default line; zone 1 at its hold power, 0)"""
     stop_heads: tuple = (18.0, 22.0, 26.0)
     """m, head positions at which production stops; scores are averaged over them"""
     hold_duration: float = PAPER_HOLD_DURATION
@@ -83,14 +86,24 @@ class GridSpec:
         for a in ("base", "hold_speed", "hold_power", "zone2_hold_power"):
             if any(x < 0 for x in getattr(self, a)):
                 raise ValueError(f"grid axis {a} must be >= 0, got {getattr(self, a)}")
-        if any(p > 0.4 for p in self.hold_power):
-            raise ValueError(f"grid axis hold_power must be within [0, 0.4] MW, got {self.hold_power}")
-        if any(p > 5.0 for p in self.zone2_hold_power):
-            raise ValueError(f"grid axis zone2_hold_power must be within [0, 5] MW, got {self.zone2_hold_power}")
-        if any(not 0.0 < h < 30.0 for h in self.stop_heads):
-            raise ValueError(f"grid axis stop_heads must be inside the line (0, 30) m, got {self.stop_heads}")
         if not self.hold_duration > 0:
             raise ValueError(f"hold_duration must be > 0 s, got {self.hold_duration}")
+
+    def validate_for(self, plant) -> None:
+        """The grid's powers and stop positions against a line description (ValueError naming the axis)."""
+        self.validate()
+        ctrl_max = min(plant.zones[z].max_power for z in plant.controlled_zones) / MW
+        if any(p > ctrl_max for p in self.hold_power):
+            raise ValueError(f"grid axis hold_power must be within [0, {ctrl_max:g}] MW (the controlled zones' "
+                             f"max_power_mw), got {self.hold_power}")
+        if plant.fixed_zones:
+            fixed_max = plant.zones[plant.fixed_zones[-1]].max_power / MW
+            if any(p > fixed_max for p in self.zone2_hold_power):
+                raise ValueError(f"grid axis zone2_hold_power must be within [0, {fixed_max:g}] MW (max_power_mw of "
+                                 f"{plant.zones[plant.fixed_zones[-1]].name}), got {self.zone2_hold_power}")
+        if any(not 0.0 < h < plant.line_length for h in self.stop_heads):
+            raise ValueError(f"grid axis stop_heads must be inside the line (0, {plant.line_length:g}) m, "
+                             f"got {self.stop_heads}")
 
 
 def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
@@ -132,24 +145,29 @@ def stroke_durations(base, delta, n_turns, max_turns=MAX_TURNS):
 class WarmHoldSearch:
     """Scores warm-hold patterns on the twin from fixed production-stop states."""
 
-    def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 1024, devices: int = 0):
-        grid.validate()
-        self.grid = grid
+    def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 1024, devices: int = 0,
+                 line=None):
+        plant = resolve_line(line)
+        grid.validate_for(plant)
+        self.grid, self.plant, self.spec = grid, plant, plant.spec
         self.batch_size = batch_size
         # The patterns are split over the devices (0: all visible): each scores its share, lax.map inside.
         self.mesh = batch_mesh(devices, "patterns")
         # No materialised enthalpy: this graph keeps no energy account, and there the hint makes the search
         # 2.4x slower (bench/NOTES.md, third round).
-        self.line = HeatingLine(LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS,
-                                           n_substeps=substeps_for(max(grid.hold_speed), n_segments),
-                                           materialise_enthalpy=False))
+        substeps = substeps_for(max(grid.hold_speed), n_segments, plant.bar_length, plant.control_period,
+                                plant.line_speed)
+        self.line = HeatingLine(line_config(plant, n_segments=n_segments, n_hold_turns=MAX_TURNS, n_substeps=substeps,
+                                            materialise_enthalpy=False))
         # The restart is production at line speed: the sub-steps it needs (two, as in the env), not the hold's.
-        self.restart_line = HeatingLine(dataclasses.replace(self.line.config, n_substeps=substeps_for(0.0, n_segments)))
-        params = self.line.default_params(hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
+        restart_substeps = substeps_for(0.0, n_segments, plant.bar_length, plant.control_period, plant.line_speed)
+        self.restart_line = HeatingLine(dataclasses.replace(self.line.config, n_substeps=restart_substeps))
+        params = line_params(plant, self.line.config, hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
         self.params = params
-        env = HeatingEnv(EnvConfig(line=LineConfig(n_segments=n_segments, n_hold_turns=MAX_TURNS)))
+        env = HeatingEnv(EnvConfig(line=line_config(plant, n_segments=n_segments, n_hold_turns=MAX_TURNS), plant=plant))
         self.profile = jnp.asarray(env.nominal_profile(params))
-        self.recipe = jnp.asarray([2.0 * MW, 4.2 * MW, 0.2 * MW, 0.2 * MW, 0.2 * MW])
+        self.recipe = jnp.asarray(plant.recipe_power, jnp.float32)
+        self.hold_base = jnp.asarray(plant.hold_power, jnp.float32)
         self.stops = self._stop_states(params)
         period = float(params.control_period)
         self.n_hold = int(math.ceil(grid.hold_duration / period))
@@ -191,9 +209,12 @@ class WarmHoldSearch:
         lp = self.params
         line_length = lp.line_length
         grid = jnp.linspace(0.0, line_length, self.profile.shape[0])
-        hold_zone = jnp.stack([0.0, zone2_hold_power * MW, hold_power * MW, hold_power * MW, hold_power * MW])
-        hold_schedule = jnp.broadcast_to(hold_zone, (self.n_hold, 5))
-        restart_schedule = jnp.broadcast_to(self.recipe, (self.n_restart, 5))
+        plant, spec, n_zones = self.plant, self.spec, self.plant.n_zones
+        hold_zone = self.hold_base.at[np.asarray(plant.controlled_zones)].set(hold_power * MW)
+        if plant.fixed_zones:
+            hold_zone = hold_zone.at[plant.fixed_zones[-1]].set(zone2_hold_power * MW)
+        hold_schedule = jnp.broadcast_to(hold_zone, (self.n_hold, n_zones))
+        restart_schedule = jnp.broadcast_to(self.recipe, (self.n_restart, n_zones))
 
         def from_stop(start):
             p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time)
@@ -208,9 +229,9 @@ class WarmHoldSearch:
             return dict(
                 unevenness=jnp.mean(jnp.abs(dev)),
                 spread=jnp.max(dev) - jnp.min(dev),
-                exit_error=jnp.mean(jnp.abs(exit_t - SPEC.target)),
-                exit_desired=jnp.mean((exit_t >= SPEC.desired_low) & (exit_t <= SPEC.desired_high)),
-                exit_required=jnp.mean((exit_t >= SPEC.required_low) & (exit_t <= SPEC.required_high)),
+                exit_error=jnp.mean(jnp.abs(exit_t - spec.target)),
+                exit_desired=jnp.mean((exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
+                exit_required=jnp.mean((exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
                 exit_min=jnp.min(exit_t),
                 exit_max=jnp.max(exit_t),
                 hold_mean_temperature=jnp.mean(temps),
@@ -221,12 +242,12 @@ class WarmHoldSearch:
 
         r = jax.vmap(from_stop)(self.stops)
         fits = jnp.sum(hold_turns) <= self.grid.hold_duration + 1e-6
-        feasible = (jnp.all(r["peak_temperature"] <= SPEC.max_temperature) & jnp.all(r["in_line"])
+        feasible = (jnp.all(r["peak_temperature"] <= spec.max_temperature) & jnp.all(r["in_line"])
                     & jnp.all(r["cleared"]) & fits)
         out = {k: jnp.mean(v.astype(jnp.float32)) for k, v in r.items()
                if k not in ("peak_temperature", "in_line", "cleared", "exit_min", "exit_max")}
         out.update(peak_temperature=jnp.max(r["peak_temperature"]), exit_min=jnp.min(r["exit_min"]),
-                   exit_max=jnp.max(r["exit_max"]), overheats=jnp.any(r["peak_temperature"] > SPEC.max_temperature),
+                   exit_max=jnp.max(r["exit_max"]), overheats=jnp.any(r["peak_temperature"] > spec.max_temperature),
                    leaves_line=~jnp.all(r["in_line"]), strokes_fit=fits, feasible=feasible)
         out["score"] = out["unevenness"] + out["exit_error"]
         return out
@@ -279,9 +300,9 @@ def _row(patterns, scores, i) -> dict:
     }
 
 
-def run(grid: GridSpec, top: int = 5, n_segments: int = 40, devices: int = 0):
+def run(grid: GridSpec, top: int = 5, n_segments: int = 40, devices: int = 0, line=None):
     """Score the whole grid and the paper's pattern; returns ``(result, patterns, scores)``."""
-    search = WarmHoldSearch(grid, n_segments=n_segments, devices=devices)
+    search = WarmHoldSearch(grid, n_segments=n_segments, devices=devices, line=line)
     patterns = search.patterns()
     t0 = time.time()
     compiled, xs = search.compile(patterns)
@@ -359,14 +380,18 @@ def main(argv=None) -> int:
     ap.add_argument("--top", type=int, default=5, help="best patterns to list")
     ap.add_argument("--segments", type=int, default=40, help="segments per bar")
     ap.add_argument("--devices", type=int, default=0, help="devices to split the patterns over (0: all visible)")
+    ap.add_argument("--line", default=None, metavar="FILE",
+                    help="line description file (TOML; default: jaxforge/data/lines/default.toml)")
     args = ap.parse_args(argv)
     try:
         grid = parse_grid(args.grid)
+        grid.validate_for(resolve_line(args.line))
         batch_mesh(args.devices, "patterns")  # a bad device count fails before anything is compiled
-    except ValueError as err:
+    except (ValueError, LineFileError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    result, patterns, scores = run(grid, top=args.top, n_segments=args.segments, devices=args.devices)
+    result, patterns, scores = run(grid, top=args.top, n_segments=args.segments, devices=args.devices,
+                                   line=args.line)
     seconds, found = result["seconds"], result["best"] is not None
     if found and args.out:
         result["written"] = str(write_pattern(result, Path(args.out)))

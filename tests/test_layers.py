@@ -1,0 +1,98 @@
+"""The layers' imports point down only, with no cycle: every ``import`` of every module of the package,
+at the top or inside a function, is checked against the layer table (README: What is here)."""
+
+import ast
+import pkgutil
+from pathlib import Path
+
+import jaxforge
+
+#: Layer of every module, by the longest matching prefix; a module may import its own layer and the ones below.
+LAYERS = {
+    "jaxforge.physics": 0,
+    "jaxforge.twin": 1,
+    "jaxforge.twin.plot": 1,
+    "jaxforge.env": 2,
+    "jaxforge.devices": 3,
+    "jaxforge.agents": 3,
+    "jaxforge.evaluate": 4,  # the evaluation library: controllers, rollouts, the suite, figures
+    "jaxforge.experiment": 5,
+    # applications
+    "jaxforge.twin.cli": 6, "jaxforge.twin.__main__": 6,
+    "jaxforge.training": 6, "jaxforge.search": 6, "jaxforge.gym": 6, "jaxforge.deploy": 6,
+    "jaxforge.evaluate.cli": 6, "jaxforge.evaluate.table": 6, "jaxforge.evaluate.__main__": 6,
+}
+ROOT = Path(jaxforge.__file__).parent
+
+
+def layer(module: str) -> int:
+    best = max((p for p in LAYERS if module == p or module.startswith(p + ".")), key=len, default=None)
+    assert best is not None, f"{module} has no layer in LAYERS"
+    return LAYERS[best]
+
+
+def modules():
+    for info in pkgutil.walk_packages([str(ROOT)], prefix="jaxforge."):
+        yield info.name
+
+
+def source(module: str) -> Path:
+    rel = Path(*module.split(".")[1:])
+    return ROOT / rel / "__init__.py" if (ROOT / rel).is_dir() else (ROOT / rel).with_suffix(".py")
+
+
+def imports(module: str) -> set:
+    tree = ast.parse(source(module).read_text())
+    package = module if source(module).name == "__init__.py" else module.rsplit(".", 1)[0]
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("jaxforge")}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                name = f"{base}.{node.module}" if node.module else base
+            else:
+                name = node.module or ""
+            if name.startswith("jaxforge"):
+                out.add(name)
+                # ``from jaxforge.env import wrappers`` imports a module, not a name
+                out |= {f"{name}.{a.name}" for a in node.names if source(f"{name}.{a.name}").exists()}
+    return {m for m in out if m != "jaxforge"}
+
+
+def test_every_module_imports_only_its_own_layer_and_those_below():
+    found = list(modules())
+    assert {"jaxforge.env.wrappers", "jaxforge.experiment.config", "jaxforge.training"} <= set(found)
+    bad = [(m, dep) for m in found for dep in imports(m) if layer(dep) > layer(m)]
+    assert not bad, "imports pointing up: " + ", ".join(f"{m} -> {d}" for m, d in bad)
+
+
+def test_there_is_no_import_cycle():
+    graph = {m: {d for d in imports(m) if source(d).exists()} for m in modules()}
+    # A package's __init__ re-exporting its own modules is not a cycle of layers: drop parent -> child edges.
+    graph = {m: {d for d in deps if not d.startswith(m + ".")} for m, deps in graph.items()}
+    state, stack = {}, []
+
+    def visit(m):
+        state[m] = "open"
+        stack.append(m)
+        for d in graph.get(m, ()):
+            if state.get(d) == "open":
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+            if d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = "done"
+
+    for m in graph:
+        if m not in state:
+            visit(m)
+
+
+def test_the_checker_sees_an_upward_import():
+    """The rule is real: a physics module importing the env would be caught."""
+    assert layer("jaxforge.physics.heat") < layer("jaxforge.env.wrappers") < layer("jaxforge.experiment.cli")
+    assert "jaxforge.env.scenarios" in imports("jaxforge.env.wrappers")
+    assert "jaxforge.experiment" in imports("jaxforge.training")  # a lazy import inside a function counts too
+    assert "jaxforge.experiment.evaluation" in imports("jaxforge.evaluate.cli")
