@@ -1,5 +1,9 @@
+import contextlib
+import dataclasses
 import os
 import tempfile
+
+import pytest
 
 # Tests run on the CPU: the CI machine has 2 cores and no accelerator.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -14,3 +18,40 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)  # for the examples r
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# The duration events JAX records for each function it traces to a jaxpr and each XLA compilation (the
+# latter also when the executable comes from the persistent cache above); jax/_src/dispatch.py.
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+@dataclasses.dataclass
+class Compilations:
+    """The functions JAX traced and compiled inside a ``count_compiles()`` block (names, in order)."""
+
+    traced: list = dataclasses.field(default_factory=list)
+    compiled: list = dataclasses.field(default_factory=list)
+
+
+@contextlib.contextmanager
+def _count_compiles():
+    seen = Compilations()
+
+    def listener(event, duration, **kwargs):
+        if event == TRACE_EVENT:
+            seen.traced.append(kwargs.get("fun_name"))
+        elif event == COMPILE_EVENT:
+            seen.compiled.append(kwargs.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@pytest.fixture
+def count_compiles():
+    """``with count_compiles() as seen: ...``, then ``seen.traced`` / ``seen.compiled`` list what JAX traced
+    and compiled in the block.  Work already in JAX's in-memory caches is neither traced nor compiled again."""
+    return _count_compiles

@@ -8,14 +8,18 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 SCRIPT = textwrap.dedent("""
     import json, jax, numpy as np
-    from jaxforge.training import TrainConfig, Trainer
+    from jaxforge.experiment import Experiment
+    from jaxforge.training import Trainer
     assert len(jax.devices()) == 2, jax.devices()
     out = {}
     for devices in (1, 2):
-        cfg = TrainConfig(segments=10, num_envs=16, num_steps=8, num_minibatches=2, update_epochs=2,
-                          updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,), devices=devices)
+        cfg = Experiment().replace(line=dict(segments=10), run=dict(devices=devices),
+                                   ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, update_epochs=2,
+                                            updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,)))
         t = Trainer(cfg)
         state = t.initial_state()
         shards = len(state.env_state.line.tail.sharding.device_set)
@@ -25,7 +29,7 @@ SCRIPT = textwrap.dedent("""
                             tail=np.asarray(state.env_state.line.tail).ravel().tolist(),
                             loss=np.asarray(m["value_loss"]).ravel().tolist())
     try:
-        TrainConfig(num_envs=15, num_minibatches=5, devices=2).validate()
+        Experiment().replace(ppo=dict(num_envs=15, num_minibatches=5), run=dict(devices=2)).validate()
     except ValueError as err:
         out["error"] = str(err)
     print("RESULT" + json.dumps(out))
@@ -41,9 +45,13 @@ def test_two_devices_give_the_same_training_as_one():
     assert one["shards"] == 1 and two["shards"] == 2 and two["out_shards"] == 2
     import numpy as np
 
+    assert len(one["tail"]) == len(two["tail"]) == 16  # one bar tail per environment
     np.testing.assert_allclose(two["tail"], one["tail"], rtol=1e-6)  # the same environments, stepped the same
+    # Actor and critic with one hidden layer each: 2 layers x (kernel, bias) x 2, and the log-std.
+    assert len(two["params"]) == len(one["params"]) == 9
     for a, b in zip(one["params"], two["params"]):
         np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)  # sums over the batch may be ordered differently
+    assert len(one["loss"]) == len(two["loss"]) == 2  # one value loss per update of the chunk
     np.testing.assert_allclose(two["loss"], one["loss"], rtol=2e-3)
     assert "divisible by devices" in out["error"]
 
@@ -92,4 +100,12 @@ def test_two_devices_score_the_warm_hold_patterns_as_one():
     for key in one:
         np.testing.assert_allclose(two[key], one[key], rtol=1e-6, atol=1e-4, err_msg=key)
     assert "devices must be 0 (all) or 1..2" in out["error"]
-    assert out["bench"]["devices"] == 2 and out["bench"]["env_steps_per_second"] > 0
+    # The bench row describes what it ran, and its rates are its own timings: 16 envs x 4 steps per call,
+    # each step 40 segments x 2 sub-steps (the default env).
+    bench = out["bench"]
+    assert {k: bench[k] for k in ("devices", "num_envs", "steps", "rollout", "segments", "substeps")} == dict(
+        devices=2, num_envs=16, steps=4, rollout=2, segments=40, substeps=2)
+    for suffix in ("", "_drawn_ahead"):  # the drawn-ahead run is two rollouts of two steps: 4 steps as well
+        sps = bench["env_steps_per_second" + suffix]
+        assert sps == pytest.approx(16 * 4 / bench["median_seconds" + suffix], rel=1e-12)
+        assert bench["segment_updates_per_second" + suffix] == pytest.approx(sps * 40 * 2, rel=1e-12)

@@ -1,5 +1,6 @@
 """Evaluation: metrics, recipe search, PID limits, the gradient optimum, and the CLI on a tiny run."""
 
+import dataclasses
 import json
 
 import jax
@@ -7,13 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxforge.env import EnvConfig, HeatingEnv
+from jaxforge.env import EnvConfig, HeatingEnv, wrap
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, episode_loss, optimise
 from jaxforge.evaluate.rollout import cost, episode_keys, metrics, run_episodes
 from jaxforge.twin import MW, LineConfig
 
-ENV = HeatingEnv(EnvConfig(line=LineConfig(n_segments=10)))
+ENV = wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=10))))
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +36,30 @@ def test_metrics_on_hand_made_exit_records():
     # The tuning cost: (1 - 4/7) + 2 (1 - 5/7) + 10 * 1/2 + mean error / 100
     expected = (1 - 4 / 7) + 2 * (2 / 7) + 5.0 + m["mean_abs_error"] / 100
     assert float(cost({k: jnp.asarray(v) for k, v in rec.items()})) == pytest.approx(expected, rel=1e-5)
+
+
+def test_recipes_at_the_documented_powers_give_the_documented_exits_and_fractions(nominal):
+    """docs/physics.md: zones 3-5 off, at 0.2 MW and at 0.4 MW each give exits of 981.0, 1070.6 and 1159.2 C
+    at 413, 453 and 493 kWh/t; every piece of a bar leaves at the same temperature, so each recipe's
+    pieces are all in the desired window (1060-1080 C) or all scrapped (outside 1010-1090 C)."""
+    levels = np.array([0.0, 0.2, 0.4]) * MW
+    base = ctl.recipe(ENV, nominal, 0.0)
+    # One compiled call: episode i runs the recipe at levels[i] (per-episode controller parameters).
+    three = dataclasses.replace(base, params={"production": jnp.asarray(np.repeat(levels[:, None], 3, 1), jnp.float32),
+                                              "hold": jnp.zeros((3, 3), jnp.float32)}, per_episode=True)
+    rec = run_episodes(ENV, nominal, three, episode_keys(jax.random.PRNGKey(0), 3))
+    n_seg = ENV.config.line.n_segments
+    assert rec["exit_temperature"].shape == (3, n_seg) and rec["finished"].all() and not rec["truncated"].any()
+    np.testing.assert_allclose(rec["exit_temperature"], np.repeat([[981.0], [1070.6], [1159.2]], n_seg, 1), atol=0.5)
+    np.testing.assert_allclose(rec["kwh_per_tonne"], [413.2, 453.2, 493.2], atol=0.5)
+    for i, (desired, overheated) in enumerate(((0.0, 0), (1.0, 0), (0.0, 1))):
+        m = metrics({k: v[i:i + 1] for k, v in rec.items()})
+        assert m["pieces"] == n_seg and m["pieces_not_sheared"] == 0
+        assert m["fraction_desired"] == desired and m["fraction_required"] == desired
+        assert m["pieces_scrapped"] == (1 - desired) * n_seg and m["episodes_overheated"] == overheated
+    m = metrics(rec)  # the three together
+    assert m["pieces"] == 3 * n_seg and m["fraction_desired"] == pytest.approx(1 / 3)
+    assert m["pieces_scrapped"] == 2 * n_seg and m["episodes_overheated"] == 1
 
 
 def test_recipe_search_finds_the_known_best_constant_on_a_tiny_grid(nominal):
@@ -79,13 +104,15 @@ def test_gradient_optimum_improves_on_its_start_and_respects_the_bounds(nominal)
 
 
 def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
-    from jaxforge import training
     from jaxforge.evaluate.cli import main
+    from jaxforge.experiment import Experiment
+    from jaxforge.training import train
 
-    cfg = training.TrainConfig(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8,
-                               num_minibatches=2, update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 2,
-                               hidden=(16,), eval_episodes=0)
-    run_dir = training.train(cfg)
+    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(tmp_path)), line=dict(segments=10),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, update_epochs=2,
+                                        updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,)),
+                               eval=dict(episodes=0))
+    run_dir = train(cfg)
     out = tmp_path / "eval"
     assert main([str(run_dir), "--episodes", "3", "--optimum-episodes", "2", "--optimum-iterations", "2",
                  "--tune-episodes", "1", "--scenario", "train", "--out", str(out)]) == 0
@@ -93,9 +120,17 @@ def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
     names = {"drl", "drl_deterministic", "recipe", "pid", "optimum"}
     assert set(ev["controllers"]) == names
     for name in names:
-        assert ev["controllers"][name]["episodes"] == (2 if name == "optimum" else 3)
-        assert 0.0 <= ev["controllers"][name]["fraction_required"] <= 1.0
-    assert set(ev["scenarios"]["train"]["optimum_episodes"]["recipe"]) >= {"fraction_desired", "kwh_per_tonne"}
+        m = ev["controllers"][name]
+        assert m["episodes"] == (2 if name == "optimum" else 3)
+        # The counts add up: every piece of every episode (10 segments) is sheared or counted as not, and
+        # the required fraction is the share of pieces not scrapped.
+        assert m["pieces"] + m["pieces_not_sheared"] == 10 * m["episodes"], (name, m)
+        assert m["fraction_required"] == pytest.approx(1 - m["pieces_scrapped"] / m["pieces"]), (name, m)
+    # The paired comparison is the same evaluation on the optimum's episodes: the optimum's own figures agree.
+    paired = ev["scenarios"]["train"]["optimum_episodes"]
+    assert set(paired) == names
+    for key in ("fraction_desired", "fraction_required", "mean_abs_error", "kwh_per_tonne"):
+        assert paired["optimum"][key] == pytest.approx(ev["controllers"]["optimum"][key]), key
     for png in ("exit_per_piece_train.png", "position_time.png", "training_curve.png"):
         assert (out / png).stat().st_size > 10_000, png
     assert main([str(tmp_path / "missing")]) == 2

@@ -70,9 +70,10 @@ def test_cli_writes_the_best_pattern_for_training(capsys, tmp_path):
     saved = json.loads(out.read_text())
     assert saved["hold_turns"] == data["best"]["hold_turns"]
     assert (tmp_path / "landscape.png").stat().st_size > 5000
-    from jaxforge.training import TrainConfig, make_env
+    from jaxforge.experiment import Experiment, build_env
 
-    env, params = make_env(TrainConfig(mode="warm-hold", segments=20, hold_pattern=str(out)))
+    env, params = build_env(Experiment().replace(env=dict(mode="warm-hold", hold_pattern=str(out)),
+                                                 line=dict(segments=20)))
     np.testing.assert_allclose(np.asarray(params.line.hold_turns), saved["hold_turns"])
     assert float(params.hold_power[1]) == pytest.approx(saved["zone2_hold_power_mw"] * 1e6)
 
@@ -90,9 +91,16 @@ def test_bad_grid_specs_name_the_axis():
     assert main(["--grid", "stop_heads=40"]) == 2
 
 
-def test_a_device_count_beyond_the_visible_devices_fails_before_any_compile(capsys):
+def test_a_device_count_beyond_the_visible_devices_fails_before_any_compile(capsys, count_compiles):
     n = len(jax.devices())
-    assert main(["--devices", str(n + 1)]) == 2
+    with count_compiles() as bad:
+        assert main(["--devices", str(n + 1)]) == 2
+        with pytest.raises(ValueError, match="devices must be"):
+            WarmHoldSearch(GridSpec(**TINY), n_segments=12, devices=-1)
     assert f"devices must be 0 (all) or 1..{n}" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="devices must be"):
-        WarmHoldSearch(GridSpec(**TINY), n_segments=12, devices=-1)
+    assert bad.traced == [] and bad.compiled == []
+    # The listener does see compilation: the same search with a valid device count compiles the twin's
+    # simulation of its stop states in __init__.
+    with count_compiles() as good:
+        WarmHoldSearch(GridSpec(**TINY), n_segments=12, devices=n)
+    assert "jit(simulate)" in good.compiled, good.compiled

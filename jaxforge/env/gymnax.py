@@ -1,17 +1,18 @@
 """The forging-line env as a gymnax ``Environment`` (the ``gymnax`` extra), so gymnax wrappers
 (``LogWrapper``, ...) and PureJaxRL-style loops run on it unchanged::
 
-    from jaxforge.env import HeatingEnv
+    from jaxforge.env import HeatingEnv, wrap
     from jaxforge.env.gymnax import GymnaxHeatingEnv
     from gymnax.wrappers.purerl import LogWrapper
 
-    env = LogWrapper(GymnaxHeatingEnv(HeatingEnv()))
+    env = LogWrapper(GymnaxHeatingEnv(wrap(HeatingEnv(), auto_reset=False)))
     params = env.default_params
     obs, state = env.reset(key, params)
     obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
 
-gymnax's own ``step`` does the automatic reset; ``step_env`` here is the env's ``step_env`` (no reset),
-the time limit is ``is_truncated``.  ``default_params`` is the training scenario's ``EnvParams``.
+gymnax's own ``step`` does the automatic reset; ``step_env`` here is the wrapped env's step without a
+reset (pass the core alone for no domain randomisation and no shield), the time limit is
+``is_truncated``.  ``default_params`` is the training scenario's ``EnvParams``.
 """
 
 from __future__ import annotations
@@ -23,11 +24,8 @@ except ImportError as err:  # pragma: no cover - depends on the install
 
 import jax.numpy as jnp
 
-from jaxforge.env.heating import HeatingEnv
-
-
 class GymnaxHeatingEnv(environment.Environment):
-    def __init__(self, env: HeatingEnv, scenario: str = "train", **param_overrides):
+    def __init__(self, env, scenario: str = "train", **param_overrides):
         self.env = env
         self._params = env.default_params(scenario, **param_overrides)
 
@@ -50,7 +48,8 @@ class GymnaxHeatingEnv(environment.Environment):
         return self.env.reset(key, params)
 
     def step_env(self, key, state, action, params):
-        obs, state, reward, terminated, _, info = self.env.step_env(key, state, action, params)
+        step = getattr(self.env, "step_env", self.env.step)  # never the automatic reset: gymnax does it
+        obs, state, reward, terminated, _, info = step(key, state, action, params)
         return obs, state, reward, terminated, info
 
     def is_truncated(self, state, params):
