@@ -154,7 +154,7 @@ class WarmHoldSearch:
         # The patterns are split over the devices (0: all visible): each scores its share, lax.map inside.
         self.mesh = batch_mesh(devices, "patterns")
         # No materialised enthalpy: this graph keeps no energy account, and there the hint makes the search
-        # 2.4x slower (bench/NOTES.md, third round).
+        # slower (bench/NOTES.md).
         substeps = substeps_for(max(grid.hold_speed), n_segments, plant.bar_length, plant.control_period,
                                 plant.line_speed)
         self.line = HeatingLine(line_config(plant, n_segments=n_segments, n_hold_turns=MAX_TURNS, n_substeps=substeps,

@@ -163,8 +163,8 @@ def _merge_stats(stats: EpisodeStats, episodes, done, episode: dict) -> tuple[Ep
     """Write the episodes that ended in this rollout into the ring of the last HISTORY episodes.
 
     Episode number ``episodes + order`` goes to slot ``(episodes + order) % HISTORY``; of the episodes
-    that ended now only the last HISTORY are written, so no slot is written twice (a scatter, where a
-    ``top_k`` over all stamps took 7 ms per update of 32768 transitions on the CPU).
+    that ended now only the last HISTORY are written, so no slot is written twice: one scatter, no sort
+    over all stamps (bench/NOTES.md has the timings).
     """
     done = done.reshape(-1)
     order = jnp.cumsum(done) - 1
@@ -192,9 +192,8 @@ def minibatch_order(key, n: int):
     one array orders the indices by random keys.  Indices with equal keys keep their index order, which
     does not matter for a minibatch (a mean over its transitions); each index still falls into a uniformly
     random minibatch.  At 32768 transitions 17 random bits are left; above 2**24 transitions (fewer than
-    8 random bits) this falls back to ``argsort`` of full random keys.  ``jax.random.permutation`` sorts
-    twice and ``argsort`` sorts key-index pairs: 14 and 7 ms for 32768 indices on a 2-core CPU, this
-    sort 2 ms.
+    8 random bits) this falls back to ``argsort`` of full random keys.  One sort of one array, where
+    ``jax.random.permutation`` sorts twice and ``argsort`` sorts key-index pairs (timings: bench/NOTES.md).
     """
     bits = max(1, (n - 1).bit_length())
     if bits > 24:

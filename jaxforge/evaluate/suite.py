@@ -78,7 +78,7 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
     """Run the comparison; returns the eval.json content (and writes it and the figures to ``out_dir``).
 
     ``make_env(scenario) -> (env, env_params)``; ``policies``: trained policies as controllers;
-    ``hold_w``: the warm-hold recipe power of zones 3-5 (W) used by the recipe and PID during a hold.
+    ``hold_w``: the warm-hold recipe power of the controlled zones (W) used by the recipe and PID during a hold.
     """
     cfg.validate()
     if cfg.episodes < 1 or cfg.seed < 0:

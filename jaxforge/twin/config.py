@@ -47,8 +47,8 @@ class LineConfig:
     materialise_enthalpy: bool = True
     """Compile hint, no change of any value: have XLA compute each sub-step's new enthalpy once and keep it
     in memory (``jaxforge.physics.materialise``) instead of repeating the heat balance in every fusion
-    that reads it.  About 17 % faster env steps and training on the CPU; the warm-hold search, whose
-    graph needs no energy account, runs faster without it (bench/NOTES.md)."""
+    that reads it.  Worth it for env steps and training on the CPU; the warm-hold search, whose graph needs
+    no energy account, turns it off (the measurements: bench/NOTES.md)."""
 
     def __post_init__(self):
         for name in ("n_segments", "n_bars", "n_zones", "coils_per_zone", "n_substeps", "n_hold_turns"):

@@ -273,7 +273,7 @@ class HeatingLine:
 
         flat = jnp.where(active, t_seen, -jnp.inf).reshape(-1)
         # The new peak and where it is (the furthest down the line among exact ties): a max and a masked max,
-        # which XLA vectorises; an argmax is a variadic reduction it does not (warm-hold search 25 % slower).
+        # which XLA vectorises; an argmax is a variadic reduction it does not vectorise (bench/NOTES.md).
         peak_now = jnp.max(flat)
         is_new_peak = peak_now > state.peak_temperature
         position = jnp.where(cut, params.line_length, centre_new).reshape(-1)
