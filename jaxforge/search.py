@@ -106,8 +106,9 @@ class GridSpec:
                              f"got {self.stop_heads}")
 
 
-def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
-    """``"base=40:80:4;n_turns=4,8;hold_power=0.1"``: per axis a comma list or ``lo:hi:step`` (inclusive)."""
+def parse_grid(spec: str, base: GridSpec = GridSpec(), line=None) -> GridSpec:
+    """``"base=40:80:4;n_turns=4,8;hold_power=0.1"``: per axis a comma list or ``lo:hi:step`` (inclusive),
+    validated against the line (a line description, a file, or None: the default line)."""
     values = {}
     fields = {f.name for f in dataclasses.fields(GridSpec)}
     for part in filter(None, (p.strip() for p in spec.split(";"))):
@@ -130,7 +131,7 @@ def parse_grid(spec: str, base: GridSpec = GridSpec()) -> GridSpec:
             vals = tuple(int(v) for v in vals)
         values[key] = vals[0] if key == "hold_duration" else vals
     grid = dataclasses.replace(base, **values)
-    grid.validate()
+    grid.validate_for(resolve_line(line))
     return grid
 
 
@@ -384,8 +385,7 @@ def main(argv=None) -> int:
                     help="line description file (TOML; default: jaxforge/data/lines/default.toml)")
     args = ap.parse_args(argv)
     try:
-        grid = parse_grid(args.grid)
-        grid.validate_for(resolve_line(args.line))
+        grid = parse_grid(args.grid, line=args.line)
         batch_mesh(args.devices, "patterns")  # a bad device count fails before anything is compiled
     except (ValueError, LineFileError) as err:
         print(f"error: {err}", file=sys.stderr)

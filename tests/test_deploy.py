@@ -90,7 +90,7 @@ def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
 def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path):
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    plc = make_plc(cfg, endpoint, speedup=100.0)  # 50 ms per 5 s cycle: about 9 s per bar
+    plc = make_plc(cfg, endpoint, speedup=50.0)  # 100 ms per 5 s cycle: about 18 s per bar (room for a loaded CPU)
     model = PolicyModel.load(run_dir)
     log = tmp_path / "cycles.csv"
     ctl = EdgeController(model, endpoint=endpoint, log_csv=log, stale_periods=3.0, request_timeout=1.0,

@@ -26,7 +26,8 @@ def build_parser():
     # The evaluation's own flags read as the suite's names (--episodes rather than --eval-episodes).
     for action in p._actions:
         if action.dest in dests:
-            action.option_strings = [s.replace("--eval-", "--") for s in action.option_strings]
+            action.option_strings = [s.replace("--eval-", "--").replace("--no-eval-", "--no-")
+                                     for s in action.option_strings]
             p._option_string_actions.update({s: action for s in action.option_strings})
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json and figures (default: RUN_DIR)")
     p.add_argument("--json", action="store_true", help="print eval.json to stdout (progress goes to stderr)")
