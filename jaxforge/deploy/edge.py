@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import csv
 import dataclasses
-import json
 import logging
 import time
 from pathlib import Path
