@@ -180,10 +180,9 @@ def _bar(frac: float, width: int = 28) -> str:
 class PPOPhase(Phase):
     name = "train"
 
-    def __init__(self, trainer: Trainer, run_dir: Path, append: bool, wall_before: float = 0.0):
+    def __init__(self, trainer: Trainer, run_dir: Path, append: bool):
         self.t, self.run_dir = trainer, run_dir
         self.csv = CsvLog(run_dir / "progress.csv", trainer.csv_fields, append=append)
-        self.wall_before = wall_before
 
     def done(self, state):
         return int(state.update[0])
@@ -203,7 +202,7 @@ class PPOPhase(Phase):
                 row = {k: float(np.asarray(m[k])[s, u]) for k in self.csv.fields if k in m}
                 steps = int(m["env_steps"][s, u])
                 row.update(seed=s, update=steps // ppo.batch_size, env_steps=steps, episodes=int(m["episodes"][s, u]),
-                           steps_per_second=sps, wall_seconds=self.wall_before + wall)
+                           steps_per_second=sps, wall_seconds=wall)
                 out.append(row)
         self.sps = sps
         return out
@@ -288,7 +287,7 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
 
     state = trainer.initial_state()
-    ft_state, wall_before = None, 0.0
+    ft_state = None
     if exp.run.resume:
         state, _, _ = load_checkpoint(run_dir, state)
         state = trainer.place(state)
@@ -305,7 +304,7 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
     start = time.time()
     stopped = None
     try:
-        ppo_phase = PPOPhase(trainer, run_dir, append=exp.run.resume, wall_before=wall_before)
+        ppo_phase = PPOPhase(trainer, run_dir, append=exp.run.resume)
         state, stopped = run_phase(ppo_phase, state, writers, out)
         if stopped is None and trainer.finetune_cfg.steps:
             print("", file=out)

@@ -22,13 +22,8 @@ def build_parser():
 
     p = argparse.ArgumentParser(prog="python -m jaxforge.evaluate", description=__doc__.split("\n\n")[1])
     p.add_argument("run_dir", type=Path, help="run directory written by train.py (config.json, checkpoint)")
-    dests = add_flags(p, sections=("eval",))
-    # The evaluation's own flags read as the suite's names (--episodes rather than --eval-episodes).
-    for action in p._actions:
-        if action.dest in dests:
-            action.option_strings = [s.replace("--eval-", "--").replace("--no-eval-", "--no-")
-                                     for s in action.option_strings]
-            p._option_string_actions.update({s: action for s in action.option_strings})
+    # The evaluation's own flags without train.py's prefix: --episodes rather than --eval-episodes.
+    dests = add_flags(p, sections=("eval",), prefixes={"eval": ""})
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json and figures (default: RUN_DIR)")
     p.add_argument("--json", action="store_true", help="print eval.json to stdout (progress goes to stderr)")
     return p, dests

@@ -17,23 +17,24 @@ from jaxforge.experiment.config import SECTIONS, Experiment
 PREFIX = {"finetune": "finetune_", "eval": "eval_"}
 
 
-def flag_name(section: str, field: dataclasses.Field) -> str:
+def flag_name(section: str, field: dataclasses.Field, prefixes: dict = PREFIX) -> str:
     """The option (without dashes, with underscores) of a section's field."""
-    return field.metadata.get("flag", PREFIX.get(section, "") + field.name)
+    return field.metadata.get("flag", prefixes.get(section, "") + field.name)
 
 
 def _kind(field):
     return {"int": int, "float": float, "str": str}.get(str(field.type), str)
 
 
-def add_flags(parser: argparse.ArgumentParser, sections=SECTIONS, skip=()) -> dict:
-    """Add a flag for every field of ``sections``; returns {dest: (section, field name)}."""
+def add_flags(parser: argparse.ArgumentParser, sections=SECTIONS, skip=(), prefixes: dict = PREFIX) -> dict:
+    """Add a flag for every field of ``sections``; returns {dest: (section, field name)}.  ``prefixes``: the
+    flag prefix of each section (a command of one section can drop it: ``{"eval": ""}``)."""
     dests = {}
     defaults = Experiment()
     for section in sections:
         group = parser.add_argument_group(section)
         for f in dataclasses.fields(type(getattr(defaults, section))):
-            name = flag_name(section, f)
+            name = flag_name(section, f, prefixes)
             if name in skip:
                 continue
             meta = {k: v for k, v in f.metadata.items() if k not in ("help", "flag")}
