@@ -121,7 +121,133 @@ def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_r
     rows = list(csv.DictReader(open(log)))
     ok = [r for r in rows if r["status"] == "ok"]
     assert len(ok) > 50 and any(r["status"] != "ok" for r in rows)
-    p = np.array([[float(r[f"power{z}_w"]) for z in (3, 4, 5)] for r in rows])
+    written = [r for r in rows if r["status"] == "ok" or r["status"].startswith("stale")]
+    p = np.array([[float(r[f"power{z}_w"]) for z in (3, 4, 5)] for r in written])
     assert np.all((p >= 0) & (p <= 0.4e6))
+    # a cycle in which nothing was written logs no powers
+    for r in rows:
+        if r["status"].startswith("disconnected"):
+            assert "nothing written" in r["status"] and r["power3_w"] == ""
     print(f"control-cycle latency: median {summary['latency_ms_median']:.1f} ms, "
           f"p95 {summary['latency_ms_p95']:.1f} ms over {summary['cycles']} cycles")
+
+
+# --------------------------------------------------------------------------- a line without a soft sensor
+def make_plant(cfg, endpoint, speedup=50.0, **faults):
+    """The twin PLC as a real line: no soft-sensor nodes, the mismatched test plant, faulty pyrometers."""
+    faults = dict(dict(noise=3.0, zone_bias=5.0, dropout=0.01), **faults)
+    env, params = build_env(cfg, "nominal", observation="full", sensors="faulty", plant="mismatched",
+                            pyrometer_faults=faults)
+    return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=1)
+
+
+def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run):
+    _, cfg = tiny_run
+    plc = make_plant(cfg, free_endpoint())
+    values = plc.values()
+    assert "SegmentTemperature" not in values and "SegmentOnLine" not in values
+    assert len(values["PyrometerTemperature"]) == 20 and len(values["ZonePower"]) == 5
+    env, params = build_env(cfg, "nominal")
+    assert "SegmentTemperature" in TwinPLC(env, params, endpoint=free_endpoint(), soft_sensor=True).values()
+
+
+def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_window(tiny_run, tmp_path):
+    """The full-observation policy runs on the estimator: the plant differs from the twin (efficiency,
+    in-coil emissivity, diameter, conduction) and its pyrometers are noisy, biased and drop readings."""
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plant(cfg, endpoint)
+    model = PolicyModel.load(run_dir)
+    log = tmp_path / "cycles.csv"
+    ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
+    assert ctl.observer is not None
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            return await ctl.run(bars=1, timeout=150)
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    summary = asyncio.run(asyncio.wait_for(main(), 180))
+    assert summary["bars"] == 1 and summary["faults"] == 0, summary
+    assert summary["fraction_required"] == 1.0, (summary, ctl.pieces)
+    rows = list(csv.DictReader(open(log)))
+    assert all(r["estimate_std_max_k"] != "" for r in rows if r["status"] == "ok")
+    assert plc.setpoint_writes > 50 and plc.controller_status.startswith(("ok", "rejected"))
+
+
+def test_shadow_mode_writes_nothing(tiny_run, tmp_path):
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plant(cfg, endpoint, speedup=100.0)
+    ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, log_csv=tmp_path / "shadow.csv",
+                         shadow=True)
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        control = asyncio.create_task(ctl.run())
+        try:
+            while len(ctl.latencies_ms) < 15:
+                await asyncio.sleep(0.05)
+        finally:
+            ctl.stop()
+            line.cancel()
+            await asyncio.wait_for(control, 10)
+            await plc.stop_server()
+
+    asyncio.run(asyncio.wait_for(main(), 90))
+    assert plc.setpoint_writes == 0 and plc.controller_status == ""
+    rows = list(csv.DictReader(open(tmp_path / "shadow.csv")))
+    shadow = [r for r in rows if r["status"] == "shadow"]
+    assert len(shadow) >= 15
+    for r in shadow:  # what it would write, beside what the line runs (the recipe: nobody writes)
+        assert 0 <= float(r["power3_w"]) <= 0.4e6 and float(r["line_power3_w"]) == pytest.approx(0.2e6)
+
+
+def test_soft_sensor_missing_is_a_setup_error_not_a_lost_connection(tiny_run):
+    from jaxforge.deploy.nodes import SetupError
+
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plant(cfg, endpoint)
+    ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, soft_sensor=True)
+
+    async def main():
+        await plc.start_server()
+        try:
+            await ctl.run(bars=1, timeout=30)
+        finally:
+            await plc.stop_server()
+
+    with pytest.raises(SetupError, match="SegmentTemperature"):
+        asyncio.run(asyncio.wait_for(main(), 60))
+    assert ctl.connections == 1
+
+
+def test_a_control_cycle_compiles_nothing(tiny_run, count_compiles):
+    from jaxforge.deploy.edge import LineObserver
+
+    run_dir, _ = tiny_run
+    model = PolicyModel.load(run_dir)
+    observer = LineObserver(model)
+    n = model.plant.n_pyrometers
+    plant = model.plant
+
+    def m(cycle, bar, tail, reading):
+        return {"Cycle": cycle, "BarNumber": bar, "TailPosition": tail, "HeadPosition": tail + 4.0, "Mode": "normal",
+                "ZonePower": list(plant.recipe_power), "PyrometerTemperature": reading,
+                "PyrometerBarPresent": [True] * n, "BarTime": 5.0 * cycle, "HoldTime": 0.0}
+
+    with count_compiles() as seen:
+        # first sight mid-bar, a normal cycle, a missed cycle, a new bar; NaN, inf and a stuck value
+        for cycle, bar, tail, reading in ((3, 0, 5.0, [900.0] * n), (4, 0, 5.2, [901.0] * n),
+                                          (6, 0, 5.6, [float("nan")] + [902.0] * (n - 1)),
+                                          (7, 1, -4.0, [float("inf")] + [20.0] * (n - 1))):
+            mean, std, on_line, status = observer.observe(m(cycle, bar, tail, reading))
+            powers, _ = model.setpoints(m(cycle, bar, tail, reading), (mean, on_line, status == 0))
+            assert np.all(np.isfinite(mean)) and np.all(np.isfinite(powers))
+    assert seen.compiled == [], seen.compiled

@@ -243,7 +243,8 @@ def test_the_wrapped_env_reproduces_the_reference_rollouts_bit_for_bit():
     from jaxforge.experiment import Experiment, build_env
 
     ref = np.load(REFERENCE)
-    configs = {"normal_full": {}, "normal_pyrometer": dict(observation="pyrometer"),
+    # ideal pyrometers: the reference predates the sensor model ("auto" sensors are faulty for a pyrometer policy)
+    configs = {"normal_full": {}, "normal_pyrometer": dict(observation="pyrometer", sensors="ideal"),
                "warm_hold_full": dict(mode="warm-hold"), "normal_shield_on": dict(shield="on")}
     for tag, kw in configs.items():
         env, params = build_env(Experiment().replace(env=kw))

@@ -12,15 +12,16 @@ LAYERS = {
     "jaxforge.physics": 0,
     "jaxforge.twin": 1,
     "jaxforge.twin.plot": 1,
-    "jaxforge.env": 2,
-    "jaxforge.devices": 3,
-    "jaxforge.agents": 3,
-    "jaxforge.evaluate": 4,  # the evaluation library: controllers, rollouts, the suite, figures
-    "jaxforge.experiment": 5,
+    "jaxforge.estimate": 2,  # the bar's state from the line's measurements, with the twin as the model
+    "jaxforge.env": 3,
+    "jaxforge.devices": 4,
+    "jaxforge.agents": 4,
+    "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
+    "jaxforge.experiment": 6,
     # applications
-    "jaxforge.twin.cli": 6, "jaxforge.twin.__main__": 6,
-    "jaxforge.training": 6, "jaxforge.search": 6, "jaxforge.gym": 6, "jaxforge.deploy": 6,
-    "jaxforge.evaluate.cli": 6, "jaxforge.evaluate.table": 6, "jaxforge.evaluate.__main__": 6,
+    "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,
+    "jaxforge.training": 7, "jaxforge.search": 7, "jaxforge.gym": 7, "jaxforge.deploy": 7,
+    "jaxforge.evaluate.cli": 7, "jaxforge.evaluate.table": 7, "jaxforge.evaluate.__main__": 7,
 }
 ROOT = Path(jaxforge.__file__).parent
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxforge.deploy.nodes import DEFAULT_ENDPOINT
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, SetupError
 
 
 def build_parser():
@@ -32,6 +32,24 @@ def build_parser():
     s.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
                    help="recipe powers (MW), one per controlled zone, the PLC runs at start and when its watchdog "
                         "trips (default: the line file's production_power_mw)")
+    t = s.add_argument_group("a test plant that is not the controller's twin (all off by default)")
+    t.add_argument("--plant", default=None, metavar="FILE",
+                   help="line description whose physics the twin plays underneath --line (same layout; e.g. "
+                        "jaxforge/data/lines/mismatched.toml: 4 %% lower efficiency above Curie, in-coil emissivity "
+                        "0.15, 2 mm more diameter, axial conduction)")
+    t.add_argument("--pyrometer-noise", type=float, default=0.0, metavar="K", help="white noise (standard deviation)")
+    t.add_argument("--pyrometer-bias", type=float, default=0.0, metavar="K",
+                   help="one pyrometer per zone (drawn per bar) off by +-K")
+    t.add_argument("--pyrometer-dropout", type=float, default=0.0, metavar="P",
+                   help="probability that a reading is NaN")
+    t.add_argument("--pyrometer-stuck", type=float, default=0.0, metavar="P",
+                   help="probability per cycle that a pyrometer freezes at its last reading (6 cycles on average)")
+    t.add_argument("--scale", type=float, default=0.0, metavar="FRACTION",
+                   help="fraction of the bar surface with scale (emissivity 15 %% below the pyrometers' setting: "
+                        "they read low there)")
+    t.add_argument("--soft-sensor", action="store_true",
+                   help="also publish the twin's own segment temperatures (SegmentTemperature, SegmentOnLine), as "
+                        "the paper's demonstration does; a real line has no such nodes")
     c = sub.add_parser("control", help="drive the line's OPC-UA server with trained policies")
     c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
     c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
@@ -45,6 +63,12 @@ def build_parser():
                    help="line description file of the line to drive; must have the layout the run was trained "
                         "for (default: the run's own line)")
     c.add_argument("--stale-periods", type=float, default=3.0, help="control periods without data before the fallback")
+    c.add_argument("--shadow", action="store_true",
+                   help="shadow mode: compute and log what would be written, beside the line's own setpoints, and "
+                        "write nothing (to build trust before handing over)")
+    c.add_argument("--soft-sensor", action="store_true",
+                   help="read the twin PLC's own segment temperatures (serve-twin --soft-sensor) instead of "
+                        "estimating them from the pyrometers (the paper's demonstration only)")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
     g.add_argument("log", type=Path, help="CSV written by `control --log`")
     g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
@@ -60,9 +84,15 @@ def _serve(args) -> int:
     from jaxforge.experiment import Experiment, build_env
 
     exp = Experiment().replace(line={"file": args.line}, env={"mode": args.mode, "scenario": args.scenario})
-    env, params = build_env(exp.validate())
+    faults = dict(noise=args.pyrometer_noise, zone_bias=args.pyrometer_bias, dropout=args.pyrometer_dropout,
+                  stuck_rate=args.pyrometer_stuck, scale_fraction=args.scale)
+    if not 0 <= args.pyrometer_bias <= 500:
+        raise ValueError(f"--pyrometer-bias must be in [0, 500] K, got {args.pyrometer_bias}")
+    faulty = any(v != 0 for v in faults.values())
+    env, params = build_env(exp.validate(), observation="full", sensors="faulty" if faulty else "ideal",
+                            plant=args.plant, pyrometer_faults=faults if faulty else None)
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
-                  recipe_w=_mw(args.recipe))
+                  recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor)
 
     async def main():
         await plc.start_server()
@@ -91,7 +121,7 @@ def _control(args) -> int:
             raise ValueError(f"--line {args.line}: {line.summary()}, but {args.run_dir} was trained for "
                              f"{trained.summary()}")
     ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
-                         stale_periods=args.stale_periods)
+                         stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor)
     try:
         summary = asyncio.run(ctl.run(bars=args.bars))
     except KeyboardInterrupt:
@@ -148,7 +178,7 @@ def main(argv=None) -> int:
         for path in plot_log(args.log, args.out or args.log.parent):
             print(f"wrote {path}")
         return 0
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, SetupError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ImportError as err:

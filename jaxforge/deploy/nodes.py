@@ -17,8 +17,10 @@ HoldTime                   Double                  R      s into the current war
 HeadPosition, TailPosition Double                  R      m from the line entry
 PyrometerTemperature       Double[n_pyrometers]    R      C, the line file's pyrometers (ambient if no bar)
 PyrometerBarPresent        Boolean[n_pyrometers]   R      a bar is under the pyrometer
-SegmentTemperature         Double[n_segments]      R      C, the twin's estimate of the bar (soft sensor)
-SegmentOnLine              Boolean[n_segments]     R      segment not yet sheared
+SegmentTemperature         Double[n_segments]      R      C, the twin's own segment temperatures (soft sensor:
+                                                          only with ``serve-twin --soft-sensor``; a real line
+                                                          has no such node)
+SegmentOnLine              Boolean[n_segments]     R      segment not yet sheared (soft sensor, as above)
 ZonePowerSetpoint<k>       Double                  R/W    W, in [0, P_max], one per controlled zone k (1-based
                                                           zone number; 3, 4, 5 on the default line); bad
                                                           writes are rejected
@@ -30,6 +32,11 @@ AlarmOverTemperature       Boolean                 R      an element of the curr
 AlarmWatchdog              Boolean                 R      no setpoint written for ``watchdog`` s: the PLC
                                                           runs the recipe powers
 AlarmText                  String                  R      the active alarms, human readable
+ControllerStatus           String                  R/W    written by the edge controller with its setpoints:
+                                                          "ok", or the pyrometers its estimator rejected
+PyrometerFlags             Int64[n_pyrometers]     R/W    written by the edge controller: 0 used, 1 no bar,
+                                                          2 invalid (NaN, inf, implausible), 3 stuck,
+                                                          4 outlier (``jaxforge.estimate``)
 =========================  ======================  =====  =================================================
 """
 
@@ -39,6 +46,10 @@ NAMESPACE_URI = "urn:jaxforge:forging-line"
 OBJECT = "HeatingLine"
 DEFAULT_ENDPOINT = "opc.tcp://127.0.0.1:4840/jaxforge/"
 
+
+
+class SetupError(RuntimeError):
+    """The server is not the line the controller was set up for (missing nodes): not retried."""
 
 
 def setpoint_names(controlled_zones) -> tuple:
@@ -51,7 +62,11 @@ SETPOINTS = setpoint_names((2, 3, 4))
 
 MODE_NAMES = {0: "normal", 1: "warm hold", 2: "stopped"}  # the twin's NORMAL, WARM_HOLD, STOPPED
 
-#: What the controller reads every cycle, in one call.
+#: What the controller reads every cycle, in one call: what a real line measures.
 MEASUREMENTS = ("Cycle", "BarNumber", "BarTime", "Mode", "HoldTime", "HeadPosition", "TailPosition",
-                "PyrometerTemperature", "PyrometerBarPresent", "SegmentTemperature", "SegmentOnLine", "PiecesCut",
+                "PyrometerTemperature", "PyrometerBarPresent", "ZonePower", "PiecesCut",
                 "PieceExitTemperature", "AlarmOverTemperature", "AlarmWatchdog")
+#: The twin's soft sensor (``serve-twin --soft-sensor``), read only by ``control --soft-sensor``.
+SOFT_SENSOR = ("SegmentTemperature", "SegmentOnLine")
+#: What the controller writes beside the setpoints (nothing in shadow mode).
+CONTROLLER_STATUS = ("ControllerStatus", "PyrometerFlags")

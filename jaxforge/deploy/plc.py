@@ -6,6 +6,11 @@ publishes what the line's PLC would (see
 :mod:`jaxforge.deploy.nodes`).  Bars follow each other: when one has left the line the next one starts,
 drawn from the scenario.
 
+By default it publishes what a real line measures (pyrometers, powers, position, mode); its own segment
+temperatures (``SegmentTemperature``, ``SegmentOnLine``) only with ``soft_sensor=True``, for the paper's
+demonstration.  The plant it plays may differ from the controller's twin (``serve-twin --plant``, faulty
+pyrometers: the env it is given says so).
+
 Writes to a setpoint are checked before they reach the address space: a value that is not a Double is
 rejected with ``BadTypeMismatch``, one that is NaN, infinite or outside ``[0, P_max]`` with
 ``BadOutOfRange``; the setpoint keeps its value and the server goes on.  A PLC-side watchdog runs the
@@ -26,7 +31,7 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
+from jaxforge.deploy.nodes import CONTROLLER_STATUS, DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
 from jaxforge.twin import WARM_HOLD
 
 log = logging.getLogger("jaxforge.deploy.plc")
@@ -44,12 +49,13 @@ class TwinPLC:
     """The twin behind an OPC-UA server.  ``await start_server()``, then ``await run(...)``."""
 
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
-                 recipe_w=None, watchdog_periods: float = 3.0):
+                 recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
             raise ValueError(f"watchdog_periods must be > 0, got {watchdog_periods}")
         self.env, self.params = env, env_params
+        self.soft_sensor = bool(soft_sensor)
         self.endpoint, self.speedup = endpoint, float(speedup)
         plant = env.config.plant
         self.spec = plant.spec
@@ -75,9 +81,11 @@ class TwinPLC:
         self.cycle, self.bar, self.sim_time = 0, 0, 0.0
         self.finished = []  # exit temperatures (C) of every finished bar
         self.rejected = 0
+        self.setpoint_writes = 0  # accepted writes to the setpoints (a shadow controller makes none)
+        self.controller_status, self.pyrometer_flags = "", [0] * plant.n_pyrometers
         self._state = self._new_bar()
         # Compile the step now, not in the first cycle.
-        jax.block_until_ready(self._step(None, self._state, np.zeros(n, np.float32), self.params)[1])
+        jax.block_until_ready(self._step(self._key, self._state, np.zeros(n, np.float32), self.params)[1])
         self.server = None
         self.nodes = {}
         self._last_exit = np.full(env.config.line.n_segments, np.nan)
@@ -95,7 +103,8 @@ class TwinPLC:
         """One control period with the current setpoints (or the recipe, if the watchdog tripped)."""
         powers = self.recipe_w if self.watchdog_tripped else self.setpoints
         action = np.asarray(2.0 * powers / self.p_max - 1.0, np.float32)
-        _, state, _, term, trunc, info = self._step(None, self._state, action, self.params)
+        self._key, k = jax.random.split(self._key)  # the faulty pyrometers' noise
+        _, state, _, term, trunc, info = self._step(k, self._state, action, self.params)
         self.cycle += 1
         self.sim_time += self.period
         self._state = state
@@ -108,7 +117,7 @@ class TwinPLC:
 
     def _measurements(self, state):
         lp, ls = state.params, state.line
-        readings, present = self.env.pyrometer_readings(lp, ls)
+        readings, present = self.env.measured_pyrometers(state)  # through the plant's own (faulty) sensors
         return dict(readings=readings, present=present, temperature=self.env.line.temperature(lp, ls)[0],
                     max_temperature=jax.numpy.max(ls.max_temperature[0]), sheared=ls.sheared[0], tail=ls.tail[0],
                     head=ls.tail[0] + lp.bar_length, time=ls.time, mode=ls.mode, mode_time=ls.mode_time)
@@ -122,6 +131,8 @@ class TwinPLC:
         alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped))
                   if on]
         zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
+        soft = {"SegmentTemperature": temps.tolist(),
+                "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])]} if self.soft_sensor else {}
         return {
             "Cycle": self.cycle, "ControlPeriod": self.period, "Speedup": self.speedup, "SimTime": self.sim_time,
             "BarNumber": self.bar, "BarTime": float(m["time"]), "Mode": MODE_NAMES.get(mode, str(mode)),
@@ -129,11 +140,12 @@ class TwinPLC:
             "HeadPosition": float(m["head"]), "TailPosition": float(m["tail"]),
             "PyrometerTemperature": np.asarray(readings, np.float64).tolist(),
             "PyrometerBarPresent": [bool(x) for x in np.asarray(present)],
-            "SegmentTemperature": temps.tolist(), "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])],
+            **soft,
             "ZonePower": np.asarray(zone_power, np.float64).tolist(),
             "PieceExitTemperature": self._last_exit.tolist(), "PiecesCut": int(np.sum(m["sheared"])),
             "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
             **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
+            "ControllerStatus": self.controller_status, "PyrometerFlags": list(self.pyrometer_flags),
         }
 
     # ----------------------------------------------------------------------------------- server
@@ -167,6 +179,10 @@ class TwinPLC:
         for i, name in enumerate(self.setpoint_names):
             await self.nodes[name].set_writable()
             self._setpoint_ids[self.nodes[name].nodeid] = i
+        self._status_ids = {}
+        for name in CONTROLLER_STATUS:
+            await self.nodes[name].set_writable()
+            self._status_ids[self.nodes[name].nodeid] = name
         service = server.iserver.attribute_service
         original = service.write
 
@@ -194,6 +210,14 @@ class TwinPLC:
                     if i is not None and status.is_good():
                         self.setpoints[i] = float(params.NodesToWrite[k].Value.Value.Value)
                         self._last_write = time.monotonic()
+                        self.setpoint_writes += 1
+                    name = self._status_ids.get(params.NodesToWrite[k].NodeId)
+                    if name is not None and status.is_good():
+                        value = params.NodesToWrite[k].Value.Value.Value
+                        if name == "ControllerStatus":
+                            self.controller_status = str(value)
+                        else:
+                            self.pyrometer_flags = [int(v) for v in value]
             return results
 
         service.write = checked_write
@@ -223,7 +247,7 @@ class TwinPLC:
             return
         _, ua = _ua()
         for name, value in self.values().items():
-            if name in self.setpoint_names:
+            if name in self.setpoint_names or name in CONTROLLER_STATUS:
                 continue  # written by clients; the server side never overwrites them
             await self.server.write_attribute_value(self.nodes[name].nodeid,
                                                     ua.DataValue(ua.Variant(value, self._types[name])))

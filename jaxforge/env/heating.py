@@ -45,11 +45,14 @@ from flax import struct
 
 from jaxforge.env import scenarios as scn
 from jaxforge.env.spaces import Box
+from jaxforge.estimate import Estimator, EstimatorConfig, EstimatorParams, EstimatorState, estimator_params, measurement
 from jaxforge.twin import (WARM_HOLD, HeatingLine, LineConfig, LineDescription, LineParams, LineState,
                            constant_schedule, default_line, line_params)
+from jaxforge.twin import pyrometers as pyr
 
 MODES = ("normal", "warm-hold")
-OBSERVATIONS = ("full", "pyrometer")
+OBSERVATIONS = ("full", "pyrometer", "estimated")
+SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
@@ -80,14 +83,23 @@ class EnvConfig:
     mode: str = "normal"
     """"normal" (DRL_n) or "warm-hold" (DRL_wh: production, warm hold, restart)."""
     observation: str = "full"
-    """"full" (segment temperatures, as in the paper) or "pyrometer" (pyrometer readings only)."""
+    """"full" (segment temperatures, as in the paper), "pyrometer" (pyrometer readings only) or "estimated"
+    (the segment temperatures as the estimator (:mod:`jaxforge.estimate`) infers them from the pyrometers,
+    the powers and the movement: what a ``full`` policy is given on a real line)."""
+    sensors: str = "ideal"
+    """"ideal" pyrometers read the true surface temperature; "faulty" ones read it through
+    :mod:`jaxforge.twin.pyrometers` with ``EnvParams.pyrometer_faults`` (noise, bias, dropouts, sticking,
+    scale).  What the "pyrometer" and "estimated" observations and the PID controller see."""
+    estimator_members: int = 32
+    """Ensemble size of the estimator ("estimated" observation)."""
     shield: str = "auto"
     """Safety shield (:class:`jaxforge.env.wrappers.Shield`): "auto" (on for bars longer than 10 m), "on", "off"."""
     plant: LineDescription = dataclasses.field(default_factory=_default_plant)
     """The line description (``jaxforge.twin.load_line``): zones, controlled zones, pyrometers, limits."""
 
     def __post_init__(self):
-        for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS)):
+        for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS),
+                              ("sensors", SENSORS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.line.n_bars != 1:
@@ -101,6 +113,17 @@ class EnvConfig:
     @property
     def controlled(self) -> tuple:
         return self.plant.controlled_zones
+
+    @property
+    def sensing(self) -> bool:
+        """The state carries pyrometer readings (faulty sensors or an estimator in the loop)."""
+        return self.sensors == "faulty" or self.observation == "estimated"
+
+    @property
+    def model(self) -> LineConfig:
+        """The controller's twin (the estimator's model): ``line`` without the physics the line file of
+        ``plant`` does not have (a test plant may add axial conduction)."""
+        return dataclasses.replace(self.line, axial_conduction=self.plant.axial_conductivity > 0)
 
     @property
     def fixed(self) -> tuple:
@@ -140,6 +163,20 @@ class EnvParams:
     hold_power: jnp.ndarray  # (n_fixed,) W, the fixed zones during a warm hold
     max_steps: jnp.ndarray  # int32, time limit (truncation)
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
+    estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
+    pyrometer_faults: PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)
+    zone_bias: jnp.ndarray  # K: with faulty sensors, one pyrometer per zone (drawn per episode) is off by +-this
+
+
+@struct.dataclass
+class Sensing:
+    """What the line's sensors and the estimator remember within an episode (``EnvConfig.sensing``)."""
+
+    faults: PyrometerFaults  # this episode's pyrometers (the per-zone biases drawn)
+    pyrometers: pyr.PyrometerState
+    reading: jnp.ndarray  # (n_pyrometers,) C, this period's readings (NaN: dropout)
+    present: jnp.ndarray  # (n_pyrometers,) a bar under each pyrometer
+    estimator: EstimatorState | None  # None unless the observation is "estimated"
 
 
 @struct.dataclass
@@ -149,6 +186,7 @@ class EnvState:
     upstream_scale: jnp.ndarray  # (n_fixed,) this episode's delivered fraction of the fixed zones' power
     step: jnp.ndarray  # int32 control steps in this episode
     extras: dict  # what the wrappers keep per episode (episode return, ...), by wrapper
+    sensing: Sensing | None = None  # pyrometers and estimator (EnvConfig.sensing), else None
 
 
 def _zone_regions(line_params: LineParams, coils_per_zone: int):
@@ -164,12 +202,21 @@ class HeatingEnv:
         self.config = config
         self.line = HeatingLine(config.line)
         self.spec = config.plant.spec
+        self.estimator = Estimator(EstimatorConfig(line=config.model, n_members=config.estimator_members))
+        self._pyrometer_zones = config.plant.pyrometer_zones()
 
     # ------------------------------------------------------------------------------------ params
     def default_params(self, scenario: str | scn.Scenario = "train", **overrides) -> EnvParams:
         """Default parameters; ``overrides`` may name any EnvParams field or reward weight."""
         plant = self.config.plant
         line_p = overrides.pop("line", None) or line_params(plant, self.config.line)
+        # The controller's twin: the line file's own parameters unless a test plant differs from it.
+        model_p = overrides.pop("model_line", None) or line_p
+        scenario_name = scenario if isinstance(scenario, str) else "train"
+        faults = dict(scn.SENSOR_FAULTS.get(scenario_name, {}))
+        faults.update(overrides.pop("pyrometer_faults", {}) or {})
+        zone_bias = faults.pop("zone_bias", 0.0)
+        estimator = overrides.pop("estimator", None) or estimator_params(model_p)
         if isinstance(scenario, str) and scenario not in scn.SCENARIOS:
             raise ValueError(f"scenario must be one of {sorted(scn.SCENARIOS)}, got {scenario!r}")
         scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
@@ -184,7 +231,7 @@ class HeatingEnv:
         if self.config.mode == "warm-hold":
             steps += int(math.ceil(float(line_p.hold_duration) / float(line_p.control_period)))
         values = dict(
-            target_profile=self.nominal_profile(line_p),
+            target_profile=self.nominal_profile(model_p),
             target=self.spec.target,
             production_power=tuple(plant.recipe_power[list(self.config.fixed)]),
             hold_power=tuple(plant.hold_power[list(self.config.fixed)]),
@@ -207,6 +254,9 @@ class HeatingEnv:
             hold_power=f(values["hold_power"]),
             max_steps=jnp.asarray(values["max_steps"], jnp.int32),
             shield_margin=f(values["shield_margin"]),
+            estimator=estimator,
+            pyrometer_faults=pyr.make_faults(plant.n_pyrometers, **faults),
+            zone_bias=f(zone_bias),
         )
 
     @staticmethod
@@ -240,12 +290,13 @@ class HeatingEnv:
         target.  Zones with zero weight in ``reward.zone_weights`` are ignored.  The recipe is the line
         file's ``production_power_mw`` of every zone.
         """
-        n = self.line.steps_to_clear(line_params)
+        model = HeatingLine(self.config.model)
+        n = model.steps_to_clear(line_params)
         recipe = jnp.asarray(self.config.plant.recipe_power)
-        final, hist = jax.jit(self.line.simulate)(line_params, self.line.initial_state(line_params),
-                                                  constant_schedule(recipe, n))
+        final, hist = jax.jit(model.simulate)(line_params, model.initial_state(line_params),
+                                              constant_schedule(recipe, n))
         mid = self.config.line.n_segments // 2
-        centres = np.asarray(self.line.segment_centres(line_params, hist.tail))[:, 0, mid]
+        centres = np.asarray(model.segment_centres(line_params, hist.tail))[:, 0, mid]
         temps = np.asarray(hist.temperature)[:, 0, mid]
         keep = centres <= float(line_params.line_length)
         grid = np.linspace(0.0, float(line_params.line_length), n_points)
@@ -326,7 +377,52 @@ class HeatingEnv:
         upstream_scale = jnp.ones(len(self.config.fixed), jnp.float32)
         state = EnvState(line=line_state, params=lp, upstream_scale=upstream_scale, step=jnp.asarray(0, jnp.int32),
                          extras={})
+        if self.config.sensing:
+            # Its own stream (folded in), so that adding sensors changes no other draw of the episode.
+            state = state.replace(sensing=self._start_sensing(jax.random.fold_in(key, 0x5E45), state, params))
         return self.observation(state, params), state
+
+    # ---------------------------------------------------------------------------------- sensing
+    def _start_sensing(self, key, state: EnvState, params: EnvParams) -> Sensing:
+        k_bias, k_pyro, k_read, k_est = jax.random.split(key, 4)
+        faults = params.pyrometer_faults
+        if self.config.sensors == "faulty":
+            faults = faults.replace(bias=faults.bias + pyr.one_biased_per_zone(k_bias, self._pyrometer_zones,
+                                                                               params.zone_bias))
+        else:
+            faults = pyr.PyrometerFaults.none(self.config.plant.n_pyrometers)
+        ps = pyr.initial_state(k_pyro, faults, self.config.plant.n_pyrometers, self.config.line.n_segments,
+                               state.params.ambient_temperature)
+        reading, present, ps = self._read(k_read, faults, ps, state)
+        est = None
+        if self.config.observation == "estimated":
+            est = self.estimator.init(params.estimator, k_est, state.line.tail[0])
+        return Sensing(faults=faults, pyrometers=ps, reading=reading, present=present, estimator=est)
+
+    def _read(self, key, faults, ps, state: EnvState):
+        lp, ls = state.params, state.line
+        true, present, segment = self.line.pyrometer_view(lp, ls.tail[0], self.line.temperature(lp, ls)[0],
+                                                          ls.sheared[0])
+        reading, ps = pyr.read(key, faults, ps, true, present, segment, lp.ambient_temperature)
+        return reading, present, ps
+
+    def _sense(self, key, state: EnvState, params: EnvParams, zone_power) -> Sensing:
+        """The period's readings, and the estimator's update with them and the period's powers and movement."""
+        sensing = state.sensing
+        reading, present, ps = self._read(key, sensing.faults, sensing.pyrometers, state)
+        est = sensing.estimator
+        if est is not None:
+            ls = state.line
+            est = self.estimator.update(params.estimator, est,
+                                        measurement(reading, present, zone_power, ls.tail[0], ls.mode))
+        return sensing.replace(pyrometers=ps, reading=reading, present=present, estimator=est)
+
+    def measured_pyrometers(self, state: EnvState):
+        """What the line's pyrometers report now (C, NaN for a dropout) and whether a bar is under each:
+        the faulty sensors' readings with ``EnvConfig.sensing``, else the true surface temperatures."""
+        if state.sensing is not None:
+            return state.sensing.reading, state.sensing.present
+        return self.pyrometer_readings(state.params, state.line)
 
     # ------------------------------------------------------------------------------ observation
     def observation(self, state: EnvState, params: EnvParams):
@@ -336,7 +432,10 @@ class HeatingEnv:
         """
         lp, ls = state.params, state.line
         if self.config.observation == "pyrometer":
-            temps, present = self.pyrometer_readings(lp, ls)
+            temps, present = self.measured_pyrometers(state)
+        elif self.config.observation == "estimated":
+            temps = self.estimator.temperature(params.estimator, state.sensing.estimator)[0]
+            present = self.estimator.on_line(state.sensing.estimator)
         else:
             temps, present = self.line.temperature(lp, ls)[0], ~ls.sheared[0]
         return self.observation_from_measurements(params, lp, temps, present, ls.tail[0], ls.time,
@@ -353,7 +452,8 @@ class HeatingEnv:
         """
         if self.config.observation == "pyrometer":
             pos = self.line.pyrometer_positions(lp)
-            dev = jnp.where(present, temperature - self.target_at(pos, lp, params), 0.0)
+            present = present & jnp.isfinite(temperature)  # a dropout reads as no reading
+            dev = jnp.where(present, jnp.where(present, temperature, 0.0) - self.target_at(pos, lp, params), 0.0)
             temps = jnp.concatenate([jnp.clip(dev / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP),
                                      present.astype(jnp.float32)])
         else:
@@ -370,16 +470,9 @@ class HeatingEnv:
         ]).astype(jnp.float32)
 
     def pyrometer_readings(self, lp: LineParams, ls: LineState):
-        """Temperature seen by each pyrometer (C) and whether a bar is under it (ambient where none is)."""
-        n = self.config.line.n_segments
-        dx = lp.bar_length / n
-        temps = self.line.temperature(lp, ls)[0]
-        pos = self.line.pyrometer_positions(lp)
-        i = jnp.floor((pos - ls.tail[0]) / dx).astype(jnp.int32)
-        present = (i >= 0) & (i < n)
-        i = jnp.clip(i, 0, n - 1)
-        present = present & ~ls.sheared[0, i]
-        return jnp.where(present, temps[i], lp.ambient_temperature), present
+        """Temperature seen by each (perfect) pyrometer (C) and whether a bar is under it (ambient where none is)."""
+        temps, present, _ = self.line.pyrometer_view(lp, ls.tail[0], self.line.temperature(lp, ls)[0], ls.sheared[0])
+        return temps, present
 
     # -------------------------------------------------------------------------------------- step
     def action_fault(self, action):
@@ -461,12 +554,14 @@ class HeatingEnv:
         """One control period (gymnax's ``step_env``): never resets, never truncates (``truncated`` is
         False; the TimeLimit wrapper sets it).  After the episode's end the state simply goes on (the bar
         is past the shear), which is what an evaluation or a gradient through a whole episode wants.
-        ``key`` is unused: the twin is deterministic once the episode is drawn."""
-        del key
+        ``key`` drives the faulty pyrometers (``EnvConfig.sensing``); the twin is deterministic once the
+        episode is drawn."""
         controlled, fault = self.action_to_power(action, params)
         zone_power = self.zone_powers(state, params, controlled)
-        line_state, _ = self.line.step(state.params, state.line, zone_power)
+        line_state, record = self.line.step(state.params, state.line, zone_power)
         stepped = state.replace(line=line_state, step=state.step + 1)
+        if self.config.sensing:
+            stepped = stepped.replace(sensing=self._sense(key, stepped, params, record.zone_power))
         reward, parts = self.reward(state, stepped, params)
         terminated = self.line.bar_done(line_state)
         obs = self.observation(stepped, params)
@@ -487,7 +582,30 @@ class HeatingEnv:
             peak_temperature=line_state.peak_temperature,
             energy_kwh_per_tonne=line_state.energy.electrical / 3.6e6 / (state.params.bar_mass / 1000.0),
         )
+        if self.config.observation == "estimated":
+            info.update(self.estimate_errors(state, stepped, params))
         return obs, stepped, reward, terminated, jnp.asarray(False), info
+
+    def estimate_errors(self, state_old: EnvState, state: EnvState, params: EnvParams) -> dict:
+        """How far the estimate is from the truth this period (K, NaN where there is nothing to compare):
+        at the shear (``estimate_error_exit``, per piece cut in the period: estimated minus true exit
+        temperature) and at the end of the last fixed zone (``estimate_error_upstream``: the segment
+        there), with the readings the estimator rejected (``pyrometers_rejected``)."""
+        est = state.sensing.estimator
+        ls, lp = state.line, state.params
+        cut = ls.sheared[0] & ~state_old.line.sheared[0]
+        err_exit = jnp.where(cut, self.estimator.exit_temperature(est) - ls.exit_temperature[0], jnp.nan)
+        mean, _ = self.estimator.temperature(params.estimator, est)
+        cpz, first = self.config.line.coils_per_zone, self.config.controlled[0]
+        x = lp.coil_end[max(first, 1) * cpz - 1]  # end of the zone before the first controlled one
+        dx = lp.bar_length / self.config.line.n_segments
+        i = jnp.floor((x - ls.tail[0]) / dx).astype(jnp.int32)
+        inside = (i >= 0) & (i < self.config.line.n_segments)
+        i = jnp.clip(i, 0, self.config.line.n_segments - 1)
+        t_true = self.line.temperature(lp, ls)[0]
+        err_up = jnp.where(inside & ~ls.sheared[0, i], mean[i] - t_true[i], jnp.nan)
+        rejected = jnp.sum(est.rejected - state_old.sensing.estimator.rejected)
+        return {"estimate_error_exit": err_exit, "estimate_error_upstream": err_up, "pyrometers_rejected": rejected}
 
     def episode_metrics(self, info) -> dict:
         """Per-episode figures to log at an episode's end (the EpisodeMetrics wrapper reads them from the

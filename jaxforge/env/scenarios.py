@@ -94,6 +94,27 @@ SCENARIOS = {
     # The nominal line with no randomisation (the calibration case).
     "nominal": Scenario.fixed(),
 }
+# Wider physics for a policy that must hold on a line a few per cent off its twin (coil efficiency -8 to +4 %,
+# stock diameter -1.5 to +3 %): the training bar conditions, a plant drawn from further around the twin.
+SCENARIOS["wide"] = SCENARIOS["train"].replace(
+    efficiency_scale=jnp.asarray((0.92, 1.04), jnp.float32), diameter_scale=jnp.asarray((0.985, 1.03), jnp.float32),
+    emissivity=jnp.asarray((0.65, 0.9), jnp.float32))
+SENSOR_FAULTS["wide"] = SENSOR_FAULTS["train"]
+# A plant that is not the controller's twin (the experiment layer puts the test plant's physics,
+# jaxforge/data/lines/mismatched.toml, under it): the training ranges of the bar and the line around it.
+SCENARIOS["mismatch"] = SCENARIOS["train"]
+
+
+#: What "faulty" pyrometers (``EnvConfig.sensors``) do in each scenario: keyword arguments of
+#: :func:`jaxforge.twin.pyrometers.make_faults`, plus ``zone_bias`` (K: one pyrometer per zone, drawn per
+#: episode, off by +- this).  "mismatch" is the issue's test condition: 3 K noise, one pyrometer per zone
+#: 5 K off, 1 % of the readings dropped.
+SENSOR_FAULTS = {
+    "train": dict(noise=3.0, zone_bias=5.0, dropout=0.01, stuck_rate=0.002),
+    "held-out": dict(noise=4.0, zone_bias=6.0, dropout=0.02, stuck_rate=0.005),
+    "nominal": {},
+    "mismatch": dict(noise=3.0, zone_bias=5.0, dropout=0.01),
+}
 
 
 def sample(key, scenario: Scenario) -> dict:

@@ -120,9 +120,10 @@ def pid(env, env_params, kp, ki, kd, feedforward_w, hold_w=0.0, name: str = "pid
         lp = env_state.params
         dt = lp.control_period
         p_max = env.controlled_power(env_params.line.zone_max_power)
-        reading, present = env.pyrometer_readings(lp, env_state.line)
+        reading, present = env.measured_pyrometers(env_state)  # faulty sensors where the env has them
         setpoint = env.target_at(env.line.pyrometer_positions(lp)[idx], lp, env_params)
-        y, seen = reading[idx], present[idx]
+        seen = present[idx] & jnp.isfinite(reading[idx])  # a dropout: hold the loop for the period
+        y = jnp.where(seen, reading[idx], setpoint)
         holding = env.is_holding(env_state)
         active = seen & ~holding
         e = setpoint - y

@@ -43,6 +43,7 @@ def episode_keys(key, n_episodes: int):
 def _episode(env, env_params, controller: Controller, trajectory: bool):
     n_steps = int(env_params.max_steps)
     n_seg = env.config.line.n_segments
+    estimated = env.config.observation == "estimated"
 
     def one(ctrl_params, key):
         k_reset, k_run = jax.random.split(key)
@@ -61,6 +62,13 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
             record = dict(record, **{k_: jnp.where(first, v, record[k_]) for k_, v in new.items()})
             record["shield_steps"] = record["shield_steps"] + live * jnp.sum(info["shield_active"])
             record["power_faults"] = record["power_faults"] + live * jnp.sum(info["power_fault"])
+            if estimated:  # the estimator's error against the truth (K^2 summed, and counted)
+                for name in ("exit", "upstream"):
+                    e = info[f"estimate_error_{name}"]
+                    ok = jnp.isfinite(e) & live
+                    record[f"estimate_sq_{name}"] += jnp.sum(jnp.where(ok, e, 0.0) ** 2)
+                    record[f"estimate_n_{name}"] += jnp.sum(ok)
+                record["pyrometers_rejected"] += live * info["pyrometers_rejected"]
             # Freeze everything once the episode is over (the twin would go on with an empty line).
             state = jax.tree.map(lambda a, b: jnp.where(live, a, b), stepped, state)
             out = None
@@ -76,6 +84,10 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
                       peak_temperature=jnp.asarray(0.0), truncated=jnp.asarray(False),
                       kwh_per_tonne=jnp.asarray(0.0), length=jnp.asarray(0, jnp.int32),
                       shield_steps=jnp.asarray(0, jnp.int32), power_faults=jnp.asarray(0, jnp.int32))
+        if estimated:
+            record.update(estimate_sq_exit=jnp.asarray(0.0), estimate_n_exit=jnp.asarray(0, jnp.int32),
+                          estimate_sq_upstream=jnp.asarray(0.0), estimate_n_upstream=jnp.asarray(0, jnp.int32),
+                          pyrometers_rejected=jnp.asarray(0, jnp.int32))
         carry = (obs, state, memory, jnp.asarray(False), record)
         (_, _, _, done, record), traj = jax.lax.scan(body, carry, jax.random.split(k_run, n_steps))
         record["finished"] = done
@@ -142,4 +154,19 @@ def metrics(record: dict, spec=SPEC) -> dict:
         "mean_return": float(np.mean(record["episode_return"])),
         "episodes_truncated": int(np.sum(record["truncated"])),
         "shield_steps": int(np.sum(record["shield_steps"])),
+        **estimate_metrics(record),
     }
+
+
+def estimate_metrics(record: dict) -> dict:
+    """RMS error of the estimated temperatures (K) at the shear (per piece) and at the end of the fixed
+    zones (per period), and the pyrometer readings the estimator rejected; empty without an estimator."""
+    if "estimate_sq_exit" not in record:
+        return {}
+    out = {}
+    for name in ("exit", "upstream"):
+        n = int(np.sum(record[f"estimate_n_{name}"]))
+        out[f"estimate_rms_{name}"] = float(np.sqrt(np.sum(record[f"estimate_sq_{name}"]) / max(n, 1)))
+        out[f"estimate_samples_{name}"] = n
+    out["pyrometers_rejected"] = int(np.sum(record["pyrometers_rejected"]))
+    return out

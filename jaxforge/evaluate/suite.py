@@ -73,11 +73,17 @@ def _table(controllers: dict, title: str) -> str:
     return "\n".join(lines)
 
 
+#: Scenarios on a plant that is not the controller's twin, with faulty pyrometers: a full-state policy is
+#: also run on the estimator's output there (``<name>_on_estimate``).
+ESTIMATE_SCENARIOS = ("mismatch",)
+
+
 def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, out_dir: Path | None = None,
              hold_w: float = 0.0, training_csv: Path | None = None, log=print) -> dict:
     """Run the comparison; returns the eval.json content (and writes it and the figures to ``out_dir``).
 
-    ``make_env(scenario) -> (env, env_params)``; ``policies``: trained policies as controllers;
+    ``make_env(scenario, observation=None) -> (env, env_params)`` (``observation``: instead of the run's, for
+    the ``_on_estimate`` rows); ``policies``: trained policies as controllers;
     ``hold_w``: the warm-hold recipe power of the controlled zones (W) used by the recipe and PID during a hold.
     """
     cfg.validate()
@@ -118,11 +124,21 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         env, env_params = make_env(scenario)
         per = {}
         records = {}
-        for c in list(policies) + classical(env, env_params):
+        runs = [(c, env, env_params, c.name) for c in list(policies) + classical(env, env_params)]
+        if scenario in ESTIMATE_SCENARIOS and env.config.observation == "full" and policies:
+            # A full-state policy on a line without its state: the same policy fed by the estimator.
+            est_env, est_params = make_env(scenario, "estimated")
+            runs[len(policies):len(policies)] = [(c, est_env, est_params, f"{c.name}_on_estimate") for c in policies]
+        for c, run_env, run_params, name in runs:
             t0 = time.time()
-            records[c.name] = run_episodes(env, env_params, c, eval_keys)
-            per[c.name] = metrics(records[c.name], env.spec)
-            log(f"{scenario}: {c.name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s)")
+            records[name] = run_episodes(run_env, run_params, c, eval_keys)
+            per[name] = metrics(records[name], env.spec)
+            extra = ""
+            if "estimate_rms_exit" in per[name]:
+                extra = (f"; estimate RMS error {per[name]['estimate_rms_exit']:.2f} K at the shear, "
+                         f"{per[name]['estimate_rms_upstream']:.2f} K at the end of the fixed zones, "
+                         f"{per[name]['pyrometers_rejected']} readings rejected")
+            log(f"{scenario}: {name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s){extra}")
         entry = {"controllers": per}
         if cfg.optimum_episodes:
             n = cfg.optimum_episodes

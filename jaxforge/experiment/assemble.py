@@ -12,7 +12,11 @@ from pathlib import Path
 
 from jaxforge.env import EnvConfig, HeatingEnv, wrap
 from jaxforge.experiment.config import Experiment
-from jaxforge.twin import MW, SEARCHED_PATTERN_FILE, LineDescription, line_config, line_params, resolve_line, substeps_for
+from jaxforge.twin import (MW, SEARCHED_PATTERN_FILE, LineDescription, line_config, line_params, resolve_line,
+                           resolve_test_plant, substeps_for)
+
+#: Scenarios run on the test plant (``exp.line.test_plant``) instead of the controller's line.
+TEST_PLANT_SCENARIOS = ("mismatch",)
 
 
 def load_hold_pattern(path: str | Path, plant: LineDescription) -> tuple[dict, dict]:
@@ -63,8 +67,37 @@ def hold_recipe_power(exp: Experiment) -> float:
     return float(pattern["hold_power_mw"]) * MW if "hold_power_mw" in pattern else fallback
 
 
-def env_config(exp: Experiment) -> tuple[EnvConfig, dict, dict]:
-    """The env's static configuration and the line and env overrides of the warm-hold pattern."""
+def test_plant_of(exp: Experiment) -> LineDescription:
+    """The plant of the "mismatch" scenario: ``exp.line.test_plant``, by default the mismatched default line
+    for the default line (another line needs its own)."""
+    if exp.line.test_plant:
+        return resolve_test_plant(exp.line.test_plant)
+    if resolve_line(exp.line.file) != resolve_line("default"):
+        raise ValueError(f"the 'mismatch' scenario on the line {exp.line.file} needs a test plant with its layout: "
+                         "--test-plant FILE")
+    return resolve_test_plant("mismatched")
+
+
+def _check_layout(plant: LineDescription, line: LineDescription):
+    if (plant.n_zones, plant.coils_per_zone, plant.n_pyrometers, plant.controlled_zones) != (
+            line.n_zones, line.coils_per_zone, line.n_pyrometers, line.controlled_zones):
+        raise ValueError(f"plant {plant.source} must have the layout of the line {line.source} (zones, coils, "
+                         f"pyrometers, controlled zones): {plant.summary()} vs {line.summary()}")
+
+
+def sensors_for(observation: str, sensors: str = "auto") -> str:
+    """"auto" sensors: faulty when the policy reads pyrometers ("pyrometer", "estimated")."""
+    if sensors != "auto":
+        return sensors
+    return "faulty" if observation in ("pyrometer", "estimated") else "ideal"
+
+
+def env_config(exp: Experiment, observation: str | None = None, plant: LineDescription | None = None,
+               sensors: str | None = None) -> tuple[EnvConfig, dict, dict]:
+    """The env's static configuration and the line and env overrides of the warm-hold pattern.
+    ``observation``/``sensors``: instead of the experiment's; ``plant``: the physics underneath (a test
+    plant with the line's layout: its conduction switches the twin's on)."""
+    physics = plant
     plant = resolve_line(exp.line.file)
     pattern_file = hold_pattern_file(exp)
     line_overrides, overrides = load_hold_pattern(pattern_file, plant) if pattern_file else ({}, {})
@@ -74,21 +107,41 @@ def env_config(exp: Experiment) -> tuple[EnvConfig, dict, dict]:
         static["n_hold_turns"] = len(line_overrides["hold_turns"])
         static["n_substeps"] = max(2, substeps_for(line_overrides.get("hold_speed", 0.0), exp.line.segments,
                                                    plant.bar_length, plant.control_period, plant.line_speed))
-    cfg = EnvConfig(line=line_config(plant, **static), mode=exp.env.mode, observation=exp.env.observation,
-                    shield=exp.env.shield, plant=plant)
+    observation = observation or exp.env.observation
+    cfg = EnvConfig(line=line_config(physics or plant, **static), mode=exp.env.mode, observation=observation,
+                    shield=exp.env.shield, plant=plant,
+                    sensors=sensors_for(observation, sensors or exp.env.sensors))
     return cfg, line_overrides, overrides
 
 
-def build_env(exp: Experiment, scenario: str | None = None):
-    """The wrapped environment and its parameters for an experiment (validated, nothing compiled)."""
-    cfg, line_overrides, overrides = env_config(exp)
+def build_env(exp: Experiment, scenario: str | None = None, observation: str | None = None,
+              sensors: str | None = None, plant=None, pyrometer_faults: dict | None = None):
+    """The wrapped environment and its parameters for an experiment (validated, nothing compiled).
+
+    A scenario of :data:`TEST_PLANT_SCENARIOS` runs on the test plant (``exp.line.test_plant``) while the
+    controller's twin (target profile, estimator) stays the experiment's line.  ``observation``/``sensors``
+    replace the experiment's (a full policy evaluated on the estimate: ``observation="estimated"``).
+    ``plant``: the physics underneath (a line file or description with the experiment line's layout), for any
+    scenario; ``pyrometer_faults``: keyword arguments of ``jaxforge.twin.pyrometers.make_faults`` and
+    ``zone_bias``, over the scenario's (``jaxforge.env.scenarios.SENSOR_FAULTS``)."""
+    scenario = scenario or exp.env.scenario
+    test_plant = resolve_test_plant(plant) if plant is not None else (
+        test_plant_of(exp) if scenario in TEST_PLANT_SCENARIOS else None)
+    if test_plant is not None:
+        _check_layout(test_plant, resolve_line(exp.line.file))
+    cfg, line_overrides, overrides = env_config(exp, observation, test_plant, sensors)
     env = wrap(HeatingEnv(cfg))
     lp = line_params(cfg.plant, cfg.line, **line_overrides)
+    if test_plant is not None:
+        overrides["model_line"] = lp
+        lp = line_params(test_plant, cfg.line, **line_overrides)
     e = exp.env
     overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit)
     if exp.run.preset == "paper":
         overrides["zone_weights"] = (1.0,) * cfg.plant.n_zones
-    params = env.default_params(scenario or e.scenario, line=lp, **overrides)
+    if pyrometer_faults:
+        overrides["pyrometer_faults"] = dict(pyrometer_faults)
+    params = env.default_params(scenario, line=lp, **overrides)
     return env, params
 
 

@@ -17,9 +17,9 @@ from pathlib import Path
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
-from jaxforge.env.heating import MODES, OBSERVATIONS, SHIELDS
+from jaxforge.env.heating import MODES, OBSERVATIONS, SENSORS, SHIELDS
 from jaxforge.evaluate.suite import EvalConfig
-from jaxforge.twin import LineFileError, resolve_line
+from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes come from seed + this: never the training stream
 PRESETS = ("default", "paper")
@@ -67,14 +67,27 @@ class LineSection:
     file: str = _f("default", "line description file (TOML; 'default': jaxforge/data/lines/default.toml)",
                    flag="line")
     segments: int = _f(40, "segments per bar")
+    test_plant: str = _f("", "line file of the plant in the 'mismatch' scenario, a line that is not the controller's "
+                             "twin ('mismatched': jaxforge/data/lines/mismatched.toml; '': that one for the default "
+                             "line, none for another)")
 
     def validate(self):
         if not isinstance(self.segments, int) or isinstance(self.segments, bool) or self.segments < 1:
             raise ValueError(f"segments must be an integer >= 1, got {self.segments!r}")
         try:
-            resolve_line(self.file)
+            line = resolve_line(self.file)
         except LineFileError as err:
             raise ValueError(f"line: {err}") from None
+        if not self.test_plant:
+            return
+        try:
+            plant = resolve_test_plant(self.test_plant)
+        except LineFileError as err:
+            raise ValueError(f"test_plant: {err}") from None
+        if (plant.n_zones, plant.coils_per_zone, plant.n_pyrometers, plant.controlled_zones) != (
+                line.n_zones, line.coils_per_zone, line.n_pyrometers, line.controlled_zones):
+            raise ValueError(f"test_plant {plant.source} must have the layout of the line {line.source} (zones, coils, "
+                             f"pyrometers, controlled zones): {plant.summary()} vs {line.summary()}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,8 +95,12 @@ class EnvSection:
     """The task: mode, what the policy observes, the training scenario, shield, warm-hold movement, reward."""
 
     mode: str = _f("normal", "'normal' trains DRL_n; 'warm-hold' trains DRL_wh (hold and restart)", choices=MODES)
-    observation: str = _f("full", "'full' (segment temperatures, paper) or 'pyrometer' (measurable only)",
+    observation: str = _f("full", "'full' (segment temperatures, paper), 'pyrometer' (measurable only) or "
+                                  "'estimated' (segment temperatures from the estimator on the pyrometers)",
                           choices=OBSERVATIONS)
+    sensors: str = _f("auto", "pyrometers: 'ideal' (true surface temperature), 'faulty' (noise, bias, dropouts of "
+                              "the scenario), 'auto' (faulty when the policy reads pyrometers: 'pyrometer', "
+                              "'estimated')", choices=("auto",) + SENSORS)
     scenario: str = _f("train", "scenario distribution of the training episodes", choices=tuple(SCENARIOS))
     shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
     hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
@@ -96,7 +113,7 @@ class EnvSection:
 
     def validate(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("scenario", tuple(SCENARIOS)),
-                              ("shield", SHIELDS)):
+                              ("shield", SHIELDS), ("sensors", ("auto",) + SENSORS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("w_even", "w_heat", "w_move", "w_exit"):

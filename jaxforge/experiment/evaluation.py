@@ -33,5 +33,5 @@ def evaluate_run(exp: Experiment, policy_fn, params, obs_norm, run_dir: Path, ev
     """The full evaluation (:mod:`jaxforge.evaluate`) of trained parameters (leading seed axis)."""
     eval_cfg = eval_cfg or exp.eval_resolved()
     controllers = policy_controllers(policy_fn, params, obs_norm, exp.run.num_seeds)
-    return evaluate(lambda scenario: build_env(exp, scenario), controllers, eval_cfg, out_dir=out_dir or run_dir,
+    return evaluate(lambda scenario, observation=None: build_env(exp, scenario, observation), controllers, eval_cfg, out_dir=out_dir or run_dir,
                     hold_w=hold_recipe_power(exp), training_csv=Path(run_dir) / "progress.csv", log=log)

@@ -14,6 +14,7 @@ from jaxforge.twin.config import (
 )
 from jaxforge.twin.description import (
     DEFAULT_LINE_FILE,
+    MISMATCHED_LINE_FILE,
     SEARCHED_PATTERN_FILE,
     LineDescription,
     LineFileError,
@@ -21,6 +22,7 @@ from jaxforge.twin.description import (
     default_line,
     load_line,
     resolve_line,
+    resolve_test_plant,
 )
 from jaxforge.twin.line import (
     MODE_NAMES,
@@ -66,4 +68,6 @@ __all__ = [
     "default_line",
     "load_line",
     "resolve_line",
+    "resolve_test_plant",
+    "MISMATCHED_LINE_FILE",
 ]

@@ -49,14 +49,19 @@ class LineConfig:
     in memory (``jaxforge.physics.materialise``) instead of repeating the heat balance in every fusion
     that reads it.  Worth it for env steps and training on the CPU; the warm-hold search, whose graph needs
     no energy account, turns it off (the measurements: bench/NOTES.md)."""
+    axial_conduction: bool = False
+    """Heat conduction along the bar between neighbouring segments (``LineParams.axial_conductivity``).  The
+    paper's model has none; a test plant that is not the controller's twin turns it on (``line_config``
+    does when the line file gives a conductivity > 0)."""
 
     def __post_init__(self):
         for name in ("n_segments", "n_bars", "n_zones", "coils_per_zone", "n_substeps", "n_hold_turns"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"LineConfig.{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.materialise_enthalpy, (bool, np.bool_)):
-            raise ValueError(f"LineConfig.materialise_enthalpy must be True or False, got {self.materialise_enthalpy!r}")
+        for name in ("materialise_enthalpy", "axial_conduction"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"LineConfig.{name} must be True or False, got {getattr(self, name)!r}")
 
     @property
     def n_coils(self) -> int:
@@ -91,6 +96,7 @@ class LineParams:
     efficiency_above_curie: jnp.ndarray  # (n_zones,) k of each zone above the Curie point
     curie_temperature: jnp.ndarray  # C
     curie_width: jnp.ndarray  # C; 0 = sharp switch (integrated exactly), > 0 = logistic transition
+    axial_conductivity: jnp.ndarray  # W/m/K along the bar (used only with LineConfig.axial_conduction)
     zone_max_power: jnp.ndarray  # (n_zones,) W; requested powers are clipped to [0, this]
     # --- movement and time -------------------------------------------------------------------------
     line_speed: jnp.ndarray  # m/s, forward roller speed in normal production
@@ -156,6 +162,7 @@ def line_config(line, **static) -> LineConfig:
     """The static configuration of a line description's twin (zones and coils from the line; segments,
     bars, sub-steps and the like from ``static``)."""
     static.setdefault("n_hold_turns", len(line.hold_turns))
+    static.setdefault("axial_conduction", line.axial_conductivity > 0)
     return LineConfig(n_zones=line.n_zones, coils_per_zone=line.coils_per_zone, **static)
 
 
@@ -210,7 +217,7 @@ def validate_params(params: LineParams, config: LineConfig) -> None:
     positive = lambda v: v > 0  # noqa: E731
     for name in ("bar_length", "diameter", "density", "cp_scale", "line_length", "control_period", "line_speed"):
         check(name, positive, "> 0")
-    for name in ("hold_speed", "bar_gap", "convection_coefficient", "curie_width"):
+    for name in ("hold_speed", "bar_gap", "convection_coefficient", "curie_width", "axial_conductivity"):
         check(name, lambda v: v >= 0, ">= 0")
     check("convection_exponent", lambda v: (v >= 1) & (v <= 2), "in [1, 2]")
     if _values(params, "efficiency_above_curie").shape[-1:] != (config.n_zones,):

@@ -33,6 +33,8 @@ from jaxforge.twin.spec import ProcessSpec
 
 MW = 1.0e6
 DEFAULT_LINE_FILE = Path(__file__).resolve().parent.parent / "data" / "lines" / "default.toml"
+#: A test plant that is not the controller's twin (efficiency, in-coil emissivity, diameter, conduction).
+MISMATCHED_LINE_FILE = DEFAULT_LINE_FILE.with_name("mismatched.toml")
 #: The warm-hold pattern found by ``python -m jaxforge.search`` on the default line (``--hold-pattern searched``).
 SEARCHED_PATTERN_FILE = Path(__file__).resolve().parent.parent / "data" / "warm_hold_pattern.json"
 PYROMETER_PLACEMENTS = ("after_each_coil",)
@@ -83,6 +85,7 @@ class LineDescription:
     efficiency_below_curie: float
     curie_temperature: float  # C
     curie_width: float  # C
+    axial_conductivity: float  # W/m/K, conduction along the bar (0: none, the paper's model)
     pyrometer_positions_m: tuple | None  # None: one after each coil
     hold_speed: float  # m/s
     hold_turns: tuple  # s, each stroke
@@ -170,6 +173,13 @@ class LineDescription:
         cpz = self.coils_per_zone
         return start[::cpz], end[cpz - 1::cpz]
 
+    def pyrometer_zones(self) -> np.ndarray:
+        """(n_pyrometers,) the zone (0-based) each pyrometer belongs to: the last zone whose first coil starts
+        at or before it (the pyrometers after a zone's coils are the zone's)."""
+        start, _ = self.zone_regions()
+        pos = self.pyrometer_positions().astype(np.float64)
+        return np.clip(np.searchsorted(start, pos, side="right") - 1, 0, self.n_zones - 1)
+
     def pyrometer_after_zone(self) -> tuple:
         """Index of the first pyrometer at or after the end of each controlled zone's last coil (what a
         zone's loop controller reads)."""
@@ -197,7 +207,7 @@ class LineDescription:
             efficiency_below_curie=self.efficiency_below_curie,
             efficiency_above_curie=tuple(z.efficiency_above_curie for z in self.zones),
             curie_temperature=self.curie_temperature, curie_width=self.curie_width,
-            zone_max_power=tuple(self.zone_max_power), line_speed=self.line_speed, hold_speed=self.hold_speed,
+            axial_conductivity=self.axial_conductivity, zone_max_power=tuple(self.zone_max_power), line_speed=self.line_speed, hold_speed=self.hold_speed,
             hold_turns=self.hold_turns, hold_start=math.inf, hold_duration=self.hold_duration,
             bar_gap=self.bar_gap, control_period=self.control_period,
         )
@@ -241,6 +251,7 @@ _SCHEMA = {
         "efficiency_below_curie": ("float", "in [0, 1]", _unit),
         "curie_temperature_c": ("float", "in [500, 1000]", lambda v: 500 <= v <= 1000),
         "curie_width_c": ("float", ">= 0", _nonneg),
+        "axial_conductivity_w_per_m_k": ("float", "in [0, 100]", lambda v: 0 <= v <= 100),
     },
     "zones": {
         "name": ("str", "a string", None), "coils": ("int", "an integer >= 1", lambda v: v >= 1),
@@ -268,7 +279,7 @@ _REQUIRED = {
     "warm_hold": ("speed_m_per_s", "strokes_s", "duration_s"),
     "limits": ("target_c", "desired_c", "required_c", "max_temperature_c"),
 }
-_DEFAULTS = {"bar": {"cp_scale": 1.0}, "heat_transfer": {"curie_width_c": 0.0},
+_DEFAULTS = {"bar": {"cp_scale": 1.0}, "heat_transfer": {"curie_width_c": 0.0, "axial_conductivity_w_per_m_k": 0.0},
              "zones": {"coil_gap_m": 0.0, "gap_after_m": 0.0, "hold_power_mw": 0.0, "power_drift": False},
              "pyrometers": {"placement": "after_each_coil"}}
 
@@ -396,7 +407,7 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
         liner_emissivity=heat["liner_emissivity"], convection_coefficient=heat["convection_coefficient"],
         convection_exponent=heat["convection_exponent"], efficiency_below_curie=heat["efficiency_below_curie"],
         curie_temperature=heat["curie_temperature_c"], curie_width=heat["curie_width_c"],
-        pyrometer_positions_m=positions, hold_speed=hold["speed_m_per_s"], hold_turns=tuple(hold["strokes_s"]),
+        axial_conductivity=heat["axial_conductivity_w_per_m_k"], pyrometer_positions_m=positions, hold_speed=hold["speed_m_per_s"], hold_turns=tuple(hold["strokes_s"]),
         hold_duration=hold["duration_s"],
         spec=ProcessSpec(desired_low=lo_d, desired_high=hi_d, required_low=lo_r, required_high=hi_r,
                          max_temperature=limits["max_temperature_c"], target=limits["target_c"]),
@@ -428,6 +439,14 @@ def default_line() -> LineDescription:
     if "default" not in _CACHE:
         _CACHE["default"] = load_line(DEFAULT_LINE_FILE)
     return _CACHE["default"]
+
+
+def resolve_test_plant(line: Any) -> LineDescription:
+    """The test plant of the "mismatch" scenario: "mismatched" (``MISMATCHED_LINE_FILE``), "default", a
+    path or a description."""
+    if line == "mismatched":
+        return load_line(MISMATCHED_LINE_FILE)
+    return resolve_line(line)
 
 
 def resolve_line(line: Any) -> LineDescription:

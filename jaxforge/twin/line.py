@@ -145,6 +145,18 @@ class HeatingLine:
         """(n_pyrometers,) m: where the line's pyrometers look at the bar (the line file's ``[pyrometers]``)."""
         return params.pyrometer_position
 
+    def pyrometer_view(self, params: LineParams, tail, temperature, sheared):
+        """What each pyrometer looks at on one bar (tail ``tail`` m, segment ``temperature`` C and
+        ``sheared`` flags, shapes (n_segments,)): the true surface temperature under it (ambient where no
+        bar is), whether a bar is under it, and the segment index it sees (clipped into the bar)."""
+        n = self.config.n_segments
+        dx = self.segment_length(params)
+        i = jnp.floor((params.pyrometer_position - tail) / dx).astype(jnp.int32)
+        present = (i >= 0) & (i < n)
+        i = jnp.clip(i, 0, n - 1)
+        present = present & ~sheared[i]
+        return jnp.where(present, temperature[i], params.ambient_temperature), present, i
+
     def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0) -> LineState:
         """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.
 
@@ -242,6 +254,8 @@ class HeatingLine:
         )
         rad = radiative_loss(t_now, params.ambient_temperature, area, eps)
         loss = conv + rad
+        if self.config.axial_conduction:
+            loss = loss - self._conduction(params, t_now, active, dx)
 
         gain_below = params.efficiency_below_curie * power  # W absorbed below the Curie point
         h_curie = enthalpy(params.curie_temperature, params.cp_scale)
@@ -301,6 +315,16 @@ class HeatingLine:
             energy=energy,
         )
 
+    def _conduction(self, params: LineParams, t_now, active, dx):
+        """Heat flowing into each segment (W) by conduction along the bar from its neighbours (explicit,
+        stable while k dt / (rho c dx^2) < 1/2: about 0.002 on the default line).  No flow across a bar's
+        ends or into a piece that was cut off."""
+        g = params.axial_conductivity * params.cross_section / dx  # W/K between neighbouring centres
+        link = active[..., 1:] & active[..., :-1]
+        flow = jnp.where(link, g * (t_now[..., 1:] - t_now[..., :-1]), 0.0)  # from segment i+1 to i
+        zero = jnp.zeros_like(flow[..., :1])
+        return jnp.concatenate([flow, zero], -1) - jnp.concatenate([zero, flow], -1)
+
     def step(self, params: LineParams, state: LineState, zone_powers) -> tuple[LineState, StepRecord]:
         """Advance one control period with the requested zone powers (W, shape (n_zones,)).
 
@@ -308,11 +332,8 @@ class HeatingLine:
         are clipped to ``[0, params.zone_max_power]``, and every bad request is counted in
         ``state.power_faults`` and flagged in the record.  Pure and scan-able.
         """
-        applied, fault = sanitize_zone_powers(zone_powers, params.zone_max_power)
         dt = params.control_period / self.config.n_substeps
-
-        # The movement of every sub-step first (it needs no temperatures), then the coil amounts of all
-        # sub-steps at once, then the heat balance sub-step by sub-step (unrolled: the counts are static).
+        # The movement of every sub-step first (it needs no temperatures), then the heat balance.
         moved, movements = state, []
         for _ in range(self.config.n_substeps):
             m = self._move(params, moved, dt)
@@ -320,6 +341,35 @@ class HeatingLine:
             moved = moved.replace(time=moved.time + dt, mode=m.mode, mode_time=m.mode_time + dt,
                                   hold_done=m.hold_done, tail=m.tail + m.move)
         movements = jax.tree.map(lambda *x: jnp.stack(x), *movements)
+        return self._advance(params, state, zone_powers, movements)
+
+    def step_measured(self, params: LineParams, state: LineState, zone_powers, displacement, mode):
+        """One control period with the movement measured instead of simulated: the line moved the bars by
+        ``displacement`` (m, at constant speed over the period) in mode ``mode``; the movement manager
+        (automatic warm hold, hold pattern) is not used.  What a soft sensor beside a real line runs: the
+        line reports where the bar is, the twin supplies the temperatures.  Zone powers are sanitised as
+        in :meth:`step`."""
+        n = self.config.n_substeps
+        dt = params.control_period / n
+        move = jnp.asarray(displacement, state.tail.dtype) / n
+        k = jnp.arange(n, dtype=state.tail.dtype)
+        mode = jnp.asarray(mode, jnp.int32)
+        mode_time0 = jnp.where(mode != state.mode, 0.0, state.mode_time)
+        movements = Movement(
+            mode=jnp.broadcast_to(mode, (n,)),
+            mode_time=mode_time0 + dt * k,
+            hold_done=jnp.broadcast_to(state.hold_done | (mode == WARM_HOLD), (n,)),
+            tail=state.tail + (k * move)[:, None],
+            move=jnp.broadcast_to(move, (n,)),
+        )
+        return self._advance(params, state, zone_powers, movements)
+
+    def _advance(self, params: LineParams, state: LineState, zone_powers, movements: Movement):
+        """The heat balance of one control period for given per-sub-step movements (leading axis: sub-step)."""
+        applied, fault = sanitize_zone_powers(zone_powers, params.zone_max_power)
+        dt = params.control_period / self.config.n_substeps
+        # The coil amounts of all sub-steps at once, then the heat balance sub-step by sub-step
+        # (unrolled: the counts are static).
         power, power_above, inside = self._coil_amounts(params, applied, movements)
         for k in range(self.config.n_substeps):
             m = Movement(*(x[k] for x in movements))
