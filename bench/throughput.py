@@ -235,6 +235,20 @@ def write_results(results: dict, path: Path) -> None:
                   f"Equal work: on a fixed random schedule the numpy environment and the twin agree to "
                   f"{a['max_exit_difference_k']:.3f} K in exit temperature and {a['max_reward_difference']:.4f} in "
                   f"reward per step ({a['pieces_compared']} pieces, float64 against float32).", ""]
+    estimator = path.with_name("estimator.json")
+    if estimator.is_file():
+        e = json.loads(estimator.read_text())
+        lines += [f"## The estimator (`python bench/estimator.py`, one run, {e['machine']['cpu']}, "
+                  f"{e['machine']['date']})", "",
+                  "One update of the ensemble filter for one bar (predict over a control period, correct by its "
+                  "readings), jitted on the host as the edge controller runs it:", "",
+                  "| members | readings | update median (ms) | p95 (ms) |", "| --- | --- | --- | --- |"]
+        lines += [f"| {u['n_members']} | {u['n_readings']} | {u['update_ms_median']:.2f} | {u['update_ms_p95']:.2f} |"
+                  for u in e["update"]]
+        lines += ["", "| env step, observation | envs | env steps/s |", "| --- | --- | --- |"]
+        lines += [f"| {r['observation']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in e["env"]]
+        lines += ["", f"Training on the estimate (32 members, faulty pyrometers) runs the env at "
+                  f"{e['env_estimated_vs_full']:.3f} x the speed of the full observation.", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]

@@ -99,7 +99,6 @@ SCENARIOS = {
 SCENARIOS["wide"] = SCENARIOS["train"].replace(
     efficiency_scale=jnp.asarray((0.92, 1.04), jnp.float32), diameter_scale=jnp.asarray((0.985, 1.03), jnp.float32),
     emissivity=jnp.asarray((0.65, 0.9), jnp.float32))
-SENSOR_FAULTS["wide"] = SENSOR_FAULTS["train"]
 # A plant that is not the controller's twin (the experiment layer puts the test plant's physics,
 # jaxforge/data/lines/mismatched.toml, under it): the training ranges of the bar and the line around it.
 SCENARIOS["mismatch"] = SCENARIOS["train"]
@@ -115,6 +114,7 @@ SENSOR_FAULTS = {
     "nominal": {},
     "mismatch": dict(noise=3.0, zone_bias=5.0, dropout=0.01),
 }
+SENSOR_FAULTS["wide"] = SENSOR_FAULTS["train"]
 
 
 def sample(key, scenario: Scenario) -> dict:
