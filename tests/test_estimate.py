@@ -222,3 +222,30 @@ def test_bad_estimator_settings_fail_naming_the_field():
 def test_measurement_from_host_values():
     m = measurement([1000.0] * N_PYRO, [True] * N_PYRO, LINE.recipe_power, 1.5, 0)
     assert m.pyrometer.dtype == jnp.float32 and m.mode.dtype == jnp.int32
+
+
+def test_the_estimated_observation_runs_the_filter_in_every_episode():
+    """The env with faulty pyrometers and the estimator in the loop: observations of the full layout, built
+    from the estimate, finite through dropouts; the estimate close to the truth at the end of zone 2."""
+    from jaxforge.env import EnvConfig, HeatingEnv, wrap
+
+    env = wrap(HeatingEnv(EnvConfig(line=line_config(LINE, n_segments=20), observation="estimated",
+                                    sensors="faulty", estimator_members=16)))
+    full = HeatingEnv(EnvConfig(line=line_config(LINE, n_segments=20)))
+    assert env.observation_size() == full.observation_size()
+    params = env.default_params("train", pyrometer_faults=dict(dropout=0.2))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
+
+    def body(carry, k):
+        obs, state = carry
+        obs, state, r, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, None, None))(
+            jax.random.split(k, 2), state, jnp.zeros(3), params)
+        return (obs, state), (obs, info["estimate_error_upstream"], info["pyrometers_rejected"])
+
+    _, (obs, err, rejected) = jax.jit(lambda c, ks: jax.lax.scan(body, c, ks))(
+        (obs, state), jax.random.split(jax.random.PRNGKey(1), 130))  # the heads pass the end of zone 2
+    obs, err = np.asarray(obs), np.asarray(err)
+    assert np.all(np.isfinite(obs))
+    assert np.isfinite(err).sum() > 20 and np.sqrt(np.nanmean(err**2)) < 8.0
+    assert int(np.asarray(rejected).sum()) > 0  # the dropouts were seen and screened

@@ -336,7 +336,7 @@ class HeatingEnv:
         return Box.uniform(-1.0, 1.0, (self.num_actions,))
 
     def observation_size(self) -> int:
-        n = self.config.line.n_segments if self.config.observation == "full" else 2 * self.config.plant.n_pyrometers
+        n = 2 * self.config.plant.n_pyrometers if self.config.observation == "pyrometer" else self.config.line.n_segments
         return n + 5
 
     def observation_space(self, params: EnvParams | None = None) -> Box:
