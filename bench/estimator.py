@@ -37,10 +37,10 @@ def bench_update(n_members: int, calls: int) -> dict:
     lp = line_params(line, cfg)
     est = Estimator(EstimatorConfig(line=cfg, n_members=n_members))
     params = estimator_params(lp)
-    # A bar half-way through, under zones 2-4: readings from the twin itself plus noise.
+    # A bar under zones 3-4 (a pyrometer every 0.55 m): readings from the twin itself plus noise.
     s = twin.initial_state(lp, temperature_c=20.0, head_position=0.0)
     recipe = jnp.asarray(line.recipe_power, jnp.float32)
-    for _ in range(90):
+    for _ in range(120):
         s, rec = twin.step(lp, s, recipe)
     temps = twin.temperature(lp, s)[0]
     true, present, _ = twin.pyrometer_view(lp, s.tail[0], temps, s.sheared[0])

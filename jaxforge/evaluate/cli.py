@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 
 def build_parser():
@@ -54,9 +55,11 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if as_json else print
-    stack = lambda tree: jax.tree.map(lambda x: x[None], tree)  # noqa: E731  (one seed)
-    result = evaluate_run(exp.replace(run={"num_seeds": 1}), artifact.policy, stack(artifact.params),
-                          stack(artifact.obs_norm), run_dir, eval_cfg, log=log, out_dir=out or run_dir)
+    # Every training seed of the run (drl, drl_seed1, ...), on the same evaluation episodes.
+    seeds = [artifact] + [load_policy(run_dir, seed=s) for s in range(1, exp.run.num_seeds)]
+    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    result = evaluate_run(exp, artifact.policy, stack([a.params for a in seeds]),
+                          stack([a.obs_norm for a in seeds]), run_dir, eval_cfg, log=log, out_dir=out or run_dir)
     if as_json:
         print(json.dumps(result, indent=2))
     else:
