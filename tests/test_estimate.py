@@ -1,5 +1,7 @@
 """The estimator (jaxforge.estimate) and the faulty pyrometers it reads (jaxforge.twin.pyrometers)."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -249,3 +251,21 @@ def test_the_estimated_observation_runs_the_filter_in_every_episode():
     assert np.all(np.isfinite(obs))
     assert np.isfinite(err).sum() > 20 and np.sqrt(np.nanmean(err**2)) < 8.0
     assert int(np.asarray(rejected).sum()) > 0  # the dropouts were seen and screened
+
+
+def test_the_mismatch_scenario_runs_the_test_plant_under_the_controllers_twin():
+    from jaxforge.experiment import Experiment, build_env
+
+    env, params = build_env(Experiment(), "mismatch", observation="estimated")
+    nominal_env, nominal = build_env(Experiment(), "train")
+    assert env.config.line.axial_conduction and not env.config.model.axial_conduction
+    assert env.config.sensors == "faulty" and float(params.zone_bias) == 5.0
+    assert float(params.line.diameter) == pytest.approx(0.132) and float(params.estimator.line.diameter) == pytest.approx(0.13)
+    np.testing.assert_allclose(np.asarray(params.line.efficiency_above_curie),
+                               0.96 * np.asarray(nominal.line.efficiency_above_curie), rtol=1e-6)
+    # the policy's targets are the controller's twin's, not the plant's
+    np.testing.assert_array_equal(np.asarray(params.target_profile), np.asarray(nominal.target_profile))
+    # a line of another layout needs its own test plant
+    with pytest.raises(ValueError, match="needs a test plant"):
+        four_zones = Path(__file__).parent / "data" / "lines" / "four_zones.toml"
+        build_env(Experiment().replace(line=dict(file=str(four_zones))), "mismatch")

@@ -129,6 +129,8 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
         test_plant_of(exp) if scenario in TEST_PLANT_SCENARIOS else None)
     if test_plant is not None:
         _check_layout(test_plant, resolve_line(exp.line.file))
+    if scenario in TEST_PLANT_SCENARIOS and sensors is None:
+        sensors = "faulty"  # the scenario is a real line's: the recipe, PID and pyrometer policies read faulty sensors
     cfg, line_overrides, overrides = env_config(exp, observation, test_plant, sensors)
     env = wrap(HeatingEnv(cfg))
     lp = line_params(cfg.plant, cfg.line, **line_overrides)
