@@ -251,3 +251,14 @@ def test_a_control_cycle_compiles_nothing(tiny_run, count_compiles):
             powers, _ = model.setpoints(m(cycle, bar, tail, reading), (mean, on_line, status == 0))
             assert np.all(np.isfinite(mean)) and np.all(np.isfinite(powers))
     assert seen.compiled == [], seen.compiled
+
+
+def test_serve_twin_refuses_bad_sensor_settings_naming_them(capsys):
+    from jaxforge.deploy.cli import main
+
+    assert main(["serve-twin", "--pyrometer-dropout", "1.5"]) == 2
+    assert "PyrometerFaults.dropout must be in [0, 1]" in capsys.readouterr().err
+    from pathlib import Path
+
+    assert main(["serve-twin", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
+    assert "must have the layout of the line" in capsys.readouterr().err
