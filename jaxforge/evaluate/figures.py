@@ -64,7 +64,8 @@ def plot_exit_per_piece(records: dict, out_png: Path, title: str = "", spec=SPEC
     names = list(records)
     cols = min(3, len(names))
     rows = int(np.ceil(len(names) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), sharey=True, squeeze=False,
+    # At least 7.5 in wide: the title (the windows) must fit above a single panel too.
+    fig, axes = plt.subplots(rows, cols, figsize=(max(4.6 * cols, 7.5), 3.4 * rows), sharey=True, squeeze=False,
                              layout="constrained")
     lo = spec.required_low - 25
     hi = spec.required_high + 25
@@ -90,7 +91,8 @@ def plot_exit_per_piece(records: dict, out_png: Path, title: str = "", spec=SPEC
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=8, loc="lower left")
-    fig.suptitle(title or "Exit temperature per piece (red: required 1010-1090 C, blue: desired 1060-1080 C)")
+    fig.suptitle(title or (f"Exit temperature per piece (red: required {spec.required_low:.0f}-{spec.required_high:.0f} C, "
+                           f"blue: desired {spec.desired_low:.0f}-{spec.desired_high:.0f} C)"), fontsize=11)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return out_png
