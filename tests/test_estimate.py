@@ -269,3 +269,30 @@ def test_the_mismatch_scenario_runs_the_test_plant_under_the_controllers_twin():
     with pytest.raises(ValueError, match="needs a test plant"):
         four_zones = Path(__file__).parent / "data" / "lines" / "four_zones.toml"
         build_env(Experiment().replace(line=dict(file=str(four_zones))), "mismatch")
+
+
+def test_blind_updates_and_a_nan_position_do_not_break_the_filter(running_filter):
+    """Cycles predicted without readings do not count as repeated readings (no false 'stuck'), and a NaN
+    tail position is taken as no movement instead of poisoning the ensemble."""
+    est, params, update, e, m, _ = running_filter
+    for k in range(3):
+        e = update(e, m._replace(present=jnp.zeros_like(m.present), tail=m.tail + 0.2 * k))
+        e = update(e, m._replace(tail=m.tail + 0.2 * k + 0.1))
+    assert not np.any(np.asarray(e.status) == STUCK)
+    e = update(e, m._replace(tail=jnp.float32(jnp.nan)))
+    e = update(e, m._replace(tail=m.tail + 0.8))
+    mean, std = est.temperature(params, e)
+    assert np.all(np.isfinite(np.asarray(mean))) and np.all(np.isfinite(np.asarray(std)))
+
+
+def test_the_gradient_optimum_and_finetuning_step_an_env_with_faulty_sensors():
+    """They step the env with real keys (the faulty pyrometers draw their noise from the step's key)."""
+    from jaxforge.env import EnvConfig, HeatingEnv, wrap
+    from jaxforge.evaluate.optimum import OptimumConfig, episode_loss
+
+    env = wrap(HeatingEnv(EnvConfig(line=line_config(LINE, n_segments=10), observation="pyrometer",
+                                    sensors="faulty")))
+    params = env.default_params("train")
+    loss = episode_loss(env, params, OptimumConfig())
+    out = jax.eval_shape(loss, jnp.zeros((5, 3)), jax.random.PRNGKey(0))
+    assert out.shape == ()

@@ -108,7 +108,7 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
             obs, state, sums, _ = carry
             mean, _, _ = network.apply(params, normalize(obs_norm, obs[None]))
             action = mean[0] + std * jax.random.normal(k, std.shape)
-            obs, state, _, _, _, info = env.step_env(None, state, action, env_params)
+            obs, state, _, _, _, info = env.step_env(jax.random.fold_in(k, 1), state, action, env_params)
             sums = tuple(s + info[t] for s, t in zip(sums, OBJECTIVE_TERMS))
             # The episode figures so far (EpisodeMetrics wrapper): the last step's are the episode's.
             counts = (info["episode"]["desired"], info["episode"]["overheated"])

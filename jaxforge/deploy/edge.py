@@ -45,12 +45,13 @@ from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, MEASUREM
                                    SOFT_SENSOR, SetupError, setpoint_names)
 from jaxforge.env import hot_zones
 from jaxforge.env.wrappers import controlled_zone_bounds
-from jaxforge.estimate import STATUS_NAMES, USED, measurement
+from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.experiment import load_policy
 
 log = logging.getLogger("jaxforge.deploy.edge")
 
 MODE_CODES = {"normal": 0, "warm hold": 1, "stopped": 2}  # the twin's NORMAL, WARM_HOLD, STOPPED
+MAX_BLIND_CYCLES = 12  # missed cycles the estimator predicts through without readings (1 min of line time)
 
 
 def log_fields(plant, shadow: bool = False) -> tuple:
@@ -186,6 +187,9 @@ class LineObserver:
         else:
             missed = max(0, cycle - self._cycle - 1)
             last_tail = float(self.state.tail)
+            if missed > MAX_BLIND_CYCLES:  # a long outage: start again from the recipe trajectory
+                self.state = self._init(self.params, self._key, tail, self._nominal(tail))
+                missed = 0
             for k in range(missed):  # no readings for the cycles not seen: predict only
                 t_k = np.float32(last_tail + (tail - last_tail) * (k + 1) / (missed + 1))
                 blind = measurement(reading, np.zeros_like(present), power, t_k, mode)
@@ -324,6 +328,23 @@ class EdgeController:
             raise SetupError(f"{self.endpoint} has no node(s) {missing} under {OBJECT}{hint}")
         return nodes
 
+    async def _write_status(self, client, status_nodes: dict, rejected: str, flags):
+        """The controller's status beside the setpoints, by node name, in a call of its own: a status node
+        that refuses the write costs a logged warning, never the setpoints."""
+        values = {"ControllerStatus": f"rejected: {rejected}" if rejected else "ok"}
+        if flags is not None:  # without the estimator there are no flags to report
+            values["PyrometerFlags"] = [int(f) for f in flags]
+        names = [n for n in values if n in status_nodes]
+        try:
+            await client.write_values([status_nodes[n] for n in names], [values[n] for n in names])
+        except (ConnectionError, OSError, asyncio.TimeoutError):
+            raise
+        except Exception as err:  # noqa: BLE001 - a refused status write is not a lost connection
+            if not getattr(self, "_status_warned", False):
+                self._event(f"status nodes {names} refused the write ({type(err).__name__}: {err}); setpoints "
+                            f"are written as usual")
+                self._status_warned = True
+
     async def _session(self, bars: int | None):
         from asyncua import Client
 
@@ -337,7 +358,7 @@ class EdgeController:
             read_names = MEASUREMENTS + (SOFT_SENSOR if self.soft_sensor else ())
             if self.shadow:
                 read_names += self.setpoint_names  # the line's own setpoints, logged beside ours
-            status_nodes = [nodes[n] for n in CONTROLLER_STATUS if n in nodes]
+            status_nodes = {n: nodes[n] for n in CONTROLLER_STATUS if n in nodes}
             period = float(await nodes["ControlPeriod"].read_value()) / float(await nodes["Speedup"].read_value())
             queue: asyncio.Queue = asyncio.Queue()
             sub = await client.create_subscription(max(1.0, 200.0 * period), _CycleHandler(queue))
@@ -374,7 +395,9 @@ class EdgeController:
                 estimate, std_max, rejected, flags = None, None, "", None
                 if self.observer is not None:
                     mean, std, on_line, flags = self.observer.observe(m)
-                    estimate = (mean, on_line, flags == USED)
+                    # The shield also trusts a reading the gate called an outlier (a hot bar is hot), not an
+                    # invalid or stuck one.
+                    estimate = (mean, on_line, (flags == USED) | (flags == OUTLIER))
                     std_max = float(np.max(np.where(on_line, std, 0.0)))
                     rejected = self.observer.rejected_text()
                     self.rejected_readings += int(np.sum(flags > 1))
@@ -387,13 +410,10 @@ class EdgeController:
                     status = "shadow"
                 else:
                     line_powers = None
-                    values = [float(p) for p in powers]
-                    extra = []
-                    if status_nodes:
-                        extra = [f"rejected: {rejected}" if rejected else "ok",
-                                 [int(f) for f in (flags if flags is not None else np.zeros(self.plant.n_pyrometers))]]
-                    await client.write_values(write_nodes + status_nodes, values + extra[:len(status_nodes)])
+                    await client.write_values(write_nodes, [float(p) for p in powers])
                     status = "ok"
+                    if status_nodes:
+                        await self._write_status(client, status_nodes, rejected, flags)
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,

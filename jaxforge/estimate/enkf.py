@@ -59,7 +59,7 @@ class EstimatorConfig:
     n_members: int = 32
     """Ensemble members (twins stepped in one vmap)."""
     localization_m: float = 0.6
-    """Half-width (m along the bar) over which one reading corrects the neighbouring segments."""
+    """Gaspari-Cohn half-width (m along the bar): one reading corrects the segments within twice this."""
 
     def __post_init__(self):
         if self.line.n_bars != 1:
@@ -214,7 +214,9 @@ class Estimator:
     # ---------------------------------------------------------------------------------- step
     def update(self, params: EstimatorParams, state: EstimatorState, m: Measurement) -> EstimatorState:
         """One control period: predict every member over it with the measured powers and movement, then
-        correct by this period's pyrometer readings."""
+        correct by this period's pyrometer readings.  A non-finite tail position counts as no movement."""
+        tail = jnp.asarray(m.tail, jnp.float32)
+        m = m._replace(tail=jnp.where(jnp.isfinite(tail), tail, state.tail))
         screened = self.screen(params, state, m)
         return _strict(self.correct(params, self.predict(params, state, m), m, screened))
 
@@ -310,7 +312,7 @@ class Estimator:
         return state.replace(
             bar=bar, gain=jnp.clip(x[:, n_seg:n_seg + n_zones], *GAIN_RANGE),
             loss=jnp.clip(x[:, n_seg + n_zones], *LOSS_RANGE), bias=x[:, n_seg + n_zones + 1:],
-            last_reading=jnp.where(jnp.isfinite(m.pyrometer), jnp.asarray(m.pyrometer, jnp.float32),
+            last_reading=jnp.where(jnp.isfinite(m.pyrometer) & m.present, jnp.asarray(m.pyrometer, jnp.float32),
                                    state.last_reading),
             repeats=repeats, status=status,
             rejected=state.rejected + ((status == INVALID) | (status == STUCK) | (status == OUTLIER)),

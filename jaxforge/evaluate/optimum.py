@@ -48,16 +48,18 @@ def episode_loss(env, env_params, cfg: OptimumConfig):
     objective (:func:`~jaxforge.env.episode_objective`) summed over the episode's steps."""
 
     def loss(actions, key):
-        k_reset, _ = jax.random.split(key)
+        k_reset, k_run = jax.random.split(key)
         _, state = env.reset(k_reset, env_params)
 
-        def body(carry, a):
+        def body(carry, xs):
             s, sums = carry
-            _, s, _, _, _, info = env.step_env(None, s, a, env_params)
-            return (s, tuple(t + info[k] for t, k in zip(sums, OBJECTIVE_TERMS))), None
+            a, k = xs  # k: the faulty pyrometers' noise, where the env has them
+            _, s, _, _, _, info = env.step_env(k, s, a, env_params)
+            return (s, tuple(t + info[k_] for t, k_ in zip(sums, OBJECTIVE_TERMS))), None
 
         zero = jnp.asarray(0.0, jnp.float32)
-        (_, sums), _ = jax.lax.scan(body, (state, (zero, zero, zero)), actions)
+        keys = jax.random.split(k_run, actions.shape[0])
+        (_, sums), _ = jax.lax.scan(body, (state, (zero, zero, zero)), (actions, keys))
         return episode_objective(*sums, overheat_weight=cfg.overheat_weight)
 
     return loss
