@@ -114,12 +114,7 @@ def _control(args) -> int:
     if args.line is not None:
         from jaxforge.twin import load_line
 
-        line = load_line(args.line)
-        trained = normal.plant
-        if (line.controlled_zones, line.n_pyrometers, line.n_zones) != (trained.controlled_zones,
-                                                                         trained.n_pyrometers, trained.n_zones):
-            raise ValueError(f"--line {args.line}: {line.summary()}, but {args.run_dir} was trained for "
-                             f"{trained.summary()}")
+        load_line(args.line).check_layout(normal.plant, "--line")  # the layout the run was trained for
     ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
                          stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor)
     try:

@@ -598,10 +598,7 @@ class HeatingEnv:
         mean, _ = self.estimator.temperature(params.estimator, est)
         cpz, first = self.config.line.coils_per_zone, self.config.controlled[0]
         x = lp.coil_end[max(first, 1) * cpz - 1]  # end of the zone before the first controlled one
-        dx = lp.bar_length / self.config.line.n_segments
-        i = jnp.floor((x - ls.tail[0]) / dx).astype(jnp.int32)
-        inside = (i >= 0) & (i < self.config.line.n_segments)
-        i = jnp.clip(i, 0, self.config.line.n_segments - 1)
+        i, inside = self.line.segment_at(lp, ls.tail[0], x)
         t_true = self.line.temperature(lp, ls)[0]
         err_up = jnp.where(inside & ~ls.sheared[0, i], mean[i] - t_true[i], jnp.nan)
         rejected = jnp.sum(est.rejected - state_old.sensing.estimator.rejected)

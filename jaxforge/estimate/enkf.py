@@ -266,7 +266,7 @@ class Estimator:
         reading = jnp.where(usable, jnp.asarray(m.pyrometer, jnp.float32), 0.0)
         dx = self.line.segment_length(lp)
         pos = lp.pyrometer_position
-        segment = jnp.clip(jnp.floor((pos - state.tail) / dx).astype(jnp.int32), 0, n_seg - 1)
+        segment, _ = self.line.segment_at(lp, state.tail, pos)
         # Localisation weights of each reading: segments by distance along the bar, the zone gains of the
         # zones upstream of the pyrometer, the loss scale always, the biases only the reading's own.
         seg_dist = (jnp.arange(n_seg)[None, :] - segment[:, None]) * dx

@@ -78,13 +78,6 @@ def test_plant_of(exp: Experiment) -> LineDescription:
     return resolve_test_plant("mismatched")
 
 
-def _check_layout(plant: LineDescription, line: LineDescription):
-    if (plant.n_zones, plant.coils_per_zone, plant.n_pyrometers, plant.controlled_zones) != (
-            line.n_zones, line.coils_per_zone, line.n_pyrometers, line.controlled_zones):
-        raise ValueError(f"plant {plant.source} must have the layout of the line {line.source} (zones, coils, "
-                         f"pyrometers, controlled zones): {plant.summary()} vs {line.summary()}")
-
-
 def sensors_for(observation: str, sensors: str = "auto") -> str:
     """"auto" sensors: faulty when the policy reads pyrometers ("pyrometer", "estimated")."""
     if sensors != "auto":
@@ -128,7 +121,7 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
     test_plant = resolve_test_plant(plant) if plant is not None else (
         test_plant_of(exp) if scenario in TEST_PLANT_SCENARIOS else None)
     if test_plant is not None:
-        _check_layout(test_plant, resolve_line(exp.line.file))
+        test_plant.check_layout(resolve_line(exp.line.file))
     if scenario in TEST_PLANT_SCENARIOS and sensors is None:
         sensors = "faulty"  # the scenario is a real line's: the recipe, PID and pyrometer policies read faulty sensors
     cfg, line_overrides, overrides = env_config(exp, observation, test_plant, sensors)

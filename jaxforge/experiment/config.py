@@ -84,10 +84,7 @@ class LineSection:
             plant = resolve_test_plant(self.test_plant)
         except LineFileError as err:
             raise ValueError(f"test_plant: {err}") from None
-        if (plant.n_zones, plant.coils_per_zone, plant.n_pyrometers, plant.controlled_zones) != (
-                line.n_zones, line.coils_per_zone, line.n_pyrometers, line.controlled_zones):
-            raise ValueError(f"test_plant {plant.source} must have the layout of the line {line.source} (zones, coils, "
-                             f"pyrometers, controlled zones): {plant.summary()} vs {line.summary()}")
+        plant.check_layout(line, "test_plant")
 
 
 @dataclasses.dataclass(frozen=True)

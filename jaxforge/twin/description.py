@@ -167,6 +167,17 @@ class LineDescription:
     def n_pyrometers(self) -> int:
         return len(self.pyrometer_positions_m) if self.pyrometer_positions_m is not None else self.n_coils
 
+    @property
+    def layout(self) -> tuple:
+        """What a policy and its controller depend on: zones, coils per zone, pyrometers, controlled zones."""
+        return (self.n_zones, self.coils_per_zone, self.n_pyrometers, self.controlled_zones)
+
+    def check_layout(self, line: "LineDescription", what: str = "plant") -> None:
+        """ValueError unless this line has the layout of ``line`` (a test plant under it, a line to drive)."""
+        if self.layout != line.layout:
+            raise ValueError(f"{what} {self.source} must have the layout of the line {line.source} (zones, coils, "
+                             f"pyrometers, controlled zones): {self.summary()} vs {line.summary()}")
+
     def zone_regions(self) -> tuple[np.ndarray, np.ndarray]:
         """(n_zones,) start of each zone's first coil and end of its last coil, m."""
         start, end = self.coil_positions()

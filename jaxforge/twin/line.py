@@ -149,13 +149,16 @@ class HeatingLine:
         """What each pyrometer looks at on one bar (tail ``tail`` m, segment ``temperature`` C and
         ``sheared`` flags, shapes (n_segments,)): the true surface temperature under it (ambient where no
         bar is), whether a bar is under it, and the segment index it sees (clipped into the bar)."""
-        n = self.config.n_segments
-        dx = self.segment_length(params)
-        i = jnp.floor((params.pyrometer_position - tail) / dx).astype(jnp.int32)
-        present = (i >= 0) & (i < n)
-        i = jnp.clip(i, 0, n - 1)
-        present = present & ~sheared[i]
+        i, on_bar = self.segment_at(params, tail, params.pyrometer_position)
+        present = on_bar & ~sheared[i]
         return jnp.where(present, temperature[i], params.ambient_temperature), present, i
+
+    def segment_at(self, params: LineParams, tail, position):
+        """The segment of a bar with its tail at ``tail`` that lies at ``position`` (m; clipped into the bar),
+        and whether the position is on the bar at all."""
+        n = self.config.n_segments
+        i = jnp.floor((position - tail) / self.segment_length(params)).astype(jnp.int32)
+        return jnp.clip(i, 0, n - 1), (i >= 0) & (i < n)
 
     def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0) -> LineState:
         """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.
