@@ -5,7 +5,8 @@ Every field of the experiment (:mod:`jaxforge.experiment`) is a flag.  Both phas
 by chunk, through one driver (:func:`run_phase`): between chunks the host checks that everything is
 finite, appends the CSV (and TensorBoard), reports progress and writes an atomic checkpoint.  A
 non-finite loss stops the run and keeps the last good checkpoint; Ctrl-C saves one; ``--resume``
-continues from it.
+continues from it.  ``--init-from RUN_DIR`` starts a new run from another run's trained policy
+(:func:`check_init_from`, :meth:`Trainer.initial_state`).
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ from jaxforge.agents.finetune import make_finetune
 from jaxforge.agents.ppo import initial_params, make_train, normalizer
 from jaxforge.devices import batch_mesh, mesh_size
 from jaxforge.experiment import Experiment, build_env, describe, experiment_from_args
+from jaxforge.experiment.artifact import load_policy_state, policy_templates
 from jaxforge.experiment.evaluation import evaluate_run
-from jaxforge.experiment.rundir import (CHECKPOINT, CsvLog, load_checkpoint, load_config, load_finetune,
-                                        save_checkpoint, save_config)
+from jaxforge.experiment.rundir import (CHECKPOINT, CONFIG, CsvLog, load_checkpoint, load_config, load_description,
+                                        load_finetune, save_checkpoint, save_config)
+from jaxforge.twin import resolve_line
 
 FINETUNE_CSV = "finetune.csv"
 #: Columns of progress.csv: the episode figures of the env (``<name>_100``) come after these.
@@ -41,6 +44,10 @@ class Trainer:
     def __init__(self, exp: Experiment):
         exp.validate()
         self.exp = exp
+        # The run whose policy starts this one (--init-from), checked before anything is built; a resumed run
+        # goes on from its own checkpoint and never reads it again.
+        self.init_from = check_init_from(exp) if exp.run.init_from and not exp.run.resume else None
+        self.init_meta = None
         self.env, self.env_params = build_env(exp)
         self.ppo = exp.ppo
         init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params)
@@ -56,6 +63,7 @@ class Trainer:
             return jax.tree.map(lambda *leaves: jnp.stack(leaves), *[params_one(k) for k in keys])
 
         self.init = lambda keys: init_fn(keys, params_fn(keys))
+        self.init_with = init_fn  # init_with(keys, stacked params): a fresh state around given parameters
         self.chunk = jax.jit(jax.vmap(chunk))
         self.finetune_cfg = exp.finetune_resolved()
         ft_init, ft_chunk = make_finetune(self.finetune_cfg, self.env, self.env_params, self.network,
@@ -88,7 +96,25 @@ class Trainer:
         return state.replace(env_state=jax.device_put(state.env_state, by_env), obs=jax.device_put(state.obs, by_env))
 
     def initial_state(self):
-        return self.place(self.init(self.seed_keys()))
+        """The state before the first update.  With ``--init-from``: every seed starts from the source run's
+        policy (:meth:`source_policy`), network parameters and observation normaliser; the optimiser state
+        (a new learning-rate schedule), the counters and the episode statistics are fresh, and each seed keeps
+        its own environments and rollout keys."""
+        keys = self.seed_keys()
+        if self.init_from is None:
+            return self.place(self.init(keys))
+        params, obs_norm, self.init_meta = self.source_policy()
+        n = self.exp.run.num_seeds
+        stack = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)  # noqa: E731
+        return self.place(self.init_with(keys, stack(params)).replace(obs_norm=stack(obs_norm)))
+
+    def source_policy(self):
+        """The ``--init-from`` run's policy as deployed: seed 0's network parameters and observation
+        normaliser (what :func:`jaxforge.experiment.load_policy` gives the controller), and its checkpoint's
+        meta."""
+        t_params, t_norm = policy_templates(self.exp, self.env)
+        return load_policy_state(self.init_from, t_params, t_norm, seed=0,
+                                 against="this run's network and observation (init_from, --init-from)")
 
     def replicate(self, tree):
         """``tree`` replicated over the mesh (unchanged with one device): parameters, statistics."""
@@ -265,6 +291,67 @@ class FinetunePhase(Phase):
                                                        "finetune_steps": int(state.step[0])}, finetune=state)
 
 
+# ------------------------------------------------------------------------------------ --init-from
+#: The network a policy carried over by ``--init-from`` must keep (besides the observation): (field, flag) of ppo.
+NETWORK_FIELDS = (("hidden", "--hidden"), ("activation", "--activation"), ("normalize_obs", "--normalize-obs"))
+INIT_FROM_ALLOWED = ("Allowed: another line file of the same layout (zones, coils per zone, pyrometers, controlled "
+                     "zones: a calibrated or refitted twin of the same line), another mode, scenario, reward, PPO "
+                     "settings, seeds; the observation (--observation, and --segments for a segment observation) "
+                     "and the network (--hidden, --activation, --normalize-obs) must be the source run's")
+
+
+def _layout(desc: dict, line_file) -> dict:
+    """The line layout a policy depends on, from a run's env description (and the coils per zone from its line
+    file, when it can still be read): zones, pyrometers, controlled zones (1-based)."""
+    zones = list(desc["zones"])
+    out = {"zones": len(zones), "pyrometers": desc.get("n_pyrometers"),
+           "controlled zones": tuple(zones.index(z) + 1 for z in desc["controlled_zones"])}
+    try:
+        out["coils per zone"] = resolve_line(line_file).coils_per_zone
+    except (ValueError, OSError):  # LineFileError is a ValueError: a line file that moved or changed
+        pass
+    return out
+
+
+def check_init_from(exp: Experiment) -> Path:
+    """The run directory of ``exp.run.init_from``, checked before anything is compiled (from its config.json):
+    it holds a trained run, and its policy fits ``exp`` (line layout, observation kind and size, action size,
+    network).  ValueError naming init_from (--init-from) and what differs otherwise."""
+    src = Path(exp.run.init_from)
+    what = f"init_from (--init-from {src})"
+    if not src.is_dir():
+        raise ValueError(f"{what}: no such run directory")
+    if not ((src / CHECKPOINT).is_file() and (src / CONFIG).is_file()):
+        raise ValueError(f"{what}: {src} holds no trained run ({CONFIG} and {CHECKPOINT}, written by train.py)")
+    try:
+        source = load_config(src)
+        src_desc = load_description(src) or describe(source)
+    except ValueError as err:
+        raise ValueError(f"{what}: {err}") from None
+    desc = describe(exp)
+    diffs = []
+    a, b = _layout(src_desc, source.line.file), _layout(desc, exp.line.file)
+    layout = [f"{k} {a[k]} vs {b[k]}" for k in a if k in b and None not in (a[k], b[k]) and a[k] != b[k]]
+    if layout:
+        diffs.append(f"line layout ({src_desc.get('line_file')} vs {desc['line_file']}): " + ", ".join(layout))
+    if src_desc["observation"] != desc["observation"]:
+        diffs.append(f"observation {src_desc['observation']!r} vs {desc['observation']!r} (--observation)")
+    if src_desc["num_actions"] != desc["num_actions"]:
+        diffs.append(f"action size {src_desc['num_actions']} vs {desc['num_actions']} (one per controlled zone)")
+    if src_desc["observation_size"] != desc["observation_size"]:
+        seg = src_desc.get("n_segments"), desc["n_segments"]
+        hint = f" (--segments {seg[0]} vs {seg[1]})" if seg[0] != seg[1] and desc["observation"] != "pyrometer" else ""
+        diffs.append(f"observation size {src_desc['observation_size']} vs {desc['observation_size']}{hint}")
+    for field, flag in NETWORK_FIELDS:
+        mine, theirs = getattr(exp.ppo, field), getattr(source.ppo, field)
+        if mine != theirs:
+            diffs.append(f"{field} {theirs!r} vs {mine!r} ({flag})")
+    if diffs:
+        raise ValueError(f"{what}: the source run's policy does not fit this run (source vs this run): "
+                         + "; ".join(diffs) + f". {INIT_FROM_ALLOWED}")
+    return src
+
+
 # -------------------------------------------------------------------------------------------- main
 def _resumed(exp: Experiment, run_dir: Path) -> Experiment:
     """The saved run's experiment, going on for as long as the new one asks (PPO and fine-tuning steps)."""
@@ -279,6 +366,10 @@ def _resumed(exp: Experiment, run_dir: Path) -> Experiment:
 def train(exp: Experiment, out=sys.stderr) -> Path:
     exp.validate()
     run_dir = exp.run_dir
+    if exp.run.init_from and exp.run.resume:
+        raise ValueError(f"init_from (--init-from {exp.run.init_from}) and --resume exclude each other: --resume "
+                         "goes on from the run's own checkpoint, --init-from starts a new run (--name) from another "
+                         "run's policy")
     if exp.run.resume:
         exp = _resumed(exp, run_dir)
     elif (run_dir / CHECKPOINT).exists():
@@ -298,6 +389,13 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
                              "start a new run")
         print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps"
               + (f", {int(ft_state.step[0])} fine-tuning steps" if ft_state is not None else ""), file=out)
+    elif trainer.init_from is not None:
+        meta = trainer.init_meta or {}
+        done = f"{meta['env_steps']:,} env steps" if "env_steps" in meta else "its checkpoint"
+        if meta.get("finetune_steps"):
+            done += f" and {meta['finetune_steps']} fine-tuning steps"
+        print(f"every seed starts from the policy of {trainer.init_from} (its seed 0, after {done}); "
+              f"optimiser and env steps fresh, on {describe(exp)['line_file']}", file=out)
     save_config(run_dir, exp, describe(exp))
 
     writers = tensorboard_writers(run_dir, exp.run.num_seeds) if exp.run.tensorboard else []

@@ -1,9 +1,12 @@
-"""The trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures, fine-tuning."""
+"""The trainer: GAE with truncation, config errors, learning, checkpoints, resume, failures, fine-tuning,
+--init-from."""
 
 import csv
 import dataclasses
+import io
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -324,3 +327,95 @@ def test_finetuning_config_errors_name_the_field(tmp_path):
             tiny(tmp_path, **kw).validate()
     assert training.main(["--finetune-episodes", "0"]) == 2
     assert experiment_from_args(["--preset", "paper", "--mode", "warm-hold"]).finetune_resolved().steps == 0
+
+
+# ----------------------------------------------------------------------------------- --init-from
+@pytest.fixture(scope="module")
+def source_run(tmp_path_factory):
+    """A tiny trained run of three seeds on the default line: the policy that --init-from carries over (the
+    configuration of test_seeds_are_vmapped_in_one_call, whose compilation the suite's cache then shares)."""
+    return train(tiny(tmp_path_factory.mktemp("source"), name="source", num_seeds=3))
+
+
+def _fitted_line(tmp_path):
+    """The default line with another emissivity: the same layout, other physics (a "calibrated twin")."""
+    from jaxforge.twin import DEFAULT_LINE_FILE
+
+    text = DEFAULT_LINE_FILE.read_text()
+    assert "emissivity = 0.8 " in text
+    path = tmp_path / "fitted.toml"
+    path.write_text(text.replace("emissivity = 0.8 ", "emissivity = 0.75 ", 1))
+    return path
+
+
+def test_init_from_starts_every_seed_from_the_source_policy_then_trains_on_the_new_line(tmp_path, source_run):
+    from jaxforge.experiment.rundir import load_config, read_checkpoint
+
+    saved = read_checkpoint(source_run)["state"]  # the source's arrays as written, seeds stacked
+    src_params = jax.tree.leaves(saved["params"])  # nested dicts on both sides: the same leaf order
+    assert not np.allclose(src_params[-1][0], src_params[-1][1])  # its seeds differ: seed 0 is the one taken
+    cfg = tiny(tmp_path, name="adapted", num_seeds=2, seed=7, line=str(_fitted_line(tmp_path)),
+               init_from=str(source_run))
+    start = jax.device_get(Trainer(cfg).initial_state())  # the state before the first update
+    for seed in range(2):
+        for new, old in zip(jax.tree.leaves(start.params), src_params, strict=True):
+            np.testing.assert_array_equal(new[seed], old[0])
+        for name in ("mean", "var", "count"):  # the source's normaliser statistics
+            np.testing.assert_array_equal(getattr(start.obs_norm, name)[seed], saved["obs_norm"][name][0])
+    assert float(start.obs_norm.count[0]) == float(saved["obs_norm"]["count"][0]) > 16 * 8 * 4
+    # Fresh optimiser and counters, each seed its own rollout keys.
+    assert int(start.env_steps[0]) == 0 == int(start.update[0]) and not np.array_equal(start.rng[0], start.rng[1])
+    assert all(not np.any(x) for x in jax.tree.leaves(start.opt_state))  # Adam's moments and step count at 0
+
+    log = io.StringIO()
+    run_dir = train(cfg, out=log)
+    assert f"every seed starts from the policy of {source_run} (its seed 0, after 512 env steps)" in log.getvalue()
+    assert load_config(run_dir).run.init_from == str(source_run) and load_config(run_dir).line.file == cfg.line.file
+    end, _, meta = load_checkpoint(run_dir, start)
+    assert meta["env_steps"] == int(end.env_steps[0]) == 16 * 8 * 4  # counted from 0
+    for seed in range(2):  # trained on: parameters and statistics moved away from the source's
+        assert not all(np.allclose(new[seed], old[0]) for new, old in zip(jax.tree.leaves(end.params), src_params))
+        assert float(end.obs_norm.count[seed]) > float(start.obs_norm.count[seed])
+        assert not np.allclose(end.obs_norm.mean[seed], start.obs_norm.mean[seed])
+    assert not np.allclose(jax.tree.leaves(end.params)[-1][0], jax.tree.leaves(end.params)[-1][1])  # own rollouts
+
+
+def test_init_from_refuses_another_layout_observation_or_network_before_compiling(tmp_path, source_run,
+                                                                                  count_compiles):
+    four = str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")
+    cases = ((dict(line=four), ["line layout", "zones 5 vs 4", "controlled zones (3, 4, 5) vs (3, 4)",
+                                "action size 3 vs 2"]),
+             (dict(hidden=(32,)), ["hidden (16,) vs (32,) (--hidden)"]),
+             (dict(activation="relu"), ["activation 'tanh' vs 'relu' (--activation)"]),
+             (dict(observation="pyrometer"), ["observation 'full' vs 'pyrometer' (--observation)", "observation size"]),
+             (dict(segments=12), ["observation size 15 vs 17 (--segments 10 vs 12)"]))
+    with count_compiles() as seen:
+        for kw, expected in cases:
+            with pytest.raises(ValueError) as err:
+                train(tiny(tmp_path, name="adapted", init_from=str(source_run), **kw))
+            msg = str(err.value)
+            assert msg.startswith(f"init_from (--init-from {source_run})") and "Allowed: another line file" in msg
+            for text in expected:
+                assert text in msg, (kw, text, msg)
+        assert training.main(["--runs-dir", str(tmp_path), "--init-from", str(source_run), "--segments", "10",
+                              "--hidden", "32"]) == 2
+        # Allowed: another mode, line physics and PPO settings on the same layout, observation and network.
+        assert training.check_init_from(tiny(tmp_path, init_from=str(source_run), mode="warm-hold", lr=1e-4,
+                                             line=str(_fitted_line(tmp_path)))) == source_run
+    assert seen.compiled == [] and seen.traced == []
+    assert not (tmp_path / "adapted").exists()
+
+
+def test_init_from_a_missing_run_or_with_resume_is_refused(tmp_path, count_compiles, capsys):
+    (tmp_path / "empty").mkdir()
+    with count_compiles() as seen:
+        with pytest.raises(ValueError, match=r"--init-from .*nope\): no such run directory"):
+            train(tiny(tmp_path, init_from=str(tmp_path / "nope")))
+        with pytest.raises(ValueError, match=r"--init-from .*empty\): .* holds no trained run"):
+            train(tiny(tmp_path, init_from=str(tmp_path / "empty")))
+        with pytest.raises(ValueError, match="--resume"):
+            train(tiny(tmp_path, init_from=str(tmp_path / "empty"), resume=True))
+        assert training.main(["--runs-dir", str(tmp_path), "--init-from", str(tmp_path / "nope")]) == 2
+    assert seen.compiled == [] and seen.traced == []
+    assert "no such run directory" in capsys.readouterr().err
+    assert Experiment().run.init_from == "" and experiment_from_args(["--init-from", "r"]).run.init_from == "r"

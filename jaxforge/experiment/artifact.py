@@ -48,13 +48,27 @@ def policy_templates(exp: Experiment, env) -> tuple[Any, ObsNormalizer]:
     return params, jax.eval_shape(lambda: ObsNormalizer.create(obs_size))
 
 
-def _restore(template, saved, what: str, run_dir):
+def _restore(template, saved, what: str, run_dir, against: str = "its config.json"):
     restored = serialization.from_state_dict(template, saved)
     want = jax.tree.map(lambda t: tuple(t.shape), template)
     got = jax.tree.map(lambda x: tuple(np.shape(x)), restored)
     if want != got:
-        raise ValueError(f"{run_dir}: the checkpoint's {what} does not fit its config.json ({got} vs {want})")
+        raise ValueError(f"{run_dir}: the checkpoint's {what} does not fit {against} ({got} vs {want})")
     return jax.tree.map(lambda x, t: jnp.asarray(x, t.dtype), restored, template)
+
+
+def load_policy_state(run_dir: str | Path, params_template, norm_template, seed: int = 0,
+                      against: str = "its config.json", payload: dict | None = None) -> tuple[Any, ObsNormalizer, dict]:
+    """Seed ``seed``'s network parameters and observation normaliser from a run's checkpoint (the seeds are
+    stacked there), restored into the one-seed templates, and the checkpoint's meta.  ValueError if a shape
+    does not fit (``against``: what the templates come from, for the message).  ``payload``: the checkpoint
+    already read (:func:`read_checkpoint`)."""
+    payload = read_checkpoint(run_dir) if payload is None else payload
+    state = payload["state"]
+    one = lambda tree: jax.tree.map(lambda x: np.asarray(x)[seed], tree)  # noqa: E731  (seeds are stacked)
+    params = _restore(params_template, one(state["params"]), "network parameters", run_dir, against)
+    obs_norm = _restore(norm_template, one(state["obs_norm"]), "observation normaliser", run_dir, against)
+    return params, obs_norm, payload.get("meta", {})
 
 
 def load_policy(run_dir: str | Path, seed: int = 0, scenario: str | None = None) -> PolicyArtifact:
@@ -66,9 +80,6 @@ def load_policy(run_dir: str | Path, seed: int = 0, scenario: str | None = None)
     payload = read_checkpoint(run_dir)
     env, env_params = build_env(exp, scenario)
     t_params, t_norm = policy_templates(exp, env)
-    state = payload["state"]
-    one = lambda tree: jax.tree.map(lambda x: np.asarray(x)[seed], tree)  # noqa: E731  (seeds are stacked)
-    params = _restore(t_params, one(state["params"]), "network parameters", run_dir)
-    obs_norm = _restore(t_norm, one(state["obs_norm"]), "observation normaliser", run_dir)
+    params, obs_norm, _ = load_policy_state(run_dir, t_params, t_norm, seed, payload=payload)
     policy = make_policy(make_network(exp.ppo, env.num_actions), exp.ppo.normalize_obs)
     return PolicyArtifact(run_dir.name, exp, env, env_params, params, obs_norm, policy, seed)

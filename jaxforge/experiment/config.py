@@ -38,6 +38,12 @@ class RunConfig:
     seed: int = _f(0, "random seed (training); evaluation uses seeds held out from it")
     num_seeds: int = _f(1, "independent runs vmapped over seeds in the same jitted call")
     resume: bool = _f(False, "continue the run in RUNS_DIR/NAME from its checkpoint")
+    init_from: str = _f("", "RUN_DIR of a trained run whose policy (network parameters and observation "
+                            "normaliser of its seed 0, the one the deployed controller uses) starts every seed of "
+                            "this new run, on this run's line file; the optimiser and the env steps start fresh. "
+                            "The lines must have the same layout (zones, coils, pyrometers, controlled zones), "
+                            "the runs the same observation and network; not with --resume (docs/training.md)",
+                       metavar="RUN_DIR")
     devices: int = _f(0, "local devices to shard the environments over (0: all; num_envs must divide evenly)")
     tensorboard: bool = _f(False, "also write TensorBoard event files to RUN_DIR/tensorboard/seed<N> "
                                   "(the CSV's scalars; needs the 'tensorboard' extra: tensorboardX)")
@@ -51,6 +57,8 @@ class RunConfig:
             low = 1 if name == "num_seeds" else 0
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+        if not isinstance(self.init_from, str):
+            raise ValueError(f"init_from must be a run directory (a path), got {self.init_from!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if self.tensorboard:

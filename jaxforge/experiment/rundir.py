@@ -37,6 +37,15 @@ def load_config(run_dir: Path) -> Experiment:
     return Experiment.from_json(data)
 
 
+def load_description(run_dir: Path) -> dict | None:
+    """What the run's env looked like when it was trained (config.json's ``env_description``: line, zones,
+    controlled zones, pyrometers, action and observation sizes), or None in a config.json without it."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise ValueError(f"RUN_DIR {run_dir} must hold {CONFIG} and {CHECKPOINT} (written by train.py)")
+    return json.loads(path.read_text()).get("env_description")
+
+
 def save_checkpoint(run_dir: Path, state, exp: Experiment, meta: dict, finetune=None) -> Path:
     """Write the train state (and the fine-tuning state, once it runs) atomically."""
     path = Path(run_dir) / CHECKPOINT
