@@ -13,6 +13,7 @@ LAYERS = {
     "jaxforge.twin": 1,
     "jaxforge.twin.plot": 1,
     "jaxforge.estimate": 2,  # the bar's state from the line's measurements, with the twin as the model
+    "jaxforge.calibrate": 2,  # the twin fitted to the line's logs (replay, fit, synthetic logs, report figure)
     "jaxforge.env": 3,
     "jaxforge.devices": 4,
     "jaxforge.agents": 4,
@@ -21,6 +22,7 @@ LAYERS = {
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,
     "jaxforge.training": 7, "jaxforge.search": 7, "jaxforge.gym": 7, "jaxforge.deploy": 7,
+    "jaxforge.calibrate.cli": 7, "jaxforge.calibrate.__main__": 7,
     "jaxforge.evaluate.cli": 7, "jaxforge.evaluate.table": 7, "jaxforge.evaluate.__main__": 7,
 }
 ROOT = Path(jaxforge.__file__).parent

@@ -442,6 +442,83 @@ def load_line(path: str | Path | None = None) -> LineDescription:
     return line_from_dict(data, str(path))
 
 
+#: ``LineParams`` fields a line file holds as one number, and the description attribute each comes from.
+_SCALAR_FIELDS = ("diameter", "density", "cp_scale", "emissivity", "liner_emissivity", "convection_coefficient",
+                  "convection_exponent", "efficiency_below_curie", "curie_temperature", "curie_width",
+                  "axial_conductivity")
+
+
+def with_param_values(line: LineDescription, values: dict, source: str | None = None) -> LineDescription:
+    """The line with some physical parameters replaced: ``values`` maps a ``LineParams`` field of
+    :data:`_SCALAR_FIELDS` to a number, or ``efficiency_above_curie`` to one number per zone.  Validated
+    like a line file (the result is re-read from its TOML)."""
+    changes, zones = {}, list(line.zones)
+    for name, value in values.items():
+        if name == "efficiency_above_curie":
+            value = np.broadcast_to(np.asarray(value, np.float64), (line.n_zones,))
+            zones = [dataclasses.replace(z, efficiency_above_curie=float(v)) for z, v in zip(zones, value)]
+        elif name in _SCALAR_FIELDS:
+            changes[name] = float(value)
+        else:
+            raise LineFileError(f"{line.source}: {name!r} is not a parameter a line file holds; allowed: "
+                                f"efficiency_above_curie, {', '.join(_SCALAR_FIELDS)}")
+    new = dataclasses.replace(line, zones=tuple(zones), **changes)
+    return line_from_dict(tomllib.loads(line_to_toml(new)), source or line.source)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def line_to_toml(line: LineDescription, comment: str = "") -> str:
+    """The line description as a line file (``load_line`` reads it back to an equal description);
+    ``comment``: lines put at the top as TOML comments (what produced the file)."""
+    spec = line.spec
+    tables = {
+        "line": {"length_m": line.line_length, "exit_gap_m": line.exit_gap, "speed_m_per_s": line.line_speed,
+                 "control_period_s": line.control_period, "ambient_temperature_c": line.ambient_temperature},
+        "bar": {"length_m": line.bar_length, "diameter_m": line.diameter, "density_kg_per_m3": line.density,
+                "cp_scale": line.cp_scale, "emissivity": line.emissivity, "gap_m": line.bar_gap},
+        "heat_transfer": {"liner_emissivity": line.liner_emissivity,
+                          "convection_coefficient": line.convection_coefficient,
+                          "convection_exponent": line.convection_exponent,
+                          "efficiency_below_curie": line.efficiency_below_curie,
+                          "curie_temperature_c": line.curie_temperature, "curie_width_c": line.curie_width,
+                          "axial_conductivity_w_per_m_k": line.axial_conductivity},
+    }
+    out = [f"# {c}" if c else "#" for c in comment.splitlines()]
+    out += [f"name = {_toml_value(line.name)}", f"description = {_toml_value(line.description)}", ""]
+    for name, table in tables.items():
+        out.append(f"[{name}]")
+        out += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        out.append("")
+    for z in line.zones:
+        out.append("[[zones]]")
+        out += [f"{k} = {_toml_value(v)}" for k, v in (
+            ("name", z.name), ("coils", z.coils), ("coil_length_m", z.coil_length), ("coil_gap_m", z.coil_gap),
+            ("gap_after_m", z.gap_after), ("max_power_mw", z.max_power / MW),
+            ("efficiency_above_curie", z.efficiency_above_curie), ("controlled", z.controlled),
+            ("production_power_mw", z.production_power / MW), ("hold_power_mw", z.hold_power / MW),
+            ("power_drift", z.power_drift))]
+        out.append("")
+    out.append("[pyrometers]")
+    out.append(f"positions_m = {_toml_value(list(line.pyrometer_positions_m))}" if line.pyrometer_positions_m
+               is not None else 'placement = "after_each_coil"')
+    out += ["", "[warm_hold]", f"speed_m_per_s = {_toml_value(line.hold_speed)}",
+            f"strokes_s = {_toml_value(list(line.hold_turns))}", f"duration_s = {_toml_value(line.hold_duration)}",
+            "", "[limits]", f"target_c = {_toml_value(spec.target)}",
+            f"desired_c = {_toml_value([spec.desired_low, spec.desired_high])}",
+            f"required_c = {_toml_value([spec.required_low, spec.required_high])}",
+            f"max_temperature_c = {_toml_value(spec.max_temperature)}", ""]
+    return "\n".join(out)
+
+
 _CACHE: dict = {}
 
 
