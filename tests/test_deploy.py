@@ -13,12 +13,13 @@ pytest.importorskip("asyncua")
 
 from asyncua import Client, ua  # noqa: E402
 
-from jaxforge.deploy.edge import EdgeController, PolicyModel  # noqa: E402
+from jaxforge.deploy.edge import EdgeController, PolicyModel, events_path  # noqa: E402
 from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SETPOINTS  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
 from jaxforge.experiment import Experiment, build_env, describe  # noqa: E402
 from jaxforge.experiment.rundir import save_checkpoint, save_config  # noqa: E402
 from jaxforge.training import Trainer  # noqa: E402
+from jaxforge.twin.linelog import cycle_fields, pieces_path, read_log  # noqa: E402
 
 
 def free_endpoint():
@@ -120,16 +121,89 @@ def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_r
     assert np.isfinite(summary["latency_ms_median"]) and summary["latency_ms_median"] < 500
     rows = list(csv.DictReader(open(log)))
     ok = [r for r in rows if r["status"] == "ok"]
-    assert len(ok) > 50 and any(r["status"] != "ok" for r in rows)
-    written = [r for r in rows if r["status"] == "ok" or r["status"].startswith("stale")]
-    p = np.array([[float(r[f"power{z}_w"]) for z in (3, 4, 5)] for r in written])
+    assert len(ok) > 50
+    p = np.array([[float(r[f"setpoint_{z}_w"]) for z in (3, 4, 5)] for r in ok])
     assert np.all((p >= 0) & (p <= 0.4e6))
-    # a cycle in which nothing was written logs no powers
+    # A cycle whose write failed keeps its measurements (a line-log row) and logs nothing written.
     for r in rows:
-        if r["status"].startswith("disconnected"):
-            assert "nothing written" in r["status"] and r["power3_w"] == ""
+        if r["status"] != "ok":
+            assert "nothing written" in r["status"] and r["setpoint_3_w"] == "", r
+    # The periods without measurements are events: the disconnection wrote nothing, the stale data the recipe.
+    events = list(csv.DictReader(open(events_path(log))))
+    lost = [e for e in events if "lost" in e["event"]]
+    assert lost and all("nothing written" in e["event"] for e in lost)
+    assert all("200000.0 200000.0 200000.0 W" in e["event"] for e in events if e["event"].startswith("stale"))
+    assert any("reconnected" in e["event"] for e in events)
+    # Through the restart the log stays a valid line log: line time increasing, every finished bar's pieces.
+    line_log = read_log(log, model.plant)
+    assert len(line_log.time) == len(rows) and line_log.pieces.keys() == {0}
+    assert line_log.pieces[0].shape == (cfg.line.segments,) and np.all(np.isfinite(line_log.pieces[0]))
     print(f"control-cycle latency: median {summary['latency_ms_median']:.1f} ms, "
           f"p95 {summary['latency_ms_p95']:.1f} ms over {summary['cycles']} cycles")
+
+
+def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_path):
+    """A short run: the per-cycle file is the line's log (jaxforge.twin.linelog), the required columns from
+    the measurements, the controller's own after them; one piece row per piece of every finished bar."""
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)
+    model = PolicyModel.load(run_dir)
+    log = tmp_path / "line.csv"
+    ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            return await ctl.run(bars=2, timeout=120)
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    summary = asyncio.run(asyncio.wait_for(main(), 150))
+    assert summary["bars"] == 2, summary
+    line_log = read_log(log, model.plant)
+    header = next(csv.reader(open(log)))
+    assert tuple(header[:len(cycle_fields(model.plant))]) == cycle_fields(model.plant)
+    assert {"setpoint_3_w", "drift_2", "drift_alarm", "status"} <= set(header)
+    assert sorted(line_log.pieces) == [0, 1]
+    piece_rows = list(csv.DictReader(open(pieces_path(log))))
+    assert len(piece_rows) == 2 * cfg.line.segments
+    np.testing.assert_allclose(line_log.pieces[0], ctl.pieces[0], atol=1e-3)
+    # time_s is the line's own time (SimTime): whole control periods apart; powers of every zone, fixed ones too.
+    assert np.all(np.diff(line_log.time) > 0) and line_log.control_period == 5.0
+    assert np.all(line_log.power[:, 1] > 1e6) and line_log.pyrometer.shape[1] == model.plant.n_pyrometers
+
+
+def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
+    """Two controllers one after the other on the same --log: the second appends to the first's files."""
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)
+    model = PolicyModel.load(run_dir)
+    log = tmp_path / "line.csv"
+    counts = []
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            for _ in range(2):
+                ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
+                await ctl.run(bars=1, timeout=90)
+                counts.append(len(list(csv.DictReader(open(log)))))
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    asyncio.run(asyncio.wait_for(main(), 200))
+    assert counts[1] > counts[0] > 0
+    text = open(log).read()
+    assert text.count("time_s,") == 1  # one header: continued, never emptied
+    line_log = read_log(log, model.plant)  # one valid log: line time goes on from the first controller's rows
+    assert sorted(line_log.pieces) == [0, 1] and len(line_log.time) == counts[1]
+    assert len(list(csv.DictReader(open(pieces_path(log))))) == 2 * cfg.line.segments
 
 
 # --------------------------------------------------------------------------- a line without a soft sensor
@@ -205,7 +279,8 @@ def test_shadow_mode_writes_nothing(tiny_run, tmp_path):
     shadow = [r for r in rows if r["status"] == "shadow"]
     assert len(shadow) >= 15
     for r in shadow:  # what it would write, beside what the line runs (the recipe: nobody writes)
-        assert 0 <= float(r["power3_w"]) <= 0.4e6 and float(r["line_power3_w"]) == pytest.approx(0.2e6)
+        assert 0 <= float(r["setpoint_3_w"]) <= 0.4e6 and float(r["line_setpoint_3_w"]) == pytest.approx(0.2e6)
+    assert plc.alarm_drift is False and plc.drift_text == ""  # the drift alarm is a write too
 
 
 def test_soft_sensor_missing_is_a_setup_error_not_a_lost_connection(tiny_run):

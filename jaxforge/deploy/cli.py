@@ -50,6 +50,10 @@ def build_parser():
     t.add_argument("--soft-sensor", action="store_true",
                    help="also publish the twin's own segment temperatures (SegmentTemperature, SegmentOnLine), as "
                         "the paper's demonstration does; a real line has no such nodes")
+    t.add_argument("--drift", default=None, metavar="ZONE:FRACTION:ONSET_S:RAMP_S",
+                   help="a plant that drifts from the twin: zone ZONE's efficiency above the Curie point changes by "
+                        "FRACTION of its value (in (-0.5, 0.5)), from ONSET_S s of line time on, linearly over "
+                        "RAMP_S s (0: a step); e.g. 2:-0.10:600:3600")
     c = sub.add_parser("control", help="drive the line's OPC-UA server with trained policies")
     c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
     c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
@@ -69,9 +73,15 @@ def build_parser():
     c.add_argument("--soft-sensor", action="store_true",
                    help="read the twin PLC's own segment temperatures (serve-twin --soft-sensor) instead of "
                         "estimating them from the pyrometers (the paper's demonstration only)")
+    c.add_argument("--drift-thresholds", type=Path, default=None, metavar="JSON",
+                   help="the drift detector's thresholds (bench/drift.py's output, or its 'thresholds' entry alone; "
+                        "default: the shipped ones of the default line)")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
-    g.add_argument("log", type=Path, help="CSV written by `control --log`")
+    g.add_argument("log", type=Path, help="the line log written by `control --log` (and its .pieces.csv)")
     g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
+    g.add_argument("--line", default="default", metavar="FILE",
+                   help="line description of the logged line: which pyrometer is after each controlled zone "
+                        "(default: the shipped line)")
     return p
 
 
@@ -80,9 +90,12 @@ def _mw(values):
 
 
 def _serve(args) -> int:
-    from jaxforge.deploy.plc import TwinPLC
+    from jaxforge.deploy.plc import EfficiencyDrift, TwinPLC
     from jaxforge.experiment import Experiment, build_env
+    from jaxforge.twin import resolve_line
 
+    # The drift flag first: a typo is an error at once, not after the env is built.
+    drift = EfficiencyDrift.parse(args.drift, resolve_line(args.line).n_zones) if args.drift else None
     exp = Experiment().replace(line={"file": args.line}, env={"mode": args.mode, "scenario": args.scenario})
     faults = dict(noise=args.pyrometer_noise, zone_bias=args.pyrometer_bias, dropout=args.pyrometer_dropout,
                   stuck_rate=args.pyrometer_stuck, scale_fraction=args.scale)
@@ -92,7 +105,7 @@ def _serve(args) -> int:
     env, params = build_env(exp.validate(), observation="full", sensors="faulty" if faulty else "ideal",
                             plant=args.plant, pyrometer_faults=faults if faulty else None)
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
-                  recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor)
+                  recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift)
 
     async def main():
         await plc.start_server()
@@ -115,8 +128,15 @@ def _control(args) -> int:
         from jaxforge.twin import load_line
 
         load_line(args.line).check_layout(normal.plant, "--line")  # the layout the run was trained for
+    thresholds = None
+    if args.drift_thresholds is not None:
+        from jaxforge.estimate.drift import thresholds_from_dict
+
+        data = json.loads(args.drift_thresholds.read_text())
+        thresholds = thresholds_from_dict(normal.plant.n_zones, data.get("thresholds", data))
     ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
-                         stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor)
+                         stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor,
+                         drift_thresholds=thresholds)
     try:
         summary = asyncio.run(ctl.run(bars=args.bars))
     except KeyboardInterrupt:
@@ -125,34 +145,50 @@ def _control(args) -> int:
     return 0
 
 
-def plot_log(log_path: Path, out_dir: Path) -> list[Path]:
+def plot_log(log_path: Path, out_dir: Path, line="default") -> list[Path]:
+    """Figures of a controller's line log (jaxforge.twin.linelog): the exit temperature per piece of every
+    finished bar (``<log>.pieces.csv``) and, over line time, what the controller wrote to each controlled zone
+    with the pyrometer after it (``line``: the line description that says which one that is)."""
     from jaxforge.evaluate.figures import plot_exit_per_piece
+    from jaxforge.twin import resolve_line
+    from jaxforge.twin.linelog import pieces_path
     from jaxforge.twin.plot import _pyplot
 
+    plant = resolve_line(line)
+
+    if not log_path.is_file():
+        raise FileNotFoundError(f"log file {log_path} does not exist")
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    pieces_path = log_path.with_suffix(".pieces.csv")
-    if pieces_path.is_file():
-        rows = [(int(b), int(k), float(t)) for b, k, t in csv.reader(open(pieces_path))]
-        bars = sorted({b for b, _, _ in rows})
-        n = max(k for _, k, _ in rows) + 1
-        exit_t = np.full((len(bars), n), np.nan)
-        for b, k, t in rows:
-            exit_t[bars.index(b), k] = t
-        written.append(plot_exit_per_piece({"deployed controller": exit_t}, out_dir / "deploy_exit_per_piece.png"))
-    rows = [r for r in csv.DictReader(open(log_path)) if r["status"] == "ok"]
+    ppath = pieces_path(log_path)
+    if ppath.is_file():
+        rows = [(int(float(r["bar"])), int(float(r["piece"])), float(r["exit_temperature_c"]))
+                for r in csv.DictReader(open(ppath, newline=""))]
+        if rows:
+            bars = sorted({b for b, _, _ in rows})
+            n = max(k for _, k, _ in rows) + 1
+            exit_t = np.full((len(bars), n), np.nan)
+            for b, k, t in rows:
+                exit_t[bars.index(b), k] = t
+            written.append(plot_exit_per_piece({"deployed controller": exit_t},
+                                               out_dir / "deploy_exit_per_piece.png"))
+    with open(log_path, newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r.get("status") in ("ok", "shadow")]
     if rows:
         plt = _pyplot()
-        t = np.array([float(r["wall_time"]) for r in rows])
-        t = t - t[0]
+        t = np.array([float(r["time_s"]) for r in rows])
         fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, layout="constrained")
-        zones = [int(k[len("power"):-len("_w")]) for k in rows[0] if k.startswith("power") and k.endswith("_w")]
+        zones = [int(k[len("setpoint_"):-len("_w")]) for k in rows[0] if k.startswith("setpoint_") and k.endswith("_w")]
+        value = lambda r, k: float(r[k]) if r.get(k, "") != "" else np.nan  # noqa: E731
+        after = dict(zip((z + 1 for z in plant.controlled_zones), plant.pyrometer_after_zone()))
         for z in zones:
-            a0.plot(t, [float(r[f"power{z}_w"]) / 1e6 for r in rows], label=f"zone {z}")
-            a1.plot(t, [float(r[f"pyrometer_zone{z}"]) for r in rows], label=f"pyrometer after zone {z}")
+            a0.plot(t, [value(r, f"setpoint_{z}_w") / 1e6 for r in rows], label=f"zone {z}")
+            if z in after and f"pyrometer_{after[z] + 1}_c" in rows[0]:
+                j = after[z] + 1
+                a1.plot(t, [value(r, f"pyrometer_{j}_c") for r in rows], label=f"pyrometer {j} (after zone {z})")
         a0.set_ylabel("setpoint (MW)")
         a1.set_ylabel("temperature (C)")
-        a1.set_xlabel("wall time (s)")
+        a1.set_xlabel("line time (s)")
         a0.legend(fontsize=8)
         a1.legend(fontsize=8)
         fig.savefig(out_dir / "deploy_cycles.png", dpi=110)
@@ -170,7 +206,7 @@ def main(argv=None) -> int:
             return _serve(args)
         if args.command == "control":
             return _control(args)
-        for path in plot_log(args.log, args.out or args.log.parent):
+        for path in plot_log(args.log, args.out or args.log.parent, args.line):
             print(f"wrote {path}")
         return 0
     except (ValueError, FileNotFoundError, SetupError) as err:

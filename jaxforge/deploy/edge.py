@@ -23,9 +23,17 @@ zone of the line file, with its status (``ControllerStatus``, ``PyrometerFlags``
   fault is logged; a lost connection (or a write that fails) -> a new ``Client`` is built and connected,
   with exponential backoff, until the server is back; it then resumes.  The PLC's own watchdog runs
   the recipe while nobody writes.  No value outside ``[0, P_max]`` (or NaN) is ever written.
-* Log: one CSV row per cycle (measurements, estimate spread, rejected pyrometers, what was written, or
-  nothing, latency, status) and one row per finished bar's piece in ``<log>.pieces.csv``, which
-  ``python -m jaxforge.deploy plot`` draws with the evaluation's figures.
+* Drift: the estimator's innovations and zone gains go through the drift detector
+  (:mod:`jaxforge.estimate.drift`: two-sided CUSUM tests per zone); a zone whose line drifted from the
+  twin raises ``AlarmDrift`` and names the zone in ``DriftText`` (the PLC's ``AlarmText`` advises to
+  recalibrate the twin), and the alarm is logged.
+* Log: the line's log (:mod:`jaxforge.twin.linelog`, what ``python -m jaxforge.calibrate`` reads): one row
+  per cycle with measurements (line time, bar, mode, head position, every zone's applied power, every
+  pyrometer) followed by the controller's own columns (:func:`log_fields`: what it wrote, the estimate's
+  spread, rejected pyrometers, latency, status, drift statistics); one row per finished bar's piece in
+  ``<log>.pieces.csv``; faults, recoveries, drift alarms and cycles without measurements in
+  ``<log>.events.csv``.  A restarted controller continues the files.  ``python -m jaxforge.deploy plot``
+  draws them with the evaluation's figures.
 """
 
 from __future__ import annotations
@@ -46,23 +54,118 @@ from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, MEASUREM
 from jaxforge.env import hot_zones
 from jaxforge.env.wrappers import controlled_zone_bounds
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
+from jaxforge.estimate import drift as drift_detector
 from jaxforge.experiment import load_policy
+from jaxforge.twin.linelog import MODES, TEMPERATURE_RANGE_C, LogWriter
 
 log = logging.getLogger("jaxforge.deploy.edge")
 
 MODE_CODES = {"normal": 0, "warm hold": 1, "stopped": 2}  # the twin's NORMAL, WARM_HOLD, STOPPED
 MAX_BLIND_CYCLES = 12  # missed cycles the estimator predicts through without readings (1 min of line time)
+DRIFT_ADVICE = "recalibrate the twin (python -m jaxforge.calibrate)"
 
 
 def log_fields(plant, shadow: bool = False) -> tuple:
-    """Columns of the per-cycle log: a pyrometer after and a power of each controlled zone (1-based
-    numbers), the estimate's largest spread and the rejected pyrometers; in shadow mode the line's own
-    setpoints beside what the controller would write."""
+    """The controller's own columns of the per-cycle log, after the line log's
+    (:func:`jaxforge.twin.linelog.cycle_fields`): what it wrote to each controlled zone (1-based numbers;
+    empty: nothing written), in shadow mode the line's own setpoints beside it, the estimate's largest
+    spread, the rejected pyrometers, the shielded zones, latency, status, and the drift detector's
+    statistic per zone (signed: negative, the zone heats less than the twin; +-1 is the alarm level) with
+    the alarmed zones ("2:less")."""
     zones = [z + 1 for z in plant.controlled_zones]
-    return (("wall_time", "cycle", "bar", "mode", "model", "head_position")
-            + tuple(f"pyrometer_zone{k}" for k in zones) + tuple(f"power{k}_w" for k in zones)
-            + (tuple(f"line_power{k}_w" for k in zones) if shadow else ())
-            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "latency_ms", "status"))
+    return (("wall_time", "cycle", "model") + tuple(f"setpoint_{k}_w" for k in zones)
+            + (tuple(f"line_setpoint_{k}_w" for k in zones) if shadow else ())
+            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "latency_ms", "status")
+            + tuple(f"drift_{k + 1}" for k in range(plant.n_zones)) + ("drift_alarm",))
+
+
+EVENT_FIELDS = ("wall_time", "cycle", "event")
+
+
+def events_path(path) -> Path:
+    """The events file beside a cycle log: ``run.csv`` -> ``run.events.csv``."""
+    return Path(path).with_suffix(".events.csv")
+
+
+class ControllerLog:
+    """The controller's log: the line's log (:class:`~jaxforge.twin.linelog.LogWriter`, continued when the
+    file exists), its pieces file, and ``<log>.events.csv`` (``wall_time, cycle, event``) for faults,
+    recoveries, drift alarms and every cycle that cannot be a line-log row (no measurements, or
+    measurements the line log refuses: non-finite position or powers, line time going back)."""
+
+    def __init__(self, path, plant, extra_fields: tuple):
+        self.plant = plant
+        self.writer = LogWriter(path, plant, extra_fields)
+        self.path, self.events_path = self.writer.path, events_path(path)
+        if not (self.events_path.is_file() and self.events_path.stat().st_size > 0):
+            with open(self.events_path, "w", newline="") as fh:
+                csv.writer(fh).writerow(EVENT_FIELDS)
+        # What a controller before this one logged (a restart continues its files): the last line time and
+        # bar, the bars with rows (their pieces may be logged) and the bars whose pieces are in.
+        self.last_time, self.last_bar, self.bars, self.pieces_logged = -np.inf, -1, set(), set()
+        with open(self.path, newline="") as fh:
+            for r in csv.DictReader(fh):
+                try:
+                    self.last_time, self.last_bar = float(r["time_s"]), int(float(r["bar"]))
+                    self.bars.add(self.last_bar)
+                except (TypeError, ValueError):
+                    continue
+        with open(self.writer.pieces_path, newline="") as fh:
+            for r in csv.DictReader(fh):
+                try:
+                    self.pieces_logged.add(int(float(r["bar"])))
+                except (TypeError, ValueError):
+                    continue
+
+    def event(self, cycle, text: str):
+        with open(self.events_path, "a", newline="") as fh:
+            csv.writer(fh).writerow([f"{time.time():.3f}", "" if cycle is None else cycle, text])
+
+    def refusal(self, m: dict) -> str:
+        """Why the measurements ``m`` cannot be a row of the line log ("" if they can)."""
+        p = self.plant
+        try:
+            t, bar, head = float(m["SimTime"]), int(m["BarNumber"]), float(m["HeadPosition"])
+            power = np.asarray(m["ZonePower"], np.float64)
+        except (KeyError, TypeError, ValueError) as err:
+            return f"measurements incomplete ({type(err).__name__}: {err})"
+        if not np.isfinite(t) or t <= self.last_time:
+            return (f"line time {t:g} s not after the last logged {self.last_time:g} s (a restarted PLC: give "
+                    f"control a new --log)")
+        if bar < max(self.last_bar, 0):
+            return f"bar {bar} after bar {self.last_bar} (a restarted PLC: give control a new --log)"
+        if m.get("Mode") not in MODES:
+            return f"mode {m.get('Mode')!r} is none of {sorted(MODES)}"
+        if not (np.isfinite(head) and -p.bar_length <= head <= p.line_length + p.bar_length):
+            return f"head position {head:g} m outside [{-p.bar_length:g}, {p.line_length + p.bar_length:g}] m"
+        if power.shape != (p.n_zones,) or not np.all(np.isfinite(power)) or np.any(power < 0) or np.any(
+                power > p.zone_max_power * 1.001):
+            return f"zone powers {power.tolist()} W not {p.n_zones} values in [0, P_max]"
+        return ""
+
+    def row(self, m: dict, **extra) -> bool:
+        """The cycle's row (False, with an event, when the measurements cannot be one)."""
+        why = self.refusal(m)
+        if why:
+            self.event(m.get("Cycle"), f"cycle not in the line log: {why}; {extra.get('status', '')}")
+            return False
+        lo, hi = TEMPERATURE_RANGE_C
+        # An implausible reading (the estimator calls it invalid) is no reading: empty, like a dropout.
+        pyro = [t if np.isfinite(t) and lo <= t <= hi else np.nan
+                for t in np.asarray(m["PyrometerTemperature"], np.float64)]
+        self.writer.row(m["SimTime"], m["BarNumber"], m["Mode"], m["HeadPosition"], m["ZonePower"], pyro, **extra)
+        self.last_time, self.last_bar = float(m["SimTime"]), int(m["BarNumber"])
+        self.bars.add(self.last_bar)
+        return True
+
+    def pieces(self, bar: int, exits) -> None:
+        if bar in self.pieces_logged:
+            return  # a controller before this one logged them
+        if bar not in self.bars:
+            self.event(None, f"pieces of bar {bar} not logged: the log has no cycle of that bar")
+            return
+        self.writer.pieces(bar, exits)
+        self.pieces_logged.add(bar)
 
 
 def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -141,18 +244,21 @@ class PolicyModel:
 
 
 class LineObserver:
-    """The estimator beside the line: one ensemble filter followed across cycles and bars.
+    """The estimator beside the line: one ensemble filter followed across cycles and bars, and the drift
+    detector on what it sees.
 
     ``observe(m)`` updates it with a cycle's measurements and returns the segment temperatures and their
     spread, the segments on the line and each pyrometer's status.  A new bar (``BarNumber`` advances)
     starts from the prior, keeping what the filter learnt about the line; cycles that were missed are
-    predicted without readings.
+    predicted without readings.  The drift detector (:mod:`jaxforge.estimate.drift`) takes every update's
+    innovations and, when a bar has finished, the filter's zone gains; ``drift`` holds its state.
     """
 
-    def __init__(self, model: PolicyModel, seed: int = 0):
+    def __init__(self, model: PolicyModel, seed: int = 0, drift_thresholds=None, drift_config=None):
         env, params = model.env, model.env_params
         self.estimator, self.params = env.estimator, params.estimator
-        self._update = jax.jit(self.estimator.update)
+        estimator = self.estimator
+        self._update = jax.jit(lambda p, st, m: drift_detector.update_with_innovation(estimator, p, st, m))
         self._init = jax.jit(self.estimator.init)
         lp = params.line
 
@@ -168,11 +274,22 @@ class LineObserver:
         n_pyro = model.plant.n_pyrometers
         self.n_zones = model.plant.n_zones
         self.status = np.full(n_pyro, 1, np.int32)
+        # The drift detector: thresholds from a no-drift run (bench/drift.py), by default the shipped ones;
+        # ``drift_config``: its static settings (jaxforge.estimate.drift.DriftConfig, default: the line's).
+        self.drift_config = drift_config or drift_detector.DriftConfig.for_line(model.plant)
+        self.drift_thresholds = (drift_thresholds if drift_thresholds is not None
+                                 else drift_detector.default_thresholds(self.n_zones))
+        self.drift = drift_detector.init(self.drift_config)
+        cfg = self.drift_config
+        self._drift_cycle = jax.jit(lambda thr, d, inn: drift_detector.cycle(cfg, thr, d, inn))
+        self._drift_bar = jax.jit(lambda thr, d, st: drift_detector.bar_end(cfg, thr, d, jnp.mean(st.gain, 0)))
+        self._drift_stat = jax.jit(lambda thr, d: drift_detector.statistic(cfg, thr, d))
         # Compile now, not in the first cycle.
         st = self._init(self.params, self._key, np.float32(0.0), self._nominal(np.float32(0.0)))
         dummy = measurement(np.zeros(n_pyro), np.zeros(n_pyro, bool), np.zeros(self.n_zones), np.float32(0.2), 0)
-        jax.block_until_ready(self._output(self._update(self.params, self._new_bar(self.params, st, np.float32(0.0)),
-                                                        dummy)))
+        st, inn = self._update(self.params, self._new_bar(self.params, st, np.float32(0.0)), dummy)
+        d = self._drift_bar(self.drift_thresholds, self._drift_cycle(self.drift_thresholds, self.drift, inn), st)
+        jax.block_until_ready((self._output(st), self._drift_stat(self.drift_thresholds, d)))
 
     def observe(self, m: dict):
         bar, cycle, tail = int(m["BarNumber"]), int(m["Cycle"]), np.float32(m["TailPosition"])
@@ -183,6 +300,8 @@ class LineObserver:
         if self.state is None:  # the first cycle seen: a bar may be half-way through the line already
             self.state = self._init(self.params, self._key, tail, self._nominal(tail))
         elif bar != self._bar:
+            # The finished bar's gains (every zone has seen it) go to the drift test, then the new bar.
+            self.drift = self._drift_bar(self.drift_thresholds, self.drift, self.state)
             self.state = self._new_bar(self.params, self.state, tail)
         else:
             missed = max(0, cycle - self._cycle - 1)
@@ -193,8 +312,10 @@ class LineObserver:
             for k in range(missed):  # no readings for the cycles not seen: predict only
                 t_k = np.float32(last_tail + (tail - last_tail) * (k + 1) / (missed + 1))
                 blind = measurement(reading, np.zeros_like(present), power, t_k, mode)
-                self.state = self._update(self.params, self.state, blind)
-            self.state = self._update(self.params, self.state, measurement(reading, present, power, tail, mode))
+                self.state, _ = self._update(self.params, self.state, blind)
+            self.state, innovation = self._update(self.params, self.state,
+                                                  measurement(reading, present, power, tail, mode))
+            self.drift = self._drift_cycle(self.drift_thresholds, self.drift, innovation)
         self._bar, self._cycle = bar, cycle
         mean, std, on_line = jax.device_get(self._output(self.state))
         self.status = np.asarray(self.state.status)
@@ -203,6 +324,23 @@ class LineObserver:
     def rejected_text(self) -> str:
         """The pyrometers not used in the last update for a fault (1-based): "17:stuck 3:invalid"."""
         return " ".join(f"{j + 1}:{STATUS_NAMES[int(c)]}" for j, c in enumerate(self.status) if c > 1)
+
+    def drift_statistic(self) -> np.ndarray:
+        """(n_zones,) the detector's statistic per zone (signed; +-1: the alarm level)."""
+        return np.asarray(jax.device_get(self._drift_stat(self.drift_thresholds, self.drift)))
+
+    def drift_alarm(self) -> np.ndarray:
+        return np.asarray(jax.device_get(self.drift.alarm))
+
+    def drift_zones(self) -> str:
+        """The alarmed zones (1-based) and direction: "2:less" (heats less than the twin), "4:more"."""
+        alarm, direction = self.drift_alarm(), np.asarray(jax.device_get(self.drift.direction))
+        return " ".join(f"{k + 1}:{'less' if direction[k] < 0 else 'more'}" for k in np.flatnonzero(alarm))
+
+    def drift_text(self, zone_names=None) -> str:
+        """What ``DriftText`` says: "zone 2 heats less than the twin (statistic 1.30)", or "" (no drift)."""
+        alarm, direction = jax.device_get((self.drift.alarm, self.drift.direction))
+        return drift_detector.alarm_text(alarm, direction, self.drift_statistic(), zone_names)
 
 
 class _CycleHandler:
@@ -219,12 +357,15 @@ class EdgeController:
     def __init__(self, normal: PolicyModel, hold: PolicyModel | None = None, endpoint: str = DEFAULT_ENDPOINT,
                  recipe_w=None, log_csv: Path | None = None, stale_periods: float = 3.0,
                  request_timeout: float = 2.0, max_backoff: float = 5.0, shadow: bool = False,
-                 soft_sensor: bool = False):
+                 soft_sensor: bool = False, drift_thresholds=None, drift_config=None):
         self.models = {"normal": normal, "hold": hold}
         self.shadow, self.soft_sensor = bool(shadow), bool(soft_sensor)
-        # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for.
+        # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for; the drift
+        # detector runs on it (``drift_thresholds``: jaxforge.estimate.drift.DriftThresholds, None: the
+        # shipped ones; ``drift_config``: its DriftConfig, None: the line's).
         needs_segments = any(m is not None and m.observation != "pyrometer" for m in (normal, hold))
-        self.observer = LineObserver(normal) if needs_segments and not self.soft_sensor else None
+        self.observer = (LineObserver(normal, drift_thresholds=drift_thresholds, drift_config=drift_config)
+                         if needs_segments and not self.soft_sensor else None)
         self.endpoint = endpoint
         self.plant = normal.plant
         if hold is not None and (hold.plant.controlled_zones, hold.plant.n_pyrometers) != (
@@ -232,7 +373,6 @@ class EdgeController:
             raise ValueError(f"--hold-run was trained for another line ({hold.plant.summary()}) than the normal run "
                              f"({self.plant.summary()})")
         self.setpoint_names = setpoint_names(self.plant.controlled_zones)
-        self.pyrometer_after_zone = self.plant.pyrometer_after_zone()
         self.log_fields = log_fields(self.plant, self.shadow)
         n = len(self.setpoint_names)
         self.p_max = normal.p_max if hold is None else np.minimum(normal.p_max, hold.p_max)
@@ -245,39 +385,59 @@ class EdgeController:
         self.stale_periods, self.request_timeout, self.max_backoff = stale_periods, request_timeout, max_backoff
         self.log_csv = Path(log_csv) if log_csv else None
         self.latencies_ms = []
-        self.events = []  # (wall time, text) of faults and recoveries
+        self.events = []  # (wall time, text) of faults, recoveries and drift alarms
         self.pieces = {}  # bar -> exit temperatures
         self.connections = 0
         self.rejected_readings = 0  # pyrometer readings the estimator rejected
+        self.drift_alarms = []  # (cycle, text) of every zone's first drift alarm
+        self._drift_seen = np.zeros(self.plant.n_zones, bool)
         self._held_bar = None
         self._last_bar = None
+        self._last_cycle = None  # the last cycle controlled, across sessions (a reconnect may see it again)
         self._stop = asyncio.Event()
-        if self.log_csv:
-            self.log_csv.parent.mkdir(parents=True, exist_ok=True)
-            with open(self.log_csv, "w", newline="") as fh:
-                csv.writer(fh).writerow(self.log_fields)
+        self.log = ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None
 
     # ---------------------------------------------------------------------------------- helpers
-    def _event(self, text: str):
-        self.events.append((time.time(), text))
+    def _event(self, text: str, cycle=None, fault: bool = True):
+        """A fault or recovery (``events``, counted in the summary's ``faults``), or with ``fault=False``
+        another event (a drift alarm); both in the events file."""
+        if fault:
+            self.events.append((time.time(), text))
         log.warning(text)
+        if self.log:
+            self.log.event(cycle, text)
 
     def _row(self, m, model, powers, shielded, latency_ms, status, std_max=None, rejected="", line_powers=None):
-        """One log row; ``powers`` None: nothing was written (or would be, in shadow mode)."""
-        if not self.log_csv:
+        """The cycle's row of the line log; ``powers`` None: nothing was written (or would be, in shadow mode)."""
+        if not self.log:
             return
-        pyro = m.get("PyrometerTemperature") if m else None
-        n = len(self.setpoint_names)
-        row = [f"{time.time():.3f}", m.get("Cycle", "") if m else "", m.get("BarNumber", "") if m else "",
-               m.get("Mode", "") if m else "", model, f"{m['HeadPosition']:.3f}" if m else ""]
-        row += [f"{pyro[i]:.2f}" if pyro else "" for i in self.pyrometer_after_zone]
-        row += [f"{p:.1f}" for p in powers] if powers is not None else [""] * n
-        if self.shadow:
-            row += [f"{p:.1f}" for p in line_powers] if line_powers is not None else [""] * n
-        row += ["" if std_max is None else f"{std_max:.2f}", rejected,
-                "" if shielded is None else int(np.sum(shielded)), f"{latency_ms:.2f}", status]
-        with open(self.log_csv, "a", newline="") as fh:
-            csv.writer(fh).writerow(row)
+        extra = {"wall_time": f"{time.time():.3f}", "cycle": m.get("Cycle", ""), "model": model,
+                 "estimate_std_max_k": "" if std_max is None else f"{std_max:.2f}", "pyrometers_rejected": rejected,
+                 "shielded": "" if shielded is None else int(np.sum(shielded)), "latency_ms": f"{latency_ms:.2f}",
+                 "status": status}
+        for name, p in zip(self.setpoint_names, powers if powers is not None else [None] * len(self.setpoint_names)):
+            extra[f"setpoint_{name[len('ZonePowerSetpoint'):]}_w"] = "" if p is None else f"{p:.1f}"
+        if self.shadow and line_powers is not None:
+            for name, p in zip(self.setpoint_names, line_powers):
+                extra[f"line_setpoint_{name[len('ZonePowerSetpoint'):]}_w"] = f"{float(p):.1f}"
+        if self.observer is not None:
+            stat = self.observer.drift_statistic()
+            for k, v in enumerate(stat):
+                extra[f"drift_{k + 1}"] = f"{v:.3f}"
+            extra["drift_alarm"] = self.observer.drift_zones()
+        self.log.row(m, **extra)
+
+    def _check_drift(self, m):
+        """A zone that newly drifts: an event naming it (and, once per zone, in ``drift_alarms``)."""
+        if self.observer is None:
+            return
+        alarm = self.observer.drift_alarm()
+        new = alarm & ~self._drift_seen
+        if new.any():
+            self._drift_seen |= alarm
+            text = (f"drift: {self.observer.drift_text(list(self.plant.zone_names))}: {DRIFT_ADVICE}")
+            self.drift_alarms.append((m.get("Cycle"), text))
+            self._event(text, m.get("Cycle"), fault=False)
 
     def _record_pieces(self, m):
         """When the bar number advances, the finished bar's exit temperatures are in PieceExitTemperature."""
@@ -285,11 +445,8 @@ class EdgeController:
         if self._last_bar is not None and bar != self._last_bar:
             t = np.asarray(m["PieceExitTemperature"], np.float64)
             self.pieces[self._last_bar] = t
-            if self.log_csv:
-                with open(self.log_csv.with_suffix(".pieces.csv"), "a", newline="") as fh:
-                    w = csv.writer(fh)
-                    for k, v in enumerate(t):
-                        w.writerow([self._last_bar, k, f"{v:.3f}"])
+            if self.log:
+                self.log.pieces(self._last_bar, t)
         self._last_bar = bar
 
     def choose(self, m) -> str:
@@ -334,6 +491,9 @@ class EdgeController:
         values = {"ControllerStatus": f"rejected: {rejected}" if rejected else "ok"}
         if flags is not None:  # without the estimator there are no flags to report
             values["PyrometerFlags"] = [int(f) for f in flags]
+        if self.observer is not None:  # the drift detector runs on the estimator
+            values["AlarmDrift"] = bool(self.observer.drift_alarm().any())
+            values["DriftText"] = self.observer.drift_text(list(self.plant.zone_names))
         names = [n for n in values if n in status_nodes]
         try:
             await client.write_values([status_nodes[n] for n in names], [values[n] for n in names])
@@ -365,26 +525,24 @@ class EdgeController:
             await sub.subscribe_data_change(nodes["Cycle"])
             read_nodes = [nodes[n] for n in read_names]
             write_nodes = [nodes[n] for n in self.setpoint_names]
-            last_cycle = None
             while not self._stop.is_set():
                 try:
                     cycle = await asyncio.wait_for(queue.get(), timeout=self.stale_periods * period)
                 except asyncio.TimeoutError:
+                    # No measurements: no line-log row, an event (what was written, or nothing).
                     if self.shadow:
                         self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods "
-                                    f"(shadow mode: nothing written)")
-                        self._row({}, "none", None, None, 0.0, "stale: shadow, nothing written")
+                                    f"(shadow mode: nothing written)", self._last_cycle)
                         await client.read_values(read_nodes[:1])  # raises if the connection is gone
                         continue
-                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; "
-                                f"writing the recipe powers")
                     await client.write_values(write_nodes, [float(p) for p in self.recipe_w])  # raises if gone
-                    self._row({}, "recipe", self.recipe_w, None, 0.0, "stale: recipe")
+                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; wrote the "
+                                f"recipe powers {' '.join(f'{p:.1f}' for p in self.recipe_w)} W", self._last_cycle)
                     continue
                 while not queue.empty():  # only the newest cycle matters
                     cycle = queue.get_nowait()
-                if cycle == last_cycle:
-                    continue
+                if cycle == self._last_cycle:
+                    continue  # controlled already (before a reconnect)
                 t0 = time.perf_counter()
                 m = dict(zip(read_names, await client.read_values(read_nodes)))
                 self._record_pieces(m)
@@ -403,6 +561,7 @@ class EdgeController:
                     self.rejected_readings += int(np.sum(flags > 1))
                     if rejected:
                         log.warning("cycle %s: pyrometer readings rejected: %s", m["Cycle"], rejected)
+                    self._check_drift(m)
                 powers, shielded = self.models[which].setpoints(m, estimate)
                 powers = self.safe(powers)
                 if self.shadow:
@@ -410,7 +569,13 @@ class EdgeController:
                     status = "shadow"
                 else:
                     line_powers = None
-                    await client.write_values(write_nodes, [float(p) for p in powers])
+                    try:
+                        await client.write_values(write_nodes, [float(p) for p in powers])
+                    except Exception as err:  # the measurements are the line's all the same: logged, then the fault
+                        self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
+                                  f"write failed ({type(err).__name__}): nothing written", std_max, rejected)
+                        self._last_cycle = m["Cycle"]
+                        raise
                     status = "ok"
                     if status_nodes:
                         await self._write_status(client, status_nodes, rejected, flags)
@@ -418,7 +583,7 @@ class EdgeController:
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
                           line_powers)
-                last_cycle = m["Cycle"]
+                self._last_cycle = m["Cycle"]
         finally:
             try:
                 await asyncio.wait_for(client.disconnect(), timeout=self.request_timeout)
@@ -438,9 +603,8 @@ class EdgeController:
             except (asyncio.CancelledError, SetupError):
                 raise
             except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
-                self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}); "
-                            f"new client in {delay:.1f} s")
-                self._row({}, "none", None, None, 0.0, f"disconnected ({type(err).__name__}): nothing written")
+                self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}): "
+                            f"disconnected, nothing written; new client in {delay:.1f} s", self._last_cycle)
                 await asyncio.sleep(delay)
                 delay = min(2.0 * delay, self.max_backoff)
         return self.summary()
@@ -456,4 +620,5 @@ class EdgeController:
                 "latency_ms_p95": float(np.percentile(lat, 95)), "latency_ms_max": float(np.max(lat)),
                 "connections": self.connections, "faults": len(self.events), "bars": len(self.pieces),
                 "rejected_readings": self.rejected_readings, "shadow": self.shadow,
+                "drift_alarms": [text for _, text in self.drift_alarms],
                 "fraction_desired": frac["desired"], "fraction_required": frac["required"]}

@@ -9,7 +9,8 @@ Name                       Type                    R/W    Meaning
 Cycle                      Int64                   R      control cycle counter (one per control period)
 ControlPeriod              Double                  R      s of line time per cycle (5 s)
 Speedup                    Double                  R      line time / wall time (1 on a real line)
-SimTime                    Double                  R      s since the server started the line
+SimTime                    Double                  R      s since the server started the line (the line
+                                                          time at the end of the last period)
 BarNumber                  Int64                   R      bar now in the oven (0, 1, ...)
 BarTime                    Double                  R      s since this bar entered the line
 Mode                       String                  R      "normal", "warm hold" or "stopped"
@@ -31,13 +32,27 @@ PiecesCut                  Int64                   R      pieces of the current 
 AlarmOverTemperature       Boolean                 R      an element of the current bar is above the limit
 AlarmWatchdog              Boolean                 R      no setpoint written for ``watchdog`` s: the PLC
                                                           runs the recipe powers
-AlarmText                  String                  R      the active alarms, human readable
+AlarmText                  String                  R      the active alarms, human readable (with a drift
+                                                          alarm: the drifting zones and "recalibrate the twin
+                                                          (python -m jaxforge.calibrate)")
 ControllerStatus           String                  R/W    written by the edge controller with its setpoints:
                                                           "ok", or the pyrometers its estimator rejected
 PyrometerFlags             Int64[n_pyrometers]     R/W    written by the edge controller: 0 used, 1 no bar,
                                                           2 invalid (NaN, inf, implausible), 3 stuck,
                                                           4 outlier (``jaxforge.estimate``)
+AlarmDrift                 Boolean                 R/W    written by the edge controller: its drift detector
+                                                          (``jaxforge.estimate.drift``) finds the line off its
+                                                          twin; latched until the controller restarts after a
+                                                          recalibration
+DriftText                  String                  R/W    written by the edge controller: the drifting zones
+                                                          and direction ("zone 2 heats less than the twin
+                                                          (statistic 1.05)"), "" without drift
 =========================  ======================  =====  =================================================
+
+Why the drift alarm is the controller's and not the PLC's: only the controller has the twin (its
+estimator) that the line is compared with.  It is a Boolean of its own beside a text, as the PLC's other
+alarms are, so that an HMI raises it like any alarm; ``ControllerStatus`` keeps saying what happened to
+this cycle's readings.  The PLC folds it into ``AlarmText``.
 """
 
 from __future__ import annotations
@@ -62,11 +77,12 @@ SETPOINTS = setpoint_names((2, 3, 4))
 
 MODE_NAMES = {0: "normal", 1: "warm hold", 2: "stopped"}  # the twin's NORMAL, WARM_HOLD, STOPPED
 
-#: What the controller reads every cycle, in one call: what a real line measures.
-MEASUREMENTS = ("Cycle", "BarNumber", "BarTime", "Mode", "HoldTime", "HeadPosition", "TailPosition",
+#: What the controller reads every cycle, in one call: what a real line measures (``SimTime``: the line's
+#: time, the line log's ``time_s``).
+MEASUREMENTS = ("Cycle", "SimTime", "BarNumber", "BarTime", "Mode", "HoldTime", "HeadPosition", "TailPosition",
                 "PyrometerTemperature", "PyrometerBarPresent", "ZonePower", "PiecesCut",
                 "PieceExitTemperature", "AlarmOverTemperature", "AlarmWatchdog")
 #: The twin's soft sensor (``serve-twin --soft-sensor``), read only by ``control --soft-sensor``.
 SOFT_SENSOR = ("SegmentTemperature", "SegmentOnLine")
-#: What the controller writes beside the setpoints (nothing in shadow mode).
-CONTROLLER_STATUS = ("ControllerStatus", "PyrometerFlags")
+#: What the controller writes beside the setpoints (nothing in shadow mode); a line may offer none of them.
+CONTROLLER_STATUS = ("ControllerStatus", "PyrometerFlags", "AlarmDrift", "DriftText")

@@ -19,11 +19,17 @@ recipe powers when no setpoint has been written for ``watchdog`` seconds (``Alar
 The twin keeps running while the OPC-UA server is stopped (:meth:`TwinPLC.stop_server`), as a line
 keeps running while its server restarts; :meth:`TwinPLC.start_server` brings the server back with
 the current values.
+
+A test plant may drift (``serve-twin --drift ZONE:FRACTION:ONSET_S:RAMP_S``, :class:`EfficiencyDrift`): a
+zone's efficiency above the Curie point changes as line time passes, in the current bar's physics and
+every new bar's, without a recompile (the physics are an argument of the jitted step).  The controller's
+drift alarm (``AlarmDrift``, ``DriftText``, written by the controller) is folded into ``AlarmText``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import time
@@ -35,6 +41,61 @@ from jaxforge.deploy.nodes import CONTROLLER_STATUS, DEFAULT_ENDPOINT, MODE_NAME
 from jaxforge.twin import WARM_HOLD
 
 log = logging.getLogger("jaxforge.deploy.plc")
+
+DRIFT_ADVICE = "recalibrate the twin (python -m jaxforge.calibrate)"
+DRIFT_FORMAT = "ZONE:FRACTION:ONSET_S:RAMP_S (e.g. 2:-0.10:600:3600)"
+
+
+@dataclasses.dataclass(frozen=True)
+class EfficiencyDrift:
+    """A zone whose efficiency above the Curie point drifts: from ``onset_s`` s of line time on, it changes
+    linearly over ``ramp_s`` s (0: a step) by ``fraction`` of its value (-0.10: falls by 10 %), then stays.
+    ``zone`` is 1-based, as the line file's zones and the setpoint nodes are numbered."""
+
+    zone: int
+    fraction: float
+    onset_s: float
+    ramp_s: float
+
+    def validate(self, n_zones: int) -> "EfficiencyDrift":
+        """ValueError naming the field and its allowed range."""
+        if not isinstance(self.zone, (int, np.integer)) or not 1 <= self.zone <= n_zones:
+            raise ValueError(f"--drift ZONE must be a zone of the line, 1..{n_zones}, got {self.zone!r}")
+        if not (math.isfinite(self.fraction) and -0.5 < self.fraction < 0.5):
+            raise ValueError(f"--drift FRACTION must be in (-0.5, 0.5) (-0.10: the efficiency falls by 10 %), got "
+                             f"{self.fraction!r}")
+        for name, v in (("ONSET_S", self.onset_s), ("RAMP_S", self.ramp_s)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"--drift {name} must be a time >= 0 s of line time, got {v!r}")
+        return self
+
+    @staticmethod
+    def parse(text: str, n_zones: int) -> "EfficiencyDrift":
+        """``ZONE:FRACTION:ONSET_S:RAMP_S`` (``serve-twin --drift``), validated against a line of ``n_zones``."""
+        parts = str(text).split(":")
+        if len(parts) != 4:
+            raise ValueError(f"--drift must be {DRIFT_FORMAT}, got {text!r}")
+        try:
+            zone = int(parts[0])
+        except ValueError:
+            raise ValueError(f"--drift ZONE must be a zone number 1..{n_zones}, got {parts[0]!r}") from None
+        values = []
+        for name, part in zip(("FRACTION", "ONSET_S", "RAMP_S"), parts[1:]):
+            try:
+                values.append(float(part))
+            except ValueError:
+                raise ValueError(f"--drift {name} must be a number ({DRIFT_FORMAT}), got {part!r}") from None
+        return EfficiencyDrift(zone, *values).validate(n_zones)
+
+    def progress(self, time_s) -> float:
+        """0 before the onset, 1 after the ramp, linear in between (host side, numpy)."""
+        if self.ramp_s > 0:
+            return float(np.clip((float(time_s) - self.onset_s) / self.ramp_s, 0.0, 1.0))
+        return float(float(time_s) >= self.onset_s)
+
+    def scale(self, time_s, n_zones: int) -> np.ndarray:
+        """(n_zones,) factor on each zone's efficiency above the Curie point at line time ``time_s``."""
+        return 1.0 + self.fraction * self.progress(time_s) * (np.arange(n_zones) == self.zone - 1)
 
 
 def _ua():
@@ -49,7 +110,8 @@ class TwinPLC:
     """The twin behind an OPC-UA server.  ``await start_server()``, then ``await run(...)``."""
 
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
-                 recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False):
+                 recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False,
+                 drift: EfficiencyDrift | None = None):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
@@ -83,6 +145,8 @@ class TwinPLC:
         self.rejected = 0
         self.setpoint_writes = 0  # accepted writes to the setpoints (a shadow controller makes none)
         self.controller_status, self.pyrometer_flags = "", [0] * plant.n_pyrometers
+        self.alarm_drift, self.drift_text = False, ""  # written by the controller
+        self.drift = None if drift is None else drift.validate(plant.n_zones)
         self._state = self._new_bar()
         # Compile the step now, not in the first cycle.
         jax.block_until_ready(self._step(self._key, self._state, np.zeros(n, np.float32), self.params)[1])
@@ -93,7 +157,14 @@ class TwinPLC:
     # ------------------------------------------------------------------------------------- twin
     def _new_bar(self):
         self._key, k = jax.random.split(self._key)
-        return self._reset(k, self.params)[1]
+        state = self._reset(k, self.params)[1]
+        self._bar_efficiency = np.asarray(state.params.efficiency_above_curie)  # this bar's, before any drift
+        return state
+
+    def drift_scale(self) -> np.ndarray:
+        """(n_zones,) the drift's factor on each zone's efficiency above the Curie point now (1: none)."""
+        n = self.env.config.plant.n_zones
+        return np.ones(n) if self.drift is None else np.asarray(self.drift.scale(self.sim_time, n), np.float64)
 
     @property
     def watchdog_tripped(self) -> bool:
@@ -103,6 +174,10 @@ class TwinPLC:
         """One control period with the current setpoints (or the recipe, if the watchdog tripped)."""
         powers = self.recipe_w if self.watchdog_tripped else self.setpoints
         action = np.asarray(2.0 * powers / self.p_max - 1.0, np.float32)
+        if self.drift is not None:  # the drift at the period's start, on this bar's own efficiencies
+            base = self._bar_efficiency
+            eff = np.asarray(base * self.drift.scale(self.sim_time, base.shape[-1]), base.dtype)
+            self._state = self._state.replace(params=self._state.params.replace(efficiency_above_curie=eff))
         self._key, k = jax.random.split(self._key)  # the faulty pyrometers' noise
         _, state, _, term, trunc, info = self._step(k, self._state, action, self.params)
         self.cycle += 1
@@ -110,7 +185,7 @@ class TwinPLC:
         self._state = state
         self._info = jax.device_get(info)
         if bool(term) or bool(trunc):
-            self._last_exit = np.asarray(state.line.exit_temperature[0], np.float64)
+            self._last_exit = np.asarray(state.line.exit_temperature, np.float64)[0]  # host side: no JAX op
             self.finished.append(self._last_exit)
             self.bar += 1
             self._state = self._new_bar()
@@ -128,8 +203,9 @@ class TwinPLC:
         readings, present, temps = m["readings"], m["present"], np.asarray(m["temperature"], np.float64)
         mode = int(m["mode"])
         over = bool(m["max_temperature"] > self.spec.max_temperature)
-        alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped))
-                  if on]
+        alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped),
+                                  (f"drift: {self.drift_text or 'the line is off its twin'}: {DRIFT_ADVICE}",
+                                   self.alarm_drift)) if on]
         zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
         soft = {"SegmentTemperature": temps.tolist(),
                 "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])]} if self.soft_sensor else {}
@@ -146,6 +222,7 @@ class TwinPLC:
             "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
             **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
             "ControllerStatus": self.controller_status, "PyrometerFlags": list(self.pyrometer_flags),
+            "AlarmDrift": bool(self.alarm_drift), "DriftText": self.drift_text,
         }
 
     # ----------------------------------------------------------------------------------- server
@@ -216,8 +293,12 @@ class TwinPLC:
                         value = params.NodesToWrite[k].Value.Value.Value
                         if name == "ControllerStatus":
                             self.controller_status = str(value)
-                        else:
+                        elif name == "PyrometerFlags":
                             self.pyrometer_flags = [int(v) for v in value]
+                        elif name == "AlarmDrift":
+                            self.alarm_drift = bool(value)
+                        elif name == "DriftText":
+                            self.drift_text = str(value)
             return results
 
         service.write = checked_write
