@@ -174,6 +174,12 @@ def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_pa
     # time_s is the line's own time (SimTime): whole control periods apart; powers of every zone, fixed ones too.
     assert np.all(np.diff(line_log.time) > 0) and line_log.control_period == 5.0
     assert np.all(line_log.power[:, 1] > 1e6) and line_log.pyrometer.shape[1] == model.plant.n_pyrometers
+    # `python -m jaxforge.deploy plot` draws the new files.
+    pytest.importorskip("matplotlib")
+    from jaxforge.deploy.cli import main
+
+    assert main(["plot", str(log), "--out", str(tmp_path / "figures")]) == 0
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["deploy_cycles.png", "deploy_exit_per_piece.png"]
 
 
 def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
