@@ -480,10 +480,6 @@ class Calibration:
         """Parameters whose standard deviation is within 5 % of their value (what the fit determines)."""
         return self.std <= 0.05 * np.abs(self.estimate)
 
-    def values(self) -> dict:
-        """``LineParams`` field -> fitted value (per-zone fields as a dict zone -> value)."""
-        return dict(zip(self.names, (float(v) for v in self.estimate)))
-
     def summary(self) -> dict:
         return {
             "parameters": {n: {"estimate": float(e), "std": float(s), "base": float(b), "bounds": [float(lo), float(hi)],

@@ -56,11 +56,9 @@ def report_figure(result, bars, path, validation=None) -> Path:
         a.legend()
     else:
         names = list(result.names)
-        z = (result.estimate - result.base) / np.maximum(result.std, 1e-12)
         a.barh(names, (result.estimate / result.base - 1) * 100, xerr=result.std / np.abs(result.base) * 200,
                color="tab:green")
         a.set(xlabel="fitted vs base, % (bars: 2 standard deviations)", title="the fit")
-        del z
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
