@@ -78,3 +78,16 @@ def test_cli_end_to_end_on_a_tiny_log(tmp_path, capsys):
     bad.write_text("\n".join(text[:3] + [",".join(cells)] + text[4:]) + "\n")
     assert main([str(bad), "--out", str(tmp_path / "x.toml")]) == 2
     assert "row 4, column 'zone_power_2_w': must be a number" in capsys.readouterr().err
+
+
+def test_from_time_keeps_only_the_bars_that_entered_since(tmp_path):
+    path = tmp_path / "log.csv"
+    write_log(PLANT, path, PlantRun(n_segments=SEGMENTS, n_bars=3, seed=5))
+    log = read_log(path, BASE)
+    firsts = [float(log.time[log.rows_of(b)[0]]) for b in log.bars]
+    every = replays_from_logs([log], BASE.line_speed, BASE.control_period, SEGMENTS)
+    later = replays_from_logs([log], BASE.line_speed, BASE.control_period, SEGMENTS, from_time_s=firsts[1])
+    assert (every.n_bars, later.n_bars) == (3, 2)
+    np.testing.assert_array_equal(np.asarray(later.power), np.asarray(every.select([1, 2]).power)[:, :later.power.shape[1]])
+    with pytest.raises(ValueError, match="--from-time"):
+        replays_from_logs([log], BASE.line_speed, BASE.control_period, SEGMENTS, from_time_s=firsts[-1] + 1.0)

@@ -39,6 +39,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("fitted.toml"), help="the fitted line file (default %(default)s)")
     p.add_argument("--validate", nargs="*", type=Path, default=[], metavar="LOG",
                    help="held-out logs: exit temperatures predicted by the base and the fitted twin")
+    p.add_argument("--from-time", type=float, default=None, metavar="S",
+                   help="fit only the bars whose first row is at or after S s of log time (e.g. since a drift alarm; "
+                        "the --validate logs are not filtered)")
     p.add_argument("--pyrometer-noise", type=float, default=3.0, metavar="K", help="pyrometer noise (default 3)")
     p.add_argument("--exit-noise", type=float, default=3.0, metavar="K", help="exit temperature noise (default 3)")
     p.add_argument("--starts", type=int, default=4, help="starting points, vmapped (default 4)")
@@ -75,7 +78,7 @@ def run(args) -> dict:
             raise LogFileError(f"--segments {n_segments} differs from the logs' {n} pieces per bar")
     if not args.out.parent.is_dir():
         raise FileNotFoundError(f"--out {args.out}: the folder {args.out.parent} does not exist")
-    bars = replays_from_logs(logs, line.line_speed, line.control_period, n_segments)
+    bars = replays_from_logs(logs, line.line_speed, line.control_period, n_segments, from_time_s=args.from_time)
     print(f"calibrate: {bars.n_bars} bars from {len(logs)} log(s), fitting {', '.join(p.name for p in fit)} "
           f"({config.n_starts} starts, {config.method})", flush=True)
     cal = Calibrator(line, fit, config, n_segments=n_segments)

@@ -58,8 +58,12 @@ class Replays:
                                                              source=tuple(self.source[i] for i in index))
 
 
-def replays_from_logs(logs, line_speed: float, control_period: float, n_pieces: int) -> Replays:
-    """The :class:`Replays` of every bar of ``logs`` (:class:`~jaxforge.twin.linelog.LineLog`), on the host."""
+def replays_from_logs(logs, line_speed: float, control_period: float, n_pieces: int,
+                      from_time_s: float | None = None) -> Replays:
+    """The :class:`Replays` of every bar of ``logs`` (:class:`~jaxforge.twin.linelog.LineLog`), on the host.
+
+    ``from_time_s``: only the bars whose first logged row is at or after this log time (s), e.g. the bars
+    after a drift alarm, so that a recalibration sees the line as it is now."""
     bars = []
     for log in logs:
         if log.n_pieces is not None and log.n_pieces != n_pieces:
@@ -67,10 +71,13 @@ def replays_from_logs(logs, line_speed: float, control_period: float, n_pieces: 
         order = log.bars
         for k, b in enumerate(order):
             rows = log.rows_of(b)
+            if from_time_s is not None and log.time[rows[0]] < from_time_s:
+                continue
             nxt = log.rows_of(order[k + 1])[0] if k + 1 < len(order) else None
             bars.append(_bar(log, b, rows, nxt, line_speed, n_pieces))
     if not bars:
-        raise ValueError("no bars in the logs")
+        raise ValueError("no bars in the logs" + ("" if from_time_s is None else
+                                                  f" that entered at or after {from_time_s:g} s (--from-time)"))
     n = max(len(b["power"]) for b in bars)
     n_z, n_p = bars[0]["power"].shape[1], bars[0]["reading"].shape[1]
 
