@@ -52,6 +52,11 @@ def test_parse_fit_names_and_refuses():
                          ("diameter,diameter", "twice"), ("emissivity[2]", "only efficiency_above_curie")):
         with pytest.raises(ValueError, match=message):
             parse_fit(bad, BASE)
+    # a twin without axial conduction sits on that bound: allowed, and the first start is just inside it
+    assert BASE.axial_conductivity == 0.0
+    cal = Calibrator(BASE, parse_fit("axial_conductivity", BASE), CalibrationConfig(n_starts=2), n_segments=SEGMENTS)
+    starts = cal.starts(n_bars=1)
+    assert np.all(np.isfinite(starts)) and 0.0 < float(cal.theta(starts[0, :1])[0]) < 1.0
 
 
 def test_cli_end_to_end_on_a_tiny_log(tmp_path, capsys):

@@ -106,7 +106,7 @@ def parse_fit(text, line) -> tuple:
             p = FitParameter(field, z, lo, hi)
             if any(q.name == p.name for q in out):
                 raise ValueError(f"--fit names {p.name} twice")
-            if not lo < value < hi:
+            if not lo <= value <= hi:
                 raise ValueError(f"--fit {p.name}: the base line's value {value:g} is outside the physical bounds "
                                  f"[{lo:g}, {hi:g}]")
             out.append(p)
@@ -326,9 +326,11 @@ class Calibrator:
         return np.concatenate([u, entry.reshape(len(u), -1) / self.ENTRY_SCALE], axis=1), loss
 
     def starts(self, n_bars: int) -> np.ndarray:
-        """(n_starts, unknowns): the base line, then draws in the middle 80 % of every bound."""
+        """(n_starts, unknowns): the base line (moved 1 % of the range inside a bound it sits on, e.g. a twin
+        without axial conduction), then draws in the middle 80 % of every bound."""
         rng = np.random.default_rng(self.config.seed)
-        u = [self.u_of(self.base_values)]
+        inset = 0.01 * (self.high - self.low)
+        u = [self.u_of(np.clip(self.base_values, self.low + inset, self.high - inset))]
         for _ in range(self.config.n_starts - 1):
             u.append(_logit(rng.uniform(0.1, 0.9, len(self.fit))).astype(np.float32))
         nuisance = np.zeros(n_bars * self.n_modes)
