@@ -62,14 +62,15 @@ class EvalConfig:
 
 
 def _table(controllers: dict, title: str) -> str:
-    head = f"{'controller':20s}" + "".join(f"{h:>12s}" for _, h, _, _ in TABLE_METRICS)
+    width = max([20] + [len(n) + 1 for n in controllers])  # the names as long as they come, columns aligned
+    head = f"{'controller':{width}s}" + "".join(f"{h:>12s}" for _, h, _, _ in TABLE_METRICS)
     lines = [title, head, "-" * len(head)]
     for name, m in controllers.items():
         cells = []
         for key, _, scale, fmt in TABLE_METRICS:
             v = m[key] * scale
             cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
-        lines.append(f"{name:20s}" + "".join(cells))
+        lines.append(f"{name:{width}s}" + "".join(cells))
     return "\n".join(lines)
 
 
