@@ -99,6 +99,11 @@ SCENARIOS = {
 SCENARIOS["wide"] = SCENARIOS["train"].replace(
     efficiency_scale=jnp.asarray((0.92, 1.04), jnp.float32), diameter_scale=jnp.asarray((0.985, 1.03), jnp.float32),
     emissivity=jnp.asarray((0.65, 0.9), jnp.float32))
+# The training scenario's bars (stock temperature, profile, head and hold positions) on physics that do not
+# change from bar to bar: a plant with fixed hidden parameters, the case a calibration fits (bench/twin_loop.py).
+SCENARIOS["stock"] = Scenario.fixed().replace(
+    **{k: getattr(SCENARIOS["train"], k) for k in ("bar_temperature", "profile_gradient", "profile_ripple",
+                                                   "head_position", "hold_head_position")})
 # A plant that is not the controller's twin (the experiment layer puts the test plant's physics,
 # jaxforge/data/lines/mismatched.toml, under it): the training ranges of the bar and the line around it.
 SCENARIOS["mismatch"] = SCENARIOS["train"]
@@ -115,6 +120,7 @@ SENSOR_FAULTS = {
     "mismatch": dict(noise=3.0, zone_bias=5.0, dropout=0.01),
 }
 SENSOR_FAULTS["wide"] = SENSOR_FAULTS["train"]
+SENSOR_FAULTS["stock"] = SENSOR_FAULTS["train"]
 
 
 def sample(key, scenario: Scenario) -> dict:
