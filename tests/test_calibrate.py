@@ -59,7 +59,10 @@ def test_parse_fit_names_and_refuses():
     assert np.all(np.isfinite(starts)) and 0.0 < float(cal.theta(starts[0, :1])[0]) < 1.0
 
 
-def test_cli_end_to_end_on_a_tiny_log(tmp_path, capsys):
+def test_cli_end_to_end_on_a_tiny_log(tmp_path, capsys, monkeypatch):
+    # The diameter is made to look unidentified: the fitted file must keep its base value, the rest the estimate.
+    from jaxforge.calibrate.fit import Calibration
+    monkeypatch.setattr(Calibration, "unidentified", property(lambda self: np.asarray(self.names) == "diameter"))
     write_log(PLANT, tmp_path / "fit.csv", PlantRun(n_segments=SEGMENTS, n_bars=3, seed=3))
     write_log(PLANT, tmp_path / "val.csv", PlantRun(n_segments=SEGMENTS, n_bars=2, seed=4))
     out = tmp_path / "fitted.toml"
@@ -71,7 +74,10 @@ def test_cli_end_to_end_on_a_tiny_log(tmp_path, capsys):
     assert fitted.name == "default-fitted" and fitted.layout == BASE.layout
     report = json.loads(out.with_suffix(".report.json").read_text())
     assert set(report["parameters"]) == {p.name for p in parse_fit(FIT, BASE)}
-    assert abs(fitted.diameter - report["parameters"]["diameter"]["estimate"]) < 1e-9
+    assert abs(fitted.liner_emissivity - report["parameters"]["liner_emissivity"]["estimate"]) < 1e-9
+    assert fitted.diameter == BASE.diameter == report["written"]["diameter"]
+    assert abs(report["parameters"]["diameter"]["estimate"] - BASE.diameter) > 1e-4
+    assert "diameter: not identified, the fitted line keeps the base value" in printed
     v = report["validation"]["exit_rms_k"]
     assert v["fitted"] < 2.0 < v["base"]
     assert out.with_suffix(".report.png").stat().st_size > 10_000

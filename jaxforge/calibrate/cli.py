@@ -49,6 +49,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("lm", "lbfgs"), default="lm",
                    help="Levenberg-Marquardt (default) or optax L-BFGS")
     p.add_argument("--segments", type=int, default=None, help="twin segments (default: the logs' pieces per bar)")
+    p.add_argument("--keep-unidentified", action="store_true",
+                   help="write the estimate of a parameter the logs do not determine (default: keep its base value)")
     p.add_argument("--no-plot", action="store_true", help="skip the report figure")
     return p
 
@@ -106,8 +108,13 @@ def run(args) -> dict:
             "pyrometer_rms_k": {k: rms(pyrometer_errors(v, vbars)) for k, v in val.items()},
             "pieces": int(exit_errors(val["fitted"], vbars).size)}
         val["bars"] = vbars
+    # A parameter the logs do not determine keeps its base value in the fitted file (its estimate is wherever
+    # the optimiser stopped inside the bounds; a condition the logs lack, a warm hold say, would expose it).
+    keep = result.unidentified & (not args.keep_unidentified)
     values = {}
-    for p, v in zip(fit, result.estimate):
+    for p, v, k in zip(fit, result.estimate, keep):
+        if k:
+            continue
         if p.zone is None:
             values[p.field] = float(v)
         else:
@@ -115,10 +122,14 @@ def run(args) -> dict:
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     header = [f"Fitted by python -m jaxforge.calibrate on {stamp} from {bars.n_bars} bars "
               f"({', '.join(str(p) for p in args.logs)}), base line {line.source}:"]
-    header += [f"  {n} = {e:.6g} +- {s:.2g} (base {b:.6g})" for n, e, s, b in
-               zip(result.names, result.estimate, result.std, result.base)]
+    header += [f"  {n} = {e:.6g} +- {s:.2g} (base {b:.6g})" + (", not identified: base value written" if no and
+                                                                 not args.keep_unidentified else "")
+               for n, e, s, b, no in zip(result.names, result.estimate, result.std, result.base, result.unidentified)]
     header += [f"  note: {n}" for n in result.notes]
     fitted = with_param_values(line, values, str(args.out))
+    now = fitted.param_values()
+    report["written"] = {p.name: float(now[p.field] if p.zone is None else np.asarray(now[p.field])[p.zone])
+                         for p in fit}
     fitted = dataclasses.replace(fitted, name=f"{line.name}-fitted",
                                  description=f"{line.description} (fitted to {bars.n_bars} logged bars)")
     args.out.write_text(line_to_toml(fitted, "\n".join(header)))
@@ -132,6 +143,9 @@ def run(args) -> dict:
         print(f"  {n:28s} {e:10.5g} +- {s:.2g}   (base {b:.5g})")
     for n in result.notes:
         print(f"  note: {n}")
+    for n, no in zip(result.names, result.unidentified):
+        if no and not args.keep_unidentified:
+            print(f"  {n}: not identified, the fitted line keeps the base value (--keep-unidentified writes the estimate)")
     r = report["fit_residuals_k"]
     print(f"  pyrometer RMS {r['pyrometer_rms']['base']:.2f} K -> {r['pyrometer_rms']['fitted']:.2f} K, exit RMS "
           f"{r['exit_rms']['base']:.2f} K -> {r['exit_rms']['fitted']:.2f} K ({result.seconds:.0f} s)")

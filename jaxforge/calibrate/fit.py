@@ -435,12 +435,17 @@ def rms(x) -> float:
     return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
 
 
+#: A parameter whose standard deviation exceeds this fraction of its physical range is not identified: the
+#: logs leave it where the prior (the bounds) puts it.
+UNIDENTIFIED_FRACTION = 0.2
+
+
 def identifiability_notes(fit, estimate, std, corr, width, relative_limit=0.05, corr_limit=0.9) -> list:
     """Plain-language notes: parameters the logs do not determine, and pairs that trade off."""
     notes = []
     for i, p in enumerate(fit):
         rel = std[i] / max(abs(estimate[i]), 1e-12)
-        if std[i] > 0.2 * width[i]:
+        if std[i] > UNIDENTIFIED_FRACTION * width[i]:
             notes.append(f"{p.name} is not identified by these logs (its standard deviation {std[i]:.3g} is that of "
                          f"its physical range): no logged reading depends on it enough; keep the base value or log "
                          f"the conditions that excite it")
@@ -482,12 +487,18 @@ class Calibration:
         """Parameters whose standard deviation is within 5 % of their value (what the fit determines)."""
         return self.std <= 0.05 * np.abs(self.estimate)
 
+    @property
+    def unidentified(self) -> np.ndarray:
+        """Parameters the logs do not determine at all (standard deviation that of their physical range):
+        the fitted line file keeps their base values."""
+        return self.std > UNIDENTIFIED_FRACTION * (self.high - self.low)
+
     def summary(self) -> dict:
         return {
             "parameters": {n: {"estimate": float(e), "std": float(s), "base": float(b), "bounds": [float(lo), float(hi)],
-                               "identified": bool(ok)}
-                           for n, e, s, b, lo, hi, ok in zip(self.names, self.estimate, self.std, self.base, self.low,
-                                                             self.high, self.identified)},
+                               "identified": bool(ok), "unidentified": bool(no)}
+                           for n, e, s, b, lo, hi, ok, no in zip(self.names, self.estimate, self.std, self.base,
+                                                                 self.low, self.high, self.identified, self.unidentified)},
             "correlation": {"names": list(self.names), "matrix": np.round(self.correlation, 4).tolist()},
             "notes": list(self.notes), "residual_variance_ratio": self.s2, "residuals": self.n_residuals,
             "start_losses": None if self.start_losses is None else [float(v) for v in self.start_losses],
