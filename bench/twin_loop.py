@@ -118,7 +118,11 @@ def main(argv=None) -> int:
     ap.add_argument("--drift-bars", type=int, default=24)
     ap.add_argument("--speedup", type=float, default=50.0)
     ap.add_argument("--fit", default="k_hot,emissivity_coil,diameter")
-    ap.add_argument("--adapt-steps", type=int, default=5_000_000)
+    # PPO from a trained policy moves slowly (5 M steps x 3 seeds: 82-86 % desired on the fitted twin, from
+    # 63 %); the gradient fine-tuning through the fitted twin does the adaptation, after one PPO chunk that
+    # refits the value function (it is what PPO's chunking allows as the least).
+    ap.add_argument("--adapt-steps", type=int, default=1, help="PPO env steps (rounded up to one chunk)")
+    ap.add_argument("--adapt-finetune-steps", type=int, default=300, help="gradient fine-tuning steps")
     ap.add_argument("--adapt-seeds", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("twin_loop.json"))
     ap.add_argument("--figure", type=Path, default=ROOT / "docs" / "twin_loop.png")
@@ -149,8 +153,8 @@ def main(argv=None) -> int:
         out["adapt_seconds"] = command(
             ["train.py", "--line", fitted, "--init-from", args.run, "--runs-dir", w, "--name", "adapted",
              "--test-plant", "mismatched", "--num-seeds", args.adapt_seeds, "--num-envs", 2048,
-             "--total-timesteps", args.adapt_steps, "--eval-scenarios", "mismatch", "held-out",
-             "--eval-optimum-episodes", 0], "adapt")
+             "--total-timesteps", args.adapt_steps, "--finetune-steps", args.adapt_finetune_steps,
+             "--eval-scenarios", "mismatch", "held-out", "--eval-optimum-episodes", 0], "adapt")
     out["eval_adapted"] = json.loads((adapted / "eval.json").read_text())
     if (args.run / "eval.json").is_file():
         out["eval_before"] = json.loads((args.run / "eval.json").read_text())
