@@ -8,6 +8,8 @@
   the gains on training episodes.
 * :func:`schedule` - an open-loop power schedule per episode (the gradient optimum of
   :mod:`jaxforge.evaluate.optimum`).
+* :func:`mpc` - receding-horizon control through the twin (:class:`jaxforge.control.Planner`), nominal or
+  robust (an ensemble of parameter draws), on the twin's state or the estimator's.
 
 All settings are in SI units (W, W/K, ...); every search scores with :func:`~.rollout.cost` on
 episodes drawn from keys that the evaluation itself never uses.
@@ -21,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.control import MpcConfig, Planner
 from jaxforge.evaluate.rollout import Controller, cost, run_episodes_jax
 
 
@@ -177,3 +180,29 @@ def schedule(actions, name: str = "optimum") -> Controller:
         return params[env_state.step], memory
 
     return Controller(name, act, jnp.asarray(actions, jnp.float32), per_episode=True)
+
+
+# --------------------------------------------------------------------------------------------- MPC
+def mpc(env, env_params, cfg: MpcConfig = MpcConfig(), estimated: bool | None = None,
+        name: str | None = None, initial_plan=None) -> Controller:
+    """Receding-horizon control (:class:`jaxforge.control.Planner`): each period the next ``cfg.horizon``
+    periods optimised on the twin from the bar as it is now, the first applied, the rest (shifted) the next
+    period's warm start (the controller's memory).  ``estimated``: start from the estimator's mean instead of
+    the twin's state (default: when the env's observation is "estimated"); ``initial_plan`` (horizon, n)
+    actions: the first period's warm start (default: the recipe), the controller's params."""
+    planner = Planner(env, env_params, cfg)
+    estimated = env.config.observation == "estimated" if estimated is None else estimated
+    if estimated and env.config.observation != "estimated":
+        raise ValueError("mpc estimated=True needs an env with observation 'estimated' (the estimator in the loop)")
+
+    def init(params, env_state):
+        return {"plan": params}
+
+    def act(params, memory, obs, env_state, key):
+        action, plan, _ = planner.act(planner.bar_from_env(env_state, estimated), memory["plan"])
+        return action, {"plan": plan}
+
+    plan = planner.initial_plan() if initial_plan is None else jnp.asarray(initial_plan, jnp.float32)
+    if plan.shape != (cfg.horizon, env.num_actions):
+        raise ValueError(f"mpc initial_plan must be ({cfg.horizon}, {env.num_actions}), got {plan.shape}")
+    return Controller(name or ("mpc_robust" if cfg.members > 1 else "mpc"), act, plan, init=init)

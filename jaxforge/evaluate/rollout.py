@@ -96,15 +96,24 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
     return one
 
 
-def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool = False):
+def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool = False, batch: int | None = None):
     """Run one episode per key (vmapped, one compiled call); returns a dict of numpy arrays.
+
+    ``batch``: episodes vmapped at a time (``lax.map`` over batches, still one compiled call), for a
+    controller whose memory per episode is large (the MPC's backward passes).
 
     With ``trajectory=True`` also returns per-step arrays (segment temperatures and positions, time,
     mode, zone powers) with axes (episode, step, ...), for plots of one or a few episodes.
     """
     one = _episode(env, env_params, controller, trajectory)
     in_axes = (0 if controller.per_episode else None, 0)
-    out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
+    if batch is None or batch >= keys.shape[0]:
+        out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
+    else:
+        per = controller.per_episode
+        f = lambda p, k: jax.lax.map(lambda x: one(x[0] if per else p, x[1]), (p if per else None, k),  # noqa: E731
+                                     batch_size=batch)
+        out = jax.jit(f)(controller.params, keys)
     return jax.tree.map(np.asarray, out)
 
 

@@ -1,4 +1,5 @@
-"""The evaluation of a trained controller against the recipe, PID and the gradient optimum.
+"""The evaluation of a trained controller against the recipe, PID, the gradient optimum and (switched on by
+``EvalConfig.mpc`` / ``mpc_robust``) receding-horizon control through the twin.
 
 :func:`evaluate` takes the environments (a function of the scenario name) and the trained policies
 as controllers, finds the recipe and the PID gains on training episodes, runs every controller on
@@ -20,6 +21,7 @@ from typing import Callable
 import jax
 import numpy as np
 
+from jaxforge.control import MpcConfig
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
@@ -48,6 +50,15 @@ class EvalConfig:
     tune_episodes: int = _f(16, "training-scenario episodes on which the recipe and the PID gains are searched")
     optimum_episodes: int = _f(32, "first N evaluation episodes on which the gradient optimum is computed (0: skip)")
     optimum_iterations: int = _f(160, "Adam steps of the gradient optimum")
+    mpc: bool = _f(False, "run the receding-horizon controller on the twin (jaxforge.control.mpc) beside the others")
+    mpc_robust: bool = _f(False, "run the robust MPC (expected cost over an ensemble of parameter draws, the "
+                                 "limit on the worst member)")
+    mpc_horizon: int = _f(MpcConfig.horizon, "control periods the MPC optimises ahead")
+    mpc_iterations: int = _f(MpcConfig.iterations, "projected Adam steps of the MPC per control period")
+    mpc_members: int = _f(4, "parameter draws of the robust MPC (member 0: the nominal twin)")
+    mpc_episodes: int = _f(0, "first N evaluation episodes the MPC row runs on (0: all of them)")
+    mpc_robust_episodes: int = _f(0, "first N evaluation episodes the robust MPC row runs on (0: as mpc_episodes; "
+                                     "it costs mpc_members times the MPC)")
     figures: bool = _f(True, "write the PNG figures")
 
     def validate(self):
@@ -55,10 +66,28 @@ class EvalConfig:
                   ("optimum_episodes", self.optimum_episodes >= 0, ">= 0 (capped at episodes)"),
                   ("seed", self.seed >= -1, ">= 0, or -1 (the run's seed + 1000003)"),
                   ("optimum_iterations", self.optimum_iterations >= 1, ">= 1"),
+                  ("mpc_horizon", self.mpc_horizon >= 1, ">= 1 control period"),
+                  ("mpc_iterations", self.mpc_iterations >= 1, ">= 1"),
+                  ("mpc_members", self.mpc_members >= 2, ">= 2 (member 0 is the nominal twin)"),
+                  ("mpc_episodes", self.mpc_episodes >= 0, ">= 0 (0: every evaluation episode)"),
+                  ("mpc_robust_episodes", self.mpc_robust_episodes >= 0, ">= 0 (0: as mpc_episodes)"),
                   ("scenarios", len(self.scenarios) >= 1, "at least one scenario name"))
         for name, ok, allowed in checks:
             if not ok:
                 raise ValueError(f"evaluation {name} must be {allowed}, got {getattr(self, name)!r}")
+        for _, mpc_cfg in self.mpc_configs():
+            mpc_cfg.validate()
+
+    def mpc_row_episodes(self, name: str) -> int:
+        """Evaluation episodes the MPC row ``name`` runs on."""
+        n = (self.mpc_robust_episodes if name == "mpc_robust" else 0) or self.mpc_episodes or self.episodes
+        return min(n, self.episodes)
+
+    def mpc_configs(self) -> list:
+        """``(row name, MpcConfig)`` of the MPC rows switched on."""
+        base = MpcConfig(horizon=self.mpc_horizon, iterations=self.mpc_iterations)
+        return ([("mpc", base)] if self.mpc else []) + (
+            [("mpc_robust", dataclasses.replace(base, members=self.mpc_members))] if self.mpc_robust else [])
 
 
 def _table(controllers: dict, title: str) -> str:
@@ -72,6 +101,10 @@ def _table(controllers: dict, title: str) -> str:
         lines.append(f"{name:20s}" + "".join(cells))
     return "\n".join(lines)
 
+
+#: Episodes per compiled batch of an MPC row (the memory of its backward passes: about 0.6 MB per episode at
+#: the default horizon).
+MPC_BATCH = 250
 
 #: Scenarios on a plant that is not the controller's twin, with faulty pyrometers: a full-state policy is
 #: also run on the estimator's output there (``<name>_on_estimate``).
@@ -116,7 +149,10 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         "episodes": cfg.episodes, "seed": cfg.seed, "primary_scenario": primary,
         "settings": {"recipe_w": recipe_w.tolist(), "recipe_tuning_cost": recipe_cost, "pid": gains,
                      "pid_tuning_cost": pid_cost, "hold_w": hold_w, "tune_episodes": cfg.tune_episodes,
-                     "optimum_episodes": cfg.optimum_episodes, "optimum_iterations": cfg.optimum_iterations},
+                     "optimum_episodes": cfg.optimum_episodes, "optimum_iterations": cfg.optimum_iterations,
+                     **({"mpc": {name: dataclasses.asdict(c) for name, c in cfg.mpc_configs()},
+                         "mpc_episodes": {name: cfg.mpc_row_episodes(name) for name, _ in cfg.mpc_configs()}}
+                        if cfg.mpc_configs() else {})},
         "scenarios": {},
     }
     exit_records = {}
@@ -139,6 +175,14 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
                          f"{per[name]['estimate_rms_upstream']:.2f} K at the end of the fixed zones, "
                          f"{per[name]['pyrometers_rejected']} readings rejected")
             log(f"{scenario}: {name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s){extra}")
+        for name, mpc_cfg in cfg.mpc_configs():
+            n = cfg.mpc_row_episodes(name)
+            t0 = time.time()
+            records[name] = run_episodes(env, env_params, ctl.mpc(env, env_params, mpc_cfg, name=name), eval_keys[:n],
+                                         batch=MPC_BATCH)
+            per[name] = dict(metrics(records[name], env.spec), seconds=time.time() - t0)
+            log(f"{scenario}: {name} on the first {n} episodes (horizon {mpc_cfg.horizon} periods, "
+                f"{mpc_cfg.iterations} Adam steps per period, {mpc_cfg.members} member(s), {time.time() - t0:.0f} s)")
         entry = {"controllers": per}
         if cfg.optimum_episodes:
             n = cfg.optimum_episodes
@@ -189,6 +233,17 @@ def _figures(out_dir, make_env, policies, primary, eval_keys, exit_records, trai
                             f"(red: required {spec.required_low:.0f}-{spec.required_high:.0f} C, "
                             f"blue: desired {spec.desired_low:.0f}-{spec.desired_high:.0f} C)", spec=spec)
         written.append(path.name)
+        mpc_names = [n for n in ("mpc", "mpc_robust") if n in recs]
+        drl_name = next((c.name for c in policies if c.name in recs), None)
+        if mpc_names:
+            # DRL beside the MPC on the MPC's episodes (it may run on the first N only).
+            n = min(len(recs[name]) for name in mpc_names)
+            side = {name: recs[name][:n] for name in ([drl_name] if drl_name else []) + mpc_names}
+            path = out_dir / f"exit_per_piece_drl_vs_mpc_{scenario}.png"
+            plot_exit_per_piece(side, path, f"Exit temperature per piece, {scenario} scenario, first {n} episodes "
+                                f"(red: required {spec.required_low:.0f}-{spec.required_high:.0f} C, blue: desired "
+                                f"{spec.desired_low:.0f}-{spec.desired_high:.0f} C)", spec=spec)
+            written.append(path.name)
     if training_csv is not None and Path(training_csv).is_file():
         if plot_training_curve(training_csv, out_dir / "training_curve.png"):
             written.append("training_curve.png")

@@ -1,0 +1,141 @@
+"""Receding-horizon control through the twin (jaxforge.control.mpc): against the open-loop optimum, the warm
+start, the 1100 C limit on a bar built to break it, bad settings refused before compiling."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge.control import MpcConfig, Planner
+from jaxforge.env import EnvConfig, HeatingEnv, Scenario, wrap
+from jaxforge.evaluate import EvalConfig
+from jaxforge.evaluate import controllers as ctl
+from jaxforge.evaluate.optimum import OptimumConfig, episode_loss, optimise
+from jaxforge.evaluate.rollout import episode_keys, metrics, run_episodes
+from jaxforge.twin import LineConfig
+
+ENV = wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=8))))
+KEYS = episode_keys(jax.random.PRNGKey(3), 1)
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return ENV.default_params("nominal")
+
+
+def _recipe_actions(params, steps):
+    a = ENV.power_to_action(ENV.controlled_power(jnp.asarray(ENV.config.plant.recipe_power, jnp.float32)), params)
+    return jnp.broadcast_to(a, (steps, ENV.num_actions))
+
+
+def _env_state_after(params, key, actions):
+    """The env state of the episode of ``key`` after ``actions`` (steps, n)."""
+    k_reset, _ = jax.random.split(key)
+    _, state = ENV.reset(k_reset, params)
+    step = jax.jit(lambda s, a: ENV.step_env(key, s, a, params)[1])
+    for a in actions:
+        state = step(state, a)
+    return state
+
+
+def test_mpc_over_the_whole_episode_matches_the_open_loop_optimum(nominal):
+    """A horizon over the whole episode: the first solve is the optimum's problem (same objective, same step
+    rule: the same loss after the same steps), and the closed loop from that plan ends at the optimum's exits."""
+    steps = int(nominal.max_steps)
+    start = _recipe_actions(nominal, steps)
+    opt_cfg = OptimumConfig(iterations=80)
+    actions, losses = optimise(ENV, nominal, KEYS, start, opt_cfg)
+    cfg = MpcConfig(horizon=steps, iterations=80)
+    planner = Planner(ENV, nominal, cfg)
+    state0 = _env_state_after(nominal, KEYS[0], [])
+    plan, best, _ = jax.jit(planner.solve)(planner.bar_from_env(state0), start)
+    assert float(best) == pytest.approx(float(losses["final_loss"][0]), rel=0.02, abs=2e-3)
+    # The open-loop optimum's loss of the MPC's plan (the episode's objective): as good as its own.
+    loss = episode_loss(ENV, nominal, opt_cfg)
+    assert float(loss(plan, KEYS[0])) <= float(losses["final_loss"][0]) * 1.05 + 2e-3
+    # Closed loop: re-planned every period (one step each, warm-started), from the first plan.
+    closed = run_episodes(ENV, nominal, ctl.mpc(ENV, nominal, dataclasses.replace(cfg, iterations=1),
+                                                initial_plan=plan), KEYS)
+    optimum = run_episodes(ENV, nominal, ctl.schedule(actions), KEYS)
+    np.testing.assert_allclose(closed["exit_temperature"], optimum["exit_temperature"], atol=1.0)
+    m = metrics(closed, ENV.spec)
+    assert m["fraction_desired"] == 1.0 and m["mean_abs_error"] < 0.5
+    assert float(losses["initial_loss"][0]) > 2.0 * float(best)  # the recipe's start was not already the optimum
+
+
+def test_warm_start_converges_in_fewer_iterations(nominal):
+    """Mid-bar: from the previous period's plan shifted by one period, the solve gets within 1 % of the best
+    cost found in fewer Adam steps than from the recipe."""
+    params = ENV.default_params("held-out")
+    key = episode_keys(jax.random.PRNGKey(11), 1)[0]
+    cfg = MpcConfig(horizon=24, iterations=40)
+    planner = Planner(ENV, params, cfg)
+    solve = jax.jit(planner.solve)
+    t = 110  # the bar's head is past the shear: pieces are cut within the horizon
+    recipe = planner.initial_plan()
+    before = _env_state_after(params, key, recipe[:1].repeat(t - 1, 0))
+    previous, _, _ = solve(planner.bar_from_env(before), recipe)
+    now = _env_state_after(params, key, recipe[:1].repeat(t - 1, 0).tolist() + [previous[0]])
+    bar = planner.bar_from_env(now)
+    _, best_warm, warm = solve(bar, planner.shift(previous))
+    _, best_cold, cold = solve(bar, recipe)
+    warm, cold = np.asarray(warm), np.asarray(cold)
+    best = min(float(best_warm), float(best_cold))
+    tol = best + 0.01 * (cold[0] - best)
+    first = lambda hist: int(np.argmax(np.minimum.accumulate(hist) <= tol)) if np.any(hist <= tol) else len(hist)  # noqa: E731
+    assert cold[0] > warm[0]
+    assert first(warm) < first(cold), (first(warm), first(cold))
+
+
+def test_the_limit_holds_on_hot_stock_that_tempts_it():
+    """Stock at 150 C and an exit target of 1098 C: a bar leaves the last zone a few K hotter than it reaches the
+    shear, so exits at the target take elements above 1100 C.  The MPC presses against the limit instead: every
+    element at most 1100 C, within a few K of it, and the exits below the target (the price of the limit)."""
+    hot = ENV.default_params(Scenario.fixed(bar_temperature=150.0), target=1098.0)
+    keys = episode_keys(jax.random.PRNGKey(5), 1)
+    held = run_episodes(ENV, hot, ctl.mpc(ENV, hot, MpcConfig(horizon=12, iterations=5)), keys)
+    limit = ENV.spec.max_temperature
+    peak, exits = float(held["peak_temperature"][0]), held["exit_temperature"][0]
+    assert limit - 8.0 < peak <= limit, peak
+    assert np.all(np.isfinite(exits)) and np.mean(exits) < 1098.0 - 1.0, np.mean(exits)
+
+
+def test_robust_members_are_drawn_around_the_nominal_twin(nominal):
+    planner = Planner(ENV, nominal, MpcConfig(horizon=4, iterations=1, members=3))
+    eff = np.asarray(planner.members.efficiency_above_curie)
+    assert eff.shape[0] == 3
+    np.testing.assert_array_equal(eff[0], np.asarray(nominal.estimator.line.efficiency_above_curie))
+    ratio = eff[1:] / eff[0]
+    assert np.all((ratio >= 0.97 - 1e-6) & (ratio <= 1.03 + 1e-6)) and np.any(np.abs(ratio - 1) > 1e-4)
+
+
+@pytest.mark.parametrize("field, value", [("horizon", 0), ("iterations", -1), ("members", 0),
+                                          ("learning_rate", 0.0), ("constraint_margin", -1.0)])
+def test_bad_mpc_settings_are_refused_before_compiling(nominal, count_compiles, field, value):
+    with count_compiles() as seen, pytest.raises(ValueError, match=f"MpcConfig.{field} must be"):
+        ctl.mpc(ENV, nominal, MpcConfig(**{field: value}))
+    assert seen.compiled == []
+
+
+@pytest.mark.parametrize("field, value", [("mpc_horizon", 0), ("mpc_iterations", -3), ("mpc_members", 1),
+                                          ("mpc_episodes", -1)])
+def test_bad_evaluation_mpc_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"evaluation {field} must be"):
+        EvalConfig(mpc=True, **{field: value}).validate()
+
+
+def test_the_deployed_call_gives_powers_within_bounds_and_carries_the_plan(nominal):
+    planner = Planner(ENV, nominal, MpcConfig(horizon=6, iterations=2))
+    next_powers = planner.compiled()
+    n = ENV.config.line.n_segments
+    # A bar under zones 4-5 (its head 1 m before the shear), 30 K colder than the target there.
+    bar = Planner.measured(np.full(n, 1040.0), np.ones(n, bool), tail=25.0, time_s=650.0, in_hold=False, hold_time=0.0)
+    plan = planner.initial_plan()
+    powers, plan2, _ = next_powers(bar, plan)
+    p_max = np.asarray(ENV.controlled_power(nominal.line.zone_max_power))
+    assert powers.shape == (ENV.num_actions,) and np.all((np.asarray(powers) >= 0) & (np.asarray(powers) <= p_max))
+    assert plan2.shape == plan.shape and not np.allclose(plan2, plan)
+    # Too cold: the planner asks for more than the recipe in the last zone.
+    assert float(powers[-1]) > float(ENV.config.plant.recipe_power[-1])
