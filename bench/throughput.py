@@ -249,6 +249,22 @@ def write_results(results: dict, path: Path) -> None:
         lines += [f"| {r['observation']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in e["env"]]
         lines += ["", f"Training on the estimate (32 members, faulty pyrometers) runs the env at "
                   f"{e['env_estimated_vs_full']:.3f} x the speed of the full observation.", ""]
+    mpc = path.with_name("mpc.json")
+    if mpc.is_file():
+        m = json.loads(mpc.read_text())
+        d, pol = m["deployed"], m["policy"]
+        lines += [f"## MPC (`python bench/mpc.py`, one run, {m['machine']['cpu']}, {m['machine']['date']})", "",
+                  "One control step of the receding-horizon controller (the jitted solve the edge controller calls, "
+                  "warm-started from the previous step's plan) on states along a held-out production bar; the "
+                  f"control period is {m['control_period_s']:g} s:", "",
+                  "| horizon (periods) | Adam steps | members | solve median (ms) | p95 (ms) | compile (s) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {r['horizon']} | {r['iterations']} | {r['members']} | {r['solve_ms_median']:.1f} | "
+                  f"{r['solve_ms_p95']:.1f} | {r['compile_s']:.1f} |" for r in m["solve"]]
+        lines += ["", f"Deployed settings (horizon {d['horizon']}, {d['iterations']} steps): p95 <= 1 s "
+                  f"{'met' if d['meets_1_s_p95'] else 'NOT met'}. The policy's inference (64x64 actor-critic, one "
+                  f"observation, jitted): median {pol['inference_ms_median']:.3f} ms, p95 "
+                  f"{pol['inference_ms_p95']:.3f} ms.", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]

@@ -119,6 +119,11 @@ def test_bad_mpc_settings_are_refused_before_compiling(nominal, count_compiles, 
     assert seen.compiled == []
 
 
+def test_the_estimate_is_refused_on_an_env_without_an_estimator(nominal):
+    with pytest.raises(ValueError, match="observation 'estimated'"):
+        ctl.mpc(ENV, nominal, MpcConfig(horizon=4, iterations=1), estimated=True)
+
+
 @pytest.mark.parametrize("field, value", [("mpc_horizon", 0), ("mpc_iterations", -3), ("mpc_members", 1),
                                           ("mpc_episodes", -1)])
 def test_bad_evaluation_mpc_settings_name_the_field(field, value):
@@ -139,3 +144,32 @@ def test_the_deployed_call_gives_powers_within_bounds_and_carries_the_plan(nomin
     assert plan2.shape == plan.shape and not np.allclose(plan2, plan)
     # Too cold: the planner asks for more than the recipe in the last zone.
     assert float(powers[-1]) > float(ENV.config.plant.recipe_power[-1])
+
+
+def test_the_planner_follows_another_line_file():
+    """tests/data/lines/four_zones.toml (two controlled zones): one action per controlled zone, the robust
+    members drawn, the powers within that line's bounds."""
+    from pathlib import Path
+
+    from jaxforge.experiment import Experiment, build_env
+
+    four = str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")
+    env, params = build_env(Experiment().replace(line=dict(file=four, segments=6), env=dict(scenario="nominal")))
+    planner = Planner(env, params, MpcConfig(horizon=4, iterations=2, members=2))
+    n = env.config.line.n_segments
+    bar = Planner.measured(np.full(n, 1000.0), np.ones(n, bool), tail=float(params.line.line_length) - 4.5,
+                           time_s=600.0, in_hold=False, hold_time=0.0)
+    powers, plan, _ = planner.compiled()(bar, planner.initial_plan())
+    p_max = np.asarray(env.controlled_power(params.line.zone_max_power))
+    assert powers.shape == (2,) and plan.shape == (4, 2)
+    assert np.all((np.asarray(powers) >= 0) & (np.asarray(powers) <= p_max))
+
+
+def test_the_results_table_reproduces_the_mpc_rows_flags():
+    from jaxforge.evaluate.table import _eval_flags
+
+    cfg = EvalConfig(mpc=True, mpc_robust=True, mpc_iterations=3, mpc_robust_episodes=200)
+    settings = {"mpc": {name: dataclasses.asdict(c) for name, c in cfg.mpc_configs()},
+                "mpc_episodes": {name: cfg.mpc_row_episodes(name) for name, _ in cfg.mpc_configs()}}
+    flags = _eval_flags({"episodes": 1000, "settings": settings})
+    assert flags.split() == ["--mpc", "--mpc-robust", "--mpc-robust-episodes", "200", "--mpc-iterations", "3"]

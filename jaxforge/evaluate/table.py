@@ -56,6 +56,19 @@ def _eval_flags(ev: dict) -> str:
     for key in ("optimum_episodes", "optimum_iterations"):
         if settings.get(key, getattr(default, key)) != getattr(default, key):
             flags += f" --{key.replace('_', '-')} {settings[key]}"
+    mpc = settings.get("mpc", {})  # the MPC rows (EvalConfig.mpc, mpc_robust) and their settings
+    for name, cfg in mpc.items():
+        flags += f" --{name.replace('_', '-')}"
+        episodes = settings.get("mpc_episodes", {}).get(name, ev.get("episodes"))
+        if episodes != ev.get("episodes"):
+            flags += f" --{name.replace('_', '-')}-episodes {episodes}"
+    if mpc:
+        cfg = next(iter(mpc.values()))
+        for key in ("horizon", "iterations"):
+            if cfg[key] != getattr(default, f"mpc_{key}"):
+                flags += f" --mpc-{key} {cfg[key]}"
+        if "mpc_robust" in mpc and mpc["mpc_robust"]["members"] != default.mpc_members:
+            flags += f" --mpc-members {mpc['mpc_robust']['members']}"
     return flags
 
 
