@@ -26,6 +26,9 @@ MW = 1.0e6
 #: there (after the 8th stroke it is back where the hold began).  See docs/physics.md.
 PAPER_HOLD_TURNS = (64.0, 60.0, 60.0, 64.0, 64.0, 60.0, 60.0, 64.0)
 PAPER_HOLD_DURATION = 540.0
+#: Most rings per segment: the unrolled tridiagonal solve grows with the count, and 64 rings of 1 mm are
+#: far finer than any penetration depth the model resolves.
+MAX_RADIAL = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,15 +56,24 @@ class LineConfig:
     """Heat conduction along the bar between neighbouring segments (``LineParams.axial_conductivity``).  The
     paper's model has none; a test plant that is not the controller's twin turns it on (``line_config``
     does when the line file gives a conductivity > 0)."""
+    n_radial: int = 1
+    """Rings per segment (radial finite volume: core on the axis to the surface, docs/physics.md "Surface and
+    core").  1 is the paper's lumped segment, one temperature each; more gives each segment a surface, a core
+    and conduction between them (``line_config`` takes it from the line file's ``radial_rings``)."""
 
     def __post_init__(self):
-        for name in ("n_segments", "n_bars", "n_zones", "coils_per_zone", "n_substeps", "n_hold_turns"):
+        for name in ("n_segments", "n_bars", "n_zones", "coils_per_zone", "n_substeps", "n_hold_turns", "n_radial"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"LineConfig.{name} must be an integer >= 1, got {value!r}")
         for name in ("materialise_enthalpy", "axial_conduction"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"LineConfig.{name} must be True or False, got {getattr(self, name)!r}")
+        if self.n_radial > MAX_RADIAL:
+            raise ValueError(f"LineConfig.n_radial must be in [1, {MAX_RADIAL}], got {self.n_radial}")
+        if self.n_radial > 1 and self.axial_conduction:
+            raise ValueError("LineConfig.axial_conduction is only supported with LineConfig.n_radial = 1 (the radial "
+                             f"model has no conduction along the bar), got n_radial = {self.n_radial}")
 
     @property
     def n_coils(self) -> int:
@@ -97,6 +109,8 @@ class LineParams:
     curie_temperature: jnp.ndarray  # C
     curie_width: jnp.ndarray  # C; 0 = sharp switch (integrated exactly), > 0 = logistic transition
     axial_conductivity: jnp.ndarray  # W/m/K along the bar (used only with LineConfig.axial_conduction)
+    frequency: jnp.ndarray  # (n_zones,) Hz, each zone's converter frequency (used only with LineConfig.n_radial > 1)
+    relative_permeability: jnp.ndarray  # cold relative permeability of the bar under the coils (n_radial > 1 only)
     zone_max_power: jnp.ndarray  # (n_zones,) W; requested powers are clipped to [0, this]
     # --- movement and time -------------------------------------------------------------------------
     line_speed: jnp.ndarray  # m/s, forward roller speed in normal production
@@ -138,10 +152,13 @@ def generic_layout(config: LineConfig) -> dict:
     start32, end32 = start.astype(np.float32), end.astype(np.float32)
     next_start = np.concatenate([start32[1:], np.asarray([DEFAULT_LINE_LENGTH], np.float32)])
     return dict(coil_start=start, coil_end=end, pyrometer_position=np.float32(0.5) * (end32 + next_start),
-                zone_max_power=(0.4 * MW,) * config.n_zones, efficiency_above_curie=(0.28,) * config.n_zones)
+                zone_max_power=(0.4 * MW,) * config.n_zones, efficiency_above_curie=(0.28,) * config.n_zones,
+                frequency=(DEFAULT_FREQUENCY,) * config.n_zones)
 
 
 DEFAULT_LINE_LENGTH = 30.0
+#: Converter frequency of a zone whose line file gives none, Hz (docs/line-file.md).
+DEFAULT_FREQUENCY = 1000.0
 
 
 def line_params(line, config: LineConfig, **overrides) -> LineParams:
@@ -163,6 +180,7 @@ def line_config(line, **static) -> LineConfig:
     bars, sub-steps and the like from ``static``)."""
     static.setdefault("n_hold_turns", len(line.hold_turns))
     static.setdefault("axial_conduction", line.axial_conductivity > 0)
+    static.setdefault("n_radial", line.radial_rings)
     return LineConfig(n_zones=line.n_zones, coils_per_zone=line.coils_per_zone, **static)
 
 
@@ -220,6 +238,11 @@ def validate_params(params: LineParams, config: LineConfig) -> None:
     for name in ("hold_speed", "bar_gap", "convection_coefficient", "curie_width", "axial_conductivity"):
         check(name, lambda v: v >= 0, ">= 0")
     check("convection_exponent", lambda v: (v >= 1) & (v <= 2), "in [1, 2]")
+    if _values(params, "frequency").shape[-1:] != (config.n_zones,):
+        raise ValueError(f"LineParams.frequency must have {config.n_zones} entries (one per zone), "
+                         f"got shape {_values(params, 'frequency').shape}")
+    check("frequency", lambda v: (v >= 1) & (v <= 1e6), "in [1, 1e6] Hz")
+    check("relative_permeability", lambda v: (v >= 1) & (v <= 10000), "in [1, 10000]")
     if _values(params, "efficiency_above_curie").shape[-1:] != (config.n_zones,):
         raise ValueError(f"LineParams.efficiency_above_curie must have {config.n_zones} entries (one per zone), "
                          f"got shape {_values(params, 'efficiency_above_curie').shape}")

@@ -59,6 +59,7 @@ class Zone:
     production_power: float  # W: fixed zones in production; controlled zones: the recipe
     hold_power: float  # W: fixed zones during a warm hold; controlled zones: the recipe's hold power
     power_drift: bool = False  # the scenario's converter drift applies to this zone
+    frequency: float = 1000.0  # Hz, the zone's converter frequency (sets the penetration depth, radial model only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +87,8 @@ class LineDescription:
     curie_temperature: float  # C
     curie_width: float  # C
     axial_conductivity: float  # W/m/K, conduction along the bar (0: none, the paper's model)
+    relative_permeability: float  # cold relative permeability under the coils (radial model only)
+    radial_rings: int  # rings per segment of the line's twin (1: the paper's lumped segments)
     pyrometer_positions_m: tuple | None  # None: one after each coil
     hold_speed: float  # m/s
     hold_turns: tuple  # s, each stroke
@@ -218,7 +221,8 @@ class LineDescription:
             efficiency_below_curie=self.efficiency_below_curie,
             efficiency_above_curie=tuple(z.efficiency_above_curie for z in self.zones),
             curie_temperature=self.curie_temperature, curie_width=self.curie_width,
-            axial_conductivity=self.axial_conductivity, zone_max_power=tuple(self.zone_max_power), line_speed=self.line_speed, hold_speed=self.hold_speed,
+            axial_conductivity=self.axial_conductivity, frequency=tuple(z.frequency for z in self.zones),
+            relative_permeability=self.relative_permeability, zone_max_power=tuple(self.zone_max_power), line_speed=self.line_speed, hold_speed=self.hold_speed,
             hold_turns=self.hold_turns, hold_start=math.inf, hold_duration=self.hold_duration,
             bar_gap=self.bar_gap, control_period=self.control_period,
         )
@@ -263,6 +267,8 @@ _SCHEMA = {
         "curie_temperature_c": ("float", "in [500, 1000]", lambda v: 500 <= v <= 1000),
         "curie_width_c": ("float", ">= 0", _nonneg),
         "axial_conductivity_w_per_m_k": ("float", "in [0, 100]", lambda v: 0 <= v <= 100),
+        "relative_permeability": ("float", "in [1, 10000]", lambda v: 1 <= v <= 10000),
+        "radial_rings": ("int", "an integer in [1, 64]", lambda v: 1 <= v <= 64),
     },
     "zones": {
         "name": ("str", "a string", None), "coils": ("int", "an integer >= 1", lambda v: v >= 1),
@@ -271,6 +277,7 @@ _SCHEMA = {
         "efficiency_above_curie": ("float", "in [0, 1]", _unit), "controlled": ("bool", "true or false", None),
         "production_power_mw": ("float", ">= 0", _nonneg), "hold_power_mw": ("float", ">= 0", _nonneg),
         "power_drift": ("bool", "true or false", None),
+        "frequency_hz": ("float", "in [1, 1e6]", lambda v: 1 <= v <= 1e6),
     },
     "pyrometers": {"placement": ("str", f"one of {PYROMETER_PLACEMENTS}", lambda v: v in PYROMETER_PLACEMENTS),
                    "positions_m": ("floats", "a list of positions >= 0 m", lambda v: v >= 0)},
@@ -278,7 +285,8 @@ _SCHEMA = {
                                                                             _nonneg),
                   "duration_s": ("float", ">= 0", _nonneg)},
     "limits": {"target_c": ("float", "a temperature in C", None), "desired_c": ("pair", "[low, high] in C", None),
-               "required_c": ("pair", "[low, high] in C", None), "max_temperature_c": ("float", "in C", None)},
+               "required_c": ("pair", "[low, high] in C", None), "max_temperature_c": ("float", "in C", None),
+               "core_to_surface_c": ("float", "in (0, 500] K", lambda v: 0 < v <= 500)},
 }
 _REQUIRED = {
     "line": ("length_m", "exit_gap_m", "speed_m_per_s", "control_period_s", "ambient_temperature_c"),
@@ -290,8 +298,16 @@ _REQUIRED = {
     "warm_hold": ("speed_m_per_s", "strokes_s", "duration_s"),
     "limits": ("target_c", "desired_c", "required_c", "max_temperature_c"),
 }
-_DEFAULTS = {"bar": {"cp_scale": 1.0}, "heat_transfer": {"curie_width_c": 0.0, "axial_conductivity_w_per_m_k": 0.0},
-             "zones": {"coil_gap_m": 0.0, "gap_after_m": 0.0, "hold_power_mw": 0.0, "power_drift": False},
+#: Defaults of the radial model's keys (docs/line-file.md, docs/physics.md "Surface and core").
+DEFAULT_FREQUENCY_HZ = 1000.0
+DEFAULT_RELATIVE_PERMEABILITY = 100.0
+DEFAULT_CORE_TO_SURFACE_C = 100.0
+_DEFAULTS = {"bar": {"cp_scale": 1.0},
+             "heat_transfer": {"curie_width_c": 0.0, "axial_conductivity_w_per_m_k": 0.0,
+                               "relative_permeability": DEFAULT_RELATIVE_PERMEABILITY, "radial_rings": 1},
+             "zones": {"coil_gap_m": 0.0, "gap_after_m": 0.0, "hold_power_mw": 0.0, "power_drift": False,
+                       "frequency_hz": DEFAULT_FREQUENCY_HZ},
+             "limits": {"core_to_surface_c": DEFAULT_CORE_TO_SURFACE_C},
              "pyrometers": {"placement": "after_each_coil"}}
 
 
@@ -373,7 +389,7 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
             coil_gap=t["coil_gap_m"], gap_after=t["gap_after_m"], max_power=t["max_power_mw"] * MW,
             efficiency_above_curie=t["efficiency_above_curie"], controlled=t["controlled"],
             production_power=t["production_power_mw"] * MW, hold_power=t["hold_power_mw"] * MW,
-            power_drift=t["power_drift"]))
+            power_drift=t["power_drift"], frequency=t["frequency_hz"]))
 
     # --- relations between keys --------------------------------------------------------------------
     def fail(key, allowed, value):
@@ -388,6 +404,9 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
                  [z.production_power / MW, z.hold_power / MW])
         if z.controlled and z.power_drift:
             fail(f"zones[{i}].power_drift", "false for a controlled zone (drift applies to fixed zones)", True)
+    if heat["radial_rings"] > 1 and heat["axial_conductivity_w_per_m_k"] > 0:
+        fail("heat_transfer.radial_rings", "1 when axial_conductivity_w_per_m_k > 0 (the radial model has no "
+             "conduction along the bar)", heat["radial_rings"])
     if not any(z.controlled for z in zones):
         fail("zones[*].controlled", "true for at least one zone (the controller needs a zone to drive)", False)
     names = [z.name for z in zones]
@@ -418,10 +437,13 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
         liner_emissivity=heat["liner_emissivity"], convection_coefficient=heat["convection_coefficient"],
         convection_exponent=heat["convection_exponent"], efficiency_below_curie=heat["efficiency_below_curie"],
         curie_temperature=heat["curie_temperature_c"], curie_width=heat["curie_width_c"],
-        axial_conductivity=heat["axial_conductivity_w_per_m_k"], pyrometer_positions_m=positions, hold_speed=hold["speed_m_per_s"], hold_turns=tuple(hold["strokes_s"]),
+        axial_conductivity=heat["axial_conductivity_w_per_m_k"],
+        relative_permeability=heat["relative_permeability"], radial_rings=heat["radial_rings"],
+        pyrometer_positions_m=positions, hold_speed=hold["speed_m_per_s"], hold_turns=tuple(hold["strokes_s"]),
         hold_duration=hold["duration_s"],
         spec=ProcessSpec(desired_low=lo_d, desired_high=hi_d, required_low=lo_r, required_high=hi_r,
-                         max_temperature=limits["max_temperature_c"], target=limits["target_c"]),
+                         max_temperature=limits["max_temperature_c"], target=limits["target_c"],
+                         core_to_surface=limits["core_to_surface_c"]),
         source=str(source))
     start, _ = desc.coil_positions()
     if start[0] < 0:
@@ -445,7 +467,7 @@ def load_line(path: str | Path | None = None) -> LineDescription:
 #: ``LineParams`` fields a line file holds as one number, and the description attribute each comes from.
 _SCALAR_FIELDS = ("diameter", "density", "cp_scale", "emissivity", "liner_emissivity", "convection_coefficient",
                   "convection_exponent", "efficiency_below_curie", "curie_temperature", "curie_width",
-                  "axial_conductivity")
+                  "axial_conductivity", "relative_permeability")
 
 
 def with_param_values(line: LineDescription, values: dict, source: str | None = None) -> LineDescription:
@@ -490,7 +512,9 @@ def line_to_toml(line: LineDescription, comment: str = "") -> str:
                           "convection_exponent": line.convection_exponent,
                           "efficiency_below_curie": line.efficiency_below_curie,
                           "curie_temperature_c": line.curie_temperature, "curie_width_c": line.curie_width,
-                          "axial_conductivity_w_per_m_k": line.axial_conductivity},
+                          "axial_conductivity_w_per_m_k": line.axial_conductivity,
+                          "relative_permeability": line.relative_permeability,
+                          "radial_rings": line.radial_rings},
     }
     out = [f"# {c}" if c else "#" for c in comment.splitlines()]
     out += [f"name = {_toml_value(line.name)}", f"description = {_toml_value(line.description)}", ""]
@@ -505,7 +529,7 @@ def line_to_toml(line: LineDescription, comment: str = "") -> str:
             ("gap_after_m", z.gap_after), ("max_power_mw", z.max_power / MW),
             ("efficiency_above_curie", z.efficiency_above_curie), ("controlled", z.controlled),
             ("production_power_mw", z.production_power / MW), ("hold_power_mw", z.hold_power / MW),
-            ("power_drift", z.power_drift))]
+            ("power_drift", z.power_drift), ("frequency_hz", z.frequency))]
         out.append("")
     out.append("[pyrometers]")
     out.append(f"positions_m = {_toml_value(list(line.pyrometer_positions_m))}" if line.pyrometer_positions_m
@@ -515,7 +539,8 @@ def line_to_toml(line: LineDescription, comment: str = "") -> str:
             "", "[limits]", f"target_c = {_toml_value(spec.target)}",
             f"desired_c = {_toml_value([spec.desired_low, spec.desired_high])}",
             f"required_c = {_toml_value([spec.required_low, spec.required_high])}",
-            f"max_temperature_c = {_toml_value(spec.max_temperature)}", ""]
+            f"max_temperature_c = {_toml_value(spec.max_temperature)}",
+            f"core_to_surface_c = {_toml_value(spec.core_to_surface)}", ""]
     return "\n".join(out)
 
 

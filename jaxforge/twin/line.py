@@ -33,6 +33,17 @@ from jaxforge.physics import (
     radiative_loss,
     temperature,
 )
+from jaxforge.physics.radial import (
+    conduct_radially,
+    electrical_resistivity,
+    relative_permeability,
+    ring_area_fractions,
+    ring_geometry,
+    ring_power_fractions,
+    skin_depth,
+    specific_heat,
+    thermal_conductivity_en1993,
+)
 from jaxforge.twin.config import LineConfig, LineParams, default_params, validate_params
 
 #: Movement modes of the movement manager.
@@ -59,9 +70,12 @@ class LineState:
     mode_time: jnp.ndarray  # s in the current mode
     hold_done: jnp.ndarray  # bool: the automatic warm hold (params.hold_start) has happened
     tail: jnp.ndarray  # (n_bars,) m, position of each bar's tail (rear end); head = tail + bar_length
-    enthalpy: jnp.ndarray  # (n_bars, n_segments) J/kg relative to 0 C
-    max_temperature: jnp.ndarray  # (n_bars, n_segments) C, highest temperature each segment reached
-    exit_temperature: jnp.ndarray  # (n_bars, n_segments) C, temperature at the shear (valid where sheared)
+    enthalpy: jnp.ndarray  # (n_bars, n_segments) J/kg relative to 0 C; (n_bars, n_segments, n_radial) with rings
+    max_temperature: jnp.ndarray  # (n_bars, n_segments) C, highest temperature each segment (its hottest ring) reached
+    exit_temperature: jnp.ndarray  # (n_bars, n_segments) C, surface temperature at the shear (valid where sheared)
+    exit_core: jnp.ndarray  # (n_bars, n_segments) C, core (axis) temperature at the shear; = exit_temperature in 1-D
+    exit_mean: jnp.ndarray  # (n_bars, n_segments) C, temperature of the piece's mean enthalpy (what it equalises
+    #                          to) at the shear; = exit_temperature in 1-D
     sheared: jnp.ndarray  # (n_bars, n_segments) bool: the piece has passed the shear and left the line
     peak_temperature: jnp.ndarray  # C, highest temperature of any element so far
     peak_position: jnp.ndarray  # m, where that peak occurred
@@ -173,8 +187,13 @@ class HeatingLine:
         t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), (cfg.n_bars, cfg.n_segments))
         pitch = params.bar_length + params.bar_gap
         tail = head_position - params.bar_length - pitch * jnp.arange(cfg.n_bars, dtype=dtype)
-        h0 = enthalpy(t0, params.cp_scale)
         segment_mass = params.mass_per_metre * self.segment_length(params)
+        if cfg.n_radial == 1:
+            h0 = enthalpy(t0, params.cp_scale)
+            initial_heat = jnp.sum(h0) * segment_mass
+        else:  # every ring of a segment at the segment's temperature
+            h0 = enthalpy(jnp.broadcast_to(t0[..., None], t0.shape + (cfg.n_radial,)), params.cp_scale)
+            initial_heat = jnp.sum(h0 * self._ring_area_fraction(dtype)) * segment_mass
         zero = jnp.zeros((), dtype)
         return LineState(
             time=zero,
@@ -185,18 +204,43 @@ class HeatingLine:
             enthalpy=h0,
             max_temperature=t0,
             exit_temperature=jnp.full_like(t0, jnp.nan),
+            exit_core=jnp.full_like(t0, jnp.nan),
+            exit_mean=jnp.full_like(t0, jnp.nan),
             sheared=jnp.zeros(t0.shape, bool),
             peak_temperature=jnp.max(t0),
             peak_position=zero + head_position,
-            initial_heat=jnp.sum(h0) * segment_mass,
+            initial_heat=initial_heat,
             energy=EnergyAccount(zero, zero, zero, zero),
             power_faults=jnp.asarray(0, jnp.int32),
         )
 
     # ------------------------------------------------------------------------------------- dynamics
     def temperature(self, params: LineParams, state: LineState):
-        """(n_bars, n_segments) segment temperatures, C."""
-        return temperature(state.enthalpy, params.cp_scale)
+        """(n_bars, n_segments) segment temperatures, C: the surface (outer ring) with ``n_radial > 1``, what
+        the pyrometers see."""
+        if self.config.n_radial == 1:
+            return temperature(state.enthalpy, params.cp_scale)
+        return temperature(state.enthalpy[..., -1], params.cp_scale)
+
+    def ring_temperature(self, params: LineParams, state: LineState):
+        """(n_bars, n_segments, n_radial) C, every ring of every segment, core first (one ring in 1-D)."""
+        h = state.enthalpy if self.config.n_radial > 1 else state.enthalpy[..., None]
+        return temperature(h, params.cp_scale)
+
+    def core_temperature(self, params: LineParams, state: LineState):
+        """(n_bars, n_segments) C on the bar's axis (the segment temperature in 1-D)."""
+        return self.ring_temperature(params, state)[..., 0]
+
+    def mean_temperature(self, params: LineParams, state: LineState):
+        """(n_bars, n_segments) C of each segment's mass-weighted mean enthalpy (the temperature it would
+        equalise to; the segment temperature in 1-D)."""
+        if self.config.n_radial == 1:
+            return temperature(state.enthalpy, params.cp_scale)
+        h = jnp.sum(state.enthalpy * self._ring_area_fraction(state.enthalpy.dtype), -1)
+        return temperature(h, params.cp_scale)
+
+    def _ring_area_fraction(self, dtype):
+        return jnp.asarray(ring_area_fractions(self.config.n_radial), dtype)
 
     def coil_powers(self, params: LineParams, zone_power):
         """Power of every coil (W): each zone's power shared among its coils in proportion to length."""
@@ -234,15 +278,24 @@ class HeatingLine:
         start = params.coil_start.reshape(cfg.n_zones, cfg.coils_per_zone)
         end = params.coil_end.reshape(cfg.n_zones, cfg.coils_per_zone)
         per_metre = zone_power / jnp.sum(end - start, axis=-1)
-        density = jnp.stack([per_metre, per_metre * params.efficiency_above_curie, jnp.ones_like(per_metre)], -1)
+        columns = [per_metre, per_metre * params.efficiency_above_curie, jnp.ones_like(per_metre)]
+        if cfg.n_radial > 1:  # the power-weighted converter frequency, for the penetration depth
+            columns.append(per_metre * params.frequency)
+        density = jnp.stack(columns, -1)
         mid_tail = movements.tail + 0.5 * movements.move[:, None]  # (n_substeps, n_bars)
         edges = mid_tail[..., None] + dx * jnp.arange(cfg.n_segments + 1)
-        power, power_above, covered = coil_amounts_per_segment(edges, start, end, density)
-        return power, power_above, covered / dx
+        amounts = coil_amounts_per_segment(edges, start, end, density)
+        power, power_above, covered = amounts[:3]
+        if cfg.n_radial == 1:
+            return power, power_above, covered / dx
+        frequency = amounts[3] / jnp.where(power > 0, power, 1.0)
+        return power, power_above, covered / dx, frequency
 
-    def _heat(self, params: LineParams, state: LineState, m: Movement, power, power_above, inside, dt):
+    def _heat(self, params: LineParams, state: LineState, m: Movement, power, power_above, inside, dt, frequency=None):
         """One sub-step of the heat balance and the shear, for a movement ``m`` of the bars and the coil
         amounts at it (``_coil_amounts``)."""
+        if self.config.n_radial > 1:
+            return self._heat_radial(params, state, m, power, power_above, inside, frequency, dt)
         dx = self.segment_length(params)
         tail_new = state.tail + m.move
         active = ~state.sheared
@@ -312,6 +365,109 @@ class HeatingLine:
             enthalpy=h_new,
             max_temperature=max_temperature,
             exit_temperature=exit_temperature,
+            exit_core=exit_temperature,
+            exit_mean=exit_temperature,
+            sheared=state.sheared | cut,
+            peak_temperature=jnp.where(is_new_peak, peak_now, state.peak_temperature),
+            peak_position=jnp.where(is_new_peak, centre_peak, state.peak_position),
+            energy=energy,
+        )
+
+    def _heat_radial(self, params: LineParams, state: LineState, m: Movement, power, power_above, inside,
+                     frequency, dt):
+        """One sub-step of the heat balance with ``n_radial`` rings per segment (docs/physics.md, "Surface and
+        core"), and the shear.
+
+        The coil-bar efficiency switches on the surface temperature at the start of the sub-step (sharp, or
+        the logistic weight of width ``curie_width``); the induced power is shared over the rings by the
+        penetration depth at the surface temperature and the segment's converter frequency; convection and
+        radiation leave from the surface ring at its start-of-sub-step temperature; conduction between the
+        rings is implicit (``conduct_radially``).  Energy is conserved exactly: each ring's enthalpy changes by
+        the heat the step gives it."""
+        n = self.config.n_radial
+        dx = self.segment_length(params)
+        dtype = state.enthalpy.dtype
+        tail_new = state.tail + m.move
+        active = ~state.sheared
+        power = jnp.where(active, power, 0.0)
+        power_above = jnp.where(active, power_above, 0.0)
+        t_rings = temperature(state.enthalpy, params.cp_scale)  # (n_bars, n_segments, n)
+        t_now = t_rings[..., -1]  # surface
+        radius = 0.5 * params.diameter
+        area = math.pi * params.diameter * dx
+        eps = params.emissivity * (1.0 - inside) + params.liner_emissivity * inside
+        conv = convective_loss(
+            t_now, params.ambient_temperature, area, params.convection_coefficient, params.convection_exponent
+        )
+        rad = radiative_loss(t_now, params.ambient_temperature, area, eps)
+        loss = conv + rad
+
+        gain_below = params.efficiency_below_curie * power
+        w_above = jnp.where(params.curie_width > 0,
+                            above_curie_weight(t_now, params.curie_temperature, params.curie_width),
+                            (t_now >= params.curie_temperature).astype(dtype))
+        gain = gain_below + (power_above - gain_below) * w_above  # W induced in the segment
+        depth = skin_depth(electrical_resistivity(t_now),
+                           relative_permeability(t_now, params.relative_permeability, params.curie_temperature),
+                           frequency)
+        share = ring_power_fractions(depth, jnp.broadcast_to(radius, depth.shape), n)
+        source = gain[..., None] * share
+        source = source.at[..., -1].add(-loss)
+
+        area_fraction, geometry = ring_geometry(n, radius, dx)
+        area_fraction = jnp.asarray(area_fraction, dtype)
+        mass = params.mass_per_metre * dx * area_fraction  # (n,) kg per ring
+        # Conductivity at the mean of the two nodes' start-of-sub-step temperatures (lagged: the step stays linear).
+        t_face = 0.5 * (t_rings[..., 1:] + t_rings[..., :-1])
+        conductance = thermal_conductivity_en1993(t_face) * geometry.astype(dtype)
+        heat, _ = conduct_radially(t_rings, mass * specific_heat(t_rings, params.cp_scale), source, conductance, dt)
+        h_new = jnp.where(active[..., None], state.enthalpy + heat / mass, state.enthalpy)
+        if self.config.materialise_enthalpy:
+            h_new = materialise(h_new)
+        t_rings_new = temperature(h_new, params.cp_scale)
+
+        # The shear, as in 1-D: every ring, the surface, the core and the mean enthalpy interpolated within the
+        # sub-step to the moment the piece's centre passes the line end.
+        centre_old = self.segment_centres(params, state.tail)
+        centre_new = self.segment_centres(params, tail_new)
+        cut = active & (centre_new >= params.line_length)
+        span = jnp.where(cut, centre_new - centre_old, 1.0)
+        frac = jnp.clip((params.line_length - centre_old) / span, 0.0, 1.0)
+        t_cut = t_rings + frac[..., None] * (t_rings_new - t_rings)
+        h_mean_old = jnp.sum(state.enthalpy * area_fraction, -1)
+        h_mean_new = jnp.sum(h_new * area_fraction, -1)
+        t_mean_cut = temperature(h_mean_old + frac * (h_mean_new - h_mean_old), params.cp_scale)
+        t_seen = jnp.where(cut[..., None], t_cut, t_rings_new)
+        hottest = jnp.max(t_seen, -1)  # the 1100 C limit holds for the hottest ring
+        exit_temperature = jnp.where(cut, t_cut[..., -1], state.exit_temperature)
+        exit_core = jnp.where(cut, t_cut[..., 0], state.exit_core)
+        exit_mean = jnp.where(cut, t_mean_cut, state.exit_mean)
+        max_temperature = jnp.where(active, jnp.maximum(state.max_temperature, hottest), state.max_temperature)
+
+        flat = jnp.where(active, hottest, -jnp.inf).reshape(-1)
+        peak_now = jnp.max(flat)
+        is_new_peak = peak_now > state.peak_temperature
+        position = jnp.where(cut, params.line_length, centre_new).reshape(-1)
+        centre_peak = jnp.max(jnp.where(flat == peak_now, position, -jnp.inf))
+
+        active_f = active.astype(power.dtype)
+        energy = EnergyAccount(
+            electrical=state.energy.electrical + jnp.sum(power) * dt,
+            absorbed=state.energy.absorbed + jnp.sum(gain * active_f) * dt,
+            convection=state.energy.convection + jnp.sum(conv * active_f) * dt,
+            radiation=state.energy.radiation + jnp.sum(rad * active_f) * dt,
+        )
+        return state.replace(
+            time=state.time + dt,
+            mode=m.mode,
+            mode_time=m.mode_time + dt,
+            hold_done=m.hold_done,
+            tail=tail_new,
+            enthalpy=h_new,
+            max_temperature=max_temperature,
+            exit_temperature=exit_temperature,
+            exit_core=exit_core,
+            exit_mean=exit_mean,
             sheared=state.sheared | cut,
             peak_temperature=jnp.where(is_new_peak, peak_now, state.peak_temperature),
             peak_position=jnp.where(is_new_peak, centre_peak, state.peak_position),
@@ -373,10 +529,12 @@ class HeatingLine:
         dt = params.control_period / self.config.n_substeps
         # The coil amounts of all sub-steps at once, then the heat balance sub-step by sub-step
         # (unrolled: the counts are static).
-        power, power_above, inside = self._coil_amounts(params, applied, movements)
+        amounts = self._coil_amounts(params, applied, movements)
+        power, power_above, inside = amounts[:3]
         for k in range(self.config.n_substeps):
             m = Movement(*(x[k] for x in movements))
-            state = self._heat(params, state, m, power[k], power_above[k], inside[k], dt)
+            frequency = amounts[3][k] if self.config.n_radial > 1 else None
+            state = self._heat(params, state, m, power[k], power_above[k], inside[k], dt, frequency)
         state = state.replace(power_faults=state.power_faults + jnp.sum(fault).astype(jnp.int32))
         record = StepRecord(
             time=state.time,
@@ -398,7 +556,10 @@ class HeatingLine:
     # ------------------------------------------------------------------------------------- analysis
     def heat_content(self, params: LineParams, state: LineState):
         """Enthalpy content (J) of every segment of every bar, relative to 0 C."""
-        return jnp.sum(state.enthalpy) * params.mass_per_metre * self.segment_length(params)
+        if self.config.n_radial == 1:
+            return jnp.sum(state.enthalpy) * params.mass_per_metre * self.segment_length(params)
+        weighted = jnp.sum(state.enthalpy * self._ring_area_fraction(state.enthalpy.dtype))
+        return weighted * params.mass_per_metre * self.segment_length(params)
 
     def energy_balance_residual(self, params: LineParams, state: LineState):
         """(change of heat content - (absorbed - lost)) / absorbed: 0 for a conservative integration."""

@@ -17,6 +17,20 @@ class ProcessSpec:
     required_high: float = 1090.0
     max_temperature: float = 1100.0
     target: float = 1070.0
+    core_to_surface: float = 100.0
+    """K: the through-heating criterion, the most the core may lie below (or above) the surface at the shear
+    (docs/physics.md "Surface and core"); a lumped (1-D) twin has core = surface and always meets it."""
+
+    def through_heated(self, exit_surface, exit_core) -> dict:
+        """Fraction of the (finite) pieces whose core is within ``core_to_surface`` K of their surface at the
+        shear, and the largest difference."""
+        s = np.asarray(exit_surface, dtype=np.float64).reshape(-1)
+        c = np.asarray(exit_core, dtype=np.float64).reshape(-1)
+        ok = np.isfinite(s) & np.isfinite(c)
+        if not np.any(ok):
+            return {"through_heated": float("nan"), "core_to_surface_max": float("nan")}
+        d = np.abs(s[ok] - c[ok])
+        return {"through_heated": float(np.mean(d <= self.core_to_surface)), "core_to_surface_max": float(np.max(d))}
 
     def fractions(self, exit_temperatures) -> dict:
         """Fractions of the (finite) pieces inside the desired and required windows."""

@@ -1,0 +1,219 @@
+"""The radial (surface and core) model: n_radial = 1 is the lumped twin bit for bit, the ring solver against
+Carslaw and Jaeger, energy, convergence in the ring count, the material functions and the line-file keys."""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import special
+
+from jaxforge.physics.radial import (
+    conduct_radially,
+    electrical_resistivity,
+    relative_permeability,
+    ring_geometry,
+    ring_power_fractions,
+    skin_depth,
+    thermal_conductivity_en1993,
+)
+from jaxforge.twin import MW, HeatingLine, LineConfig, line_config, line_params, load_line
+from jaxforge.twin.description import LineFileError, default_line, line_to_toml
+
+DATA = Path(__file__).parent / "data"
+RECIPE = np.array([2.0, 4.2, 0.2, 0.2, 0.2]) * MW
+
+
+# ----------------------------------------------------------------------- n_radial = 1 is today's twin
+def test_one_ring_reproduces_the_lumped_twin_of_ae08b8c_bit_for_bit():
+    """The reference was written by tests/data/make_twin_reference_ae08b8c.py at the commit before the radial
+    model; the same cases now, with the default n_radial = 1."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_ref", DATA / "make_twin_reference_ae08b8c.py")
+    make_ref = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_ref)
+    ref = np.load(DATA / "twin_reference_ae08b8c.npz")
+    names = []
+    for name, line, p, _, t0 in make_ref.cases():
+        assert line.config.n_radial == 1
+        names.append(name)
+        final, history = jax.jit(line.simulate)(p, line.initial_state(p, temperature_c=t0),
+                                                jnp.asarray(ref[f"{name}/schedule"]))
+        np.testing.assert_array_equal(np.asarray(history.temperature), ref[f"{name}/temperature"])
+        for field in ("enthalpy", "exit_temperature", "max_temperature", "peak_temperature", "peak_position"):
+            np.testing.assert_array_equal(np.asarray(getattr(final, field)), ref[f"{name}/{field}"], err_msg=field)
+        for field in ("electrical", "absorbed", "convection", "radiation"):
+            np.testing.assert_array_equal(np.asarray(getattr(final.energy, field)), ref[f"{name}/energy_{field}"])
+        # In 1-D the core and the mean are the segment temperature.
+        np.testing.assert_array_equal(np.asarray(final.exit_core), np.asarray(final.exit_temperature))
+        np.testing.assert_array_equal(np.asarray(final.exit_mean), np.asarray(final.exit_temperature))
+    assert names == ["default_hold_two_bars", "default_logistic_curie", "four_zones"]
+
+
+# --------------------------------------------------------------------- Carslaw and Jaeger, long cylinder
+def cylinder_constant_flux(r, t, radius, flux, conductivity, diffusivity, terms=200):
+    """Temperature rise (K) of a long solid cylinder, initially uniform, heated by a constant surface flux
+    (W/m^2) with constant properties: Carslaw and Jaeger, Conduction of Heat in Solids (2nd ed., 1959), 7.8:
+    ``q R / k (2 kappa t / R^2 + r^2 / (2 R^2) - 1/4 - 2 sum exp(-kappa a_n^2 t / R^2) J0(a_n r / R) /
+    (a_n^2 J0(a_n)))`` over the positive roots ``a_n`` of ``J1``."""
+    a = special.jn_zeros(1, terms)
+    series = np.sum(np.exp(-diffusivity * a**2 * t / radius**2) * special.j0(np.multiply.outer(r / radius, a))
+                    / (a**2 * special.j0(a)), axis=-1)
+    return flux * radius / conductivity * (2 * diffusivity * t / radius**2 + r**2 / (2 * radius**2) - 0.25
+                                           - 2 * series)
+
+
+def test_analytical_series_starts_uniform_and_keeps_the_energy():
+    r = np.linspace(0.0, 0.065, 14)
+    rise0 = cylinder_constant_flux(r, 1e-3, 0.065, 1e5, 30.0, 6.4e-6, terms=2000)
+    assert np.max(np.abs(rise0[:-1])) < 1e-6  # the series reproduces the uniform start inside
+    # and at the surface the semi-infinite solid's early rise 2 q sqrt(kappa t / pi) / k (0.30 K).
+    assert rise0[-1] == pytest.approx(2e5 * np.sqrt(6.4e-6 * 1e-3 / np.pi) / 30.0, rel=0.02)
+    rr = np.linspace(0.0, 0.065, 4001)
+    mean = np.trapezoid(cylinder_constant_flux(rr, 300.0, 0.065, 1e5, 30.0, 6.4e-6) * 2 * rr, rr) / 0.065**2
+    assert mean == pytest.approx(2 * 1e5 * 6.4e-6 * 300.0 / (30.0 * 0.065), rel=1e-4)  # 2 q t / (rho c R)
+
+
+@pytest.mark.parametrize("dt", [2.5])
+def test_rings_agree_with_carslaw_and_jaeger_within_1K_at_16_rings_after_600s(dt):
+    """The ring solver of the twin (``ring_geometry``, ``conduct_radially``) with constant properties, a 130 mm
+    bar and 100 kW/m^2 on its surface, stepped at the twin's sub-step (2.5 s): core and surface at 600 s."""
+    n, radius, length, flux = 16, 0.065, 0.1, 1e5
+    k, rho, c = 30.0, 7850.0, 600.0
+    with jax.enable_x64(True):
+        area_fraction, geometry = ring_geometry(n, jnp.asarray(radius), jnp.asarray(length))
+        mass = rho * np.pi * radius**2 * length * np.asarray(area_fraction)
+        capacity = jnp.asarray(mass * c)
+        conductance = k * geometry
+        source = jnp.zeros(n).at[-1].set(flux * 2 * np.pi * radius * length)
+        temp = jnp.zeros(n)
+        step = jax.jit(lambda t: t + conduct_radially(t, capacity, source, conductance, dt)[0] / (mass * c))
+        for _ in range(int(round(600.0 / dt))):
+            temp = step(temp)
+        temp = np.asarray(temp)
+    exact = cylinder_constant_flux(np.array([0.0, radius]), 600.0, radius, flux, k, k / (rho * c))
+    assert abs(temp[0] - exact[0]) < 1.0 and abs(temp[-1] - exact[1]) < 1.0, (temp[[0, -1]], exact)
+    assert exact[1] - exact[0] > 50.0  # a real gradient, not a uniform bar
+    # Energy: the rings hold exactly what the surface received.
+    assert float(np.sum(mass * c * temp)) == pytest.approx(flux * 2 * np.pi * radius * length * 600.0, rel=1e-12)
+
+
+# ------------------------------------------------------------------------------ the twin with rings
+def radial_run(n_radial, n_segments=4, n_substeps=2, x64=False, **overrides):
+    line = HeatingLine(LineConfig(n_segments=n_segments, n_substeps=n_substeps, n_radial=n_radial))
+    p = line.default_params(**overrides)
+    final, history = jax.jit(line.simulate)(p, line.initial_state(p),
+                                            jnp.broadcast_to(jnp.asarray(RECIPE, p.bar_length.dtype),
+                                                             (line.steps_to_clear(p), 5)))
+    return line, p, final, history
+
+
+def test_energy_balance_closes_in_float64_with_rings():
+    with jax.enable_x64(True):
+        line = HeatingLine(LineConfig(n_bars=2, n_segments=6, n_radial=6))
+        p = line.default_params(hold_start=300.0, curie_width=0.0)
+        n = line.steps_to_clear(p) + int(p.hold_duration / p.control_period) + 4
+        rng = np.random.default_rng(0)
+        sched = np.tile(RECIPE, (n, 1)) * rng.uniform(0.3, 1.0, (n, 5))
+        final, _ = jax.jit(line.simulate)(p, line.initial_state(p, temperature_c=35.0), jnp.asarray(sched))
+        assert bool(final.hold_done) and bool(jnp.all(final.sheared))
+        assert abs(float(line.energy_balance_residual(p, final))) < 1e-4
+        e = final.energy
+        assert 0.25 * float(e.electrical) < float(e.absorbed) < 0.9 * float(e.electrical)
+        assert float(e.convection + e.radiation) > 0.01 * float(e.absorbed)
+
+
+def test_exit_temperatures_converge_when_the_rings_double():
+    _, _, a, _ = radial_run(16)
+    _, _, b, _ = radial_run(32)
+    for field in ("exit_temperature", "exit_core", "exit_mean"):
+        ta, tb = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
+        assert np.all(np.isfinite(ta)) and np.max(np.abs(ta - tb)) < 1.0, field
+    # The bar is not through-heated: its surface runs ahead of its core at the shear.
+    assert float(np.min(a.exit_temperature - a.exit_core)) > 5.0
+
+
+def test_surface_core_and_mean_records_and_the_hottest_ring():
+    line, p, final, history = radial_run(8, n_segments=3)
+    rings = np.asarray(line.ring_temperature(p, final))
+    assert rings.shape == (1, 3, 8)
+    # Records: surface is what the step records and the pyrometers see; the mean lies between core and surface.
+    s, c, m = (np.asarray(getattr(final, f)) for f in ("exit_temperature", "exit_core", "exit_mean"))
+    assert np.all(c < m) and np.all(m < s)
+    assert history.temperature.shape == (line.steps_to_clear(p), 1, 3)
+    # The peak is the hottest ring seen: at least the hottest surface recorded (records are at step ends).
+    assert float(final.peak_temperature) >= float(np.max(history.temperature)) - 1e-3
+    assert np.all(np.asarray(final.max_temperature) >= s - 1e-3)
+
+
+def test_power_goes_to_the_skin_below_the_curie_point_and_deeper_above_it():
+    radius = jnp.asarray(0.065)
+    cold = skin_depth(electrical_resistivity(20.0), relative_permeability(20.0, 100.0, 770.0), 1000.0)
+    hot = skin_depth(electrical_resistivity(1000.0), relative_permeability(1000.0, 100.0, 770.0), 1000.0)
+    assert 0.5e-3 < float(cold) < 1.0e-3 and 15e-3 < float(hot) < 20e-3  # mm against cm (docs/physics.md)
+    for depth in (cold, hot, jnp.asarray(0.2)):
+        share = np.asarray(ring_power_fractions(depth, radius, 8))
+        assert share.sum() == pytest.approx(1.0, abs=1e-6) and np.all(share >= 0)
+        # Against a numerical integral of the plane-wave profile over the rings.
+        faces = np.concatenate([[0.0], (np.arange(7) + 0.5) / 7, [1.0]]) * 0.065
+        rr = np.linspace(0.0, 0.065, 200001)
+        dens = np.exp(-2 * (0.065 - rr) / float(depth)) * rr
+        cum = np.concatenate([[0.0], np.cumsum(0.5 * (dens[1:] + dens[:-1]) * np.diff(rr))])
+        ref = np.diff(np.interp(faces, rr, cum))
+        np.testing.assert_allclose(share, ref / ref.sum(), atol=2e-5)
+    assert float(ring_power_fractions(cold, radius, 8)[-1]) > 0.999
+
+
+def test_material_functions():
+    np.testing.assert_allclose(np.asarray(thermal_conductivity_en1993(jnp.array([20.0, 500.0, 799.0, 900.0]))),
+                               [54 - 0.666, 54 - 16.65, 54 - 3.33e-2 * 799, 27.3], rtol=1e-6)
+    mu = np.asarray(relative_permeability(jnp.array([20.0, 500.0, 760.0, 770.0, 900.0]), 100.0, 770.0))
+    assert mu[0] == pytest.approx(100.0, rel=3e-3) and mu[0] > mu[1] > mu[2] > 1.0 and mu[3] == mu[4] == 1.0
+    rho = np.asarray(electrical_resistivity(jnp.array([20.0, 800.0, 1200.0])))
+    np.testing.assert_allclose(rho, [0.169e-6, 1.094e-6, 1.219e-6], rtol=1e-6)
+    # 503 sqrt(rho / (mu_r f)).
+    assert float(skin_depth(1.2e-6, 1.0, 1000.0)) == pytest.approx(503.3 * np.sqrt(1.2e-9), rel=1e-4)
+
+
+# ------------------------------------------------------------------------------------- the line file
+def test_line_file_radial_keys_defaults_round_trip_and_errors(tmp_path):
+    line = default_line()
+    assert line.radial_rings == 1 and all(z.frequency == 1000.0 for z in line.zones)
+    assert line.relative_permeability == 100.0 and line.spec.core_to_surface == 100.0
+    text = line_to_toml(line)
+    text = text.replace("radial_rings = 1", "radial_rings = 6").replace("core_to_surface_c = 100.0",
+                                                                       "core_to_surface_c = 60.0")
+    text = text.replace("frequency_hz = 1000.0", "frequency_hz = 500.0", 1)
+    path = tmp_path / "radial.toml"
+    path.write_text(text)
+    radial = load_line(path)
+    assert radial.radial_rings == 6 and radial.spec.core_to_surface == 60.0 and radial.zones[0].frequency == 500.0
+    assert load_line_text(line_to_toml(radial), tmp_path) == dataclasses.replace(radial, source=str(tmp_path / "x.toml"))
+    config = line_config(radial, n_segments=4)
+    assert config.n_radial == 6
+    p = line_params(radial, config)
+    assert np.asarray(p.frequency).tolist() == [500.0, 1000.0, 1000.0, 1000.0, 1000.0]
+    for old, new, words in [("radial_rings = 6", "radial_rings = 0", "heat_transfer.radial_rings"),
+                            ("core_to_surface_c = 60.0", "core_to_surface_c = -5.0", "limits.core_to_surface_c"),
+                            ("frequency_hz = 500.0", "frequency_hz = 0.0", "zones[0].frequency_hz"),
+                            ("relative_permeability = 100.0", "relative_permeability = 0.5",
+                             "heat_transfer.relative_permeability"),
+                            ("axial_conductivity_w_per_m_k = 0.0", "axial_conductivity_w_per_m_k = 30.0",
+                             "heat_transfer.radial_rings")]:
+        assert old in text or old in line_to_toml(radial)
+        path.write_text(line_to_toml(radial).replace(old, new))
+        with pytest.raises(LineFileError, match=words.replace("[", r"\[").replace("]", r"\]")):
+            load_line(path)
+    with pytest.raises(ValueError, match="LineConfig.n_radial"):
+        LineConfig(n_radial=65)
+    with pytest.raises(ValueError, match="LineConfig.axial_conduction"):
+        LineConfig(n_radial=4, axial_conduction=True)
+
+
+def load_line_text(text, tmp_path):
+    path = tmp_path / "x.toml"
+    path.write_text(text)
+    return load_line(path)
