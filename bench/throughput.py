@@ -46,12 +46,13 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16, devices: int = 1) -> dict:
+def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16, devices: int = 1, line_file: str = "") -> dict:
     """The env step with auto-reset, two ways: a fresh episode drawn at every step (gymnax's way), and
     the episodes drawn ahead once per ``rollout`` steps (what the trainer does, ``PPOConfig.reset_pool``).
-    With several ``devices`` (0: all) the environments are sharded over them, as in training."""
+    With several ``devices`` (0: all) the environments are sharded over them, as in training.  ``line_file``:
+    another line than the default (the radial comparison)."""
     mesh = environment_mesh(devices, num_envs)
-    env, params = build_env(Experiment())
+    env, params = build_env(Experiment().replace(line=dict(file=line_file)) if line_file else Experiment())
     n_seg, n_sub = env.config.line.n_segments, env.config.line.n_substeps
     v_reset = jax.vmap(env.reset, (0, None))
 
@@ -95,7 +96,7 @@ def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16, device
         out.update({f"compile_seconds{name}": compile_s, f"median_seconds{name}": med,
                     f"env_steps_per_second{name}": sps, f"segment_updates_per_second{name}": sps * n_seg * n_sub})
     return {"num_envs": num_envs, "steps": steps, "rollout": rollout, **out, "segments": n_seg, "substeps": n_sub,
-            "devices": mesh_size(mesh)}
+            "n_radial": env.config.line.n_radial, "devices": mesh_size(mesh)}
 
 
 def machine() -> dict:
@@ -249,6 +250,21 @@ def write_results(results: dict, path: Path) -> None:
         lines += [f"| {r['observation']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in e["env"]]
         lines += ["", f"Training on the estimate (32 members, faulty pyrometers) runs the env at "
                   f"{e['env_estimated_vs_full']:.3f} x the speed of the full observation.", ""]
+    radial = path.with_name("radial.json")
+    if radial.is_file():
+        rad = json.loads(radial.read_text())
+        lines += [f"## The radial model (`python bench/throughput.py --radial {rad['n_radial']}`, one run, "
+                  f"{rad['machine']['cpu']}, {rad['machine']['date']})", "",
+                  f"The default line's env step with {rad['n_radial']} rings per segment (the line file with "
+                  f"`radial_rings = {rad['n_radial']}`, docs/physics.md \"Surface and core\") against the 1-D twin, "
+                  f"{rad['num_envs']} envs, both measured in this run:", "",
+                  "| twin | env steps/s | episodes drawn ahead: env steps/s | compile (s) | peak memory (MB) |",
+                  "| --- | --- | --- | --- | --- |"]
+        lines += _rows([rad["lumped"], rad["radial"]], 1, lambda r: [
+            "1-D" if r["n_radial"] == 1 else f"{r['n_radial']} rings", f"{r['env_steps_per_second']:,.0f}",
+            f"{r['env_steps_per_second_drawn_ahead']:,.0f}"])
+        lines += ["", f"Radial / 1-D: {rad['ratio']:.3f} (fresh draw), {rad['ratio_drawn_ahead']:.3f} (drawn ahead); "
+                  "the target is at least 0.25.", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
@@ -274,7 +290,8 @@ def _isolated(kind: str, args: list, timeout: float) -> dict:
 
 def _one(kind: str, values: list) -> None:
     if kind == "env":
-        out = bench_env(int(values[0]), int(values[1]), int(values[2]), devices=int(values[3]))
+        out = bench_env(int(values[0]), int(values[1]), int(values[2]), devices=int(values[3]),
+                        line_file=values[4] if len(values) > 4 else "")
     elif kind == "e2e":
         out = bench_e2e(int(values[0]), int(values[1]), int(values[2]), updates=int(values[3]),
                         devices=int(values[4]))
@@ -301,7 +318,13 @@ def main(argv=None) -> int:
     ap.add_argument("--devices", type=int, default=0,
                     help="devices to shard the environments over (0: all visible); a num_envs they do not "
                          "divide runs on one device (each row's JSON says how many it used)")
+    ap.add_argument("--radial", type=int, default=0, metavar="N",
+                    help="only compare the env step with N rings per segment against the 1-D twin at --envs (one "
+                         "value, default 2048): writes bench/radial.json and rewrites RESULTS.md from the other "
+                         "JSON files")
     args = ap.parse_args(argv)
+    if args.radial:
+        return radial_main(args)
     try:  # a bad device count fails here, before any subprocess compiles
         d = mesh_size(batch_mesh(args.devices, "envs"))
     except ValueError as err:
@@ -321,6 +344,35 @@ def main(argv=None) -> int:
         Path(args.results).with_name("throughput.json").write_text(json.dumps(results, indent=2))
         write_results(results, Path(args.results))
     print(json.dumps(results, indent=None if args.json else 2))
+    return 0
+
+
+def radial_main(args) -> int:
+    """``--radial N``: the default line's env step at N rings per segment against 1-D, in one run."""
+    import tempfile
+
+    from jaxforge.twin.description import default_line, line_to_toml
+
+    if args.radial < 2:
+        raise SystemExit(f"--radial must be >= 2 rings, got {args.radial}")
+    envs = args.envs[0] if args.envs != [1, 64, 512, 2048, 8192, 32768] else 2048
+    text = line_to_toml(default_line(), "the default line with rings (bench/throughput.py --radial)")
+    text = text.replace("radial_rings = 1", f"radial_rings = {args.radial}")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"radial{args.radial}.toml"
+        path.write_text(text)
+        lumped = _isolated("env", [envs, args.steps, args.repeats, 1], 900)
+        radial = _isolated("env", [envs, args.steps, args.repeats, 1, str(path)], 900)
+    out = {"n_radial": args.radial, "num_envs": envs, "machine": machine(), "lumped": lumped, "radial": radial}
+    if not lumped.get("failed") and not radial.get("failed"):
+        out["ratio"] = radial["env_steps_per_second"] / lumped["env_steps_per_second"]
+        out["ratio_drawn_ahead"] = radial["env_steps_per_second_drawn_ahead"] / lumped["env_steps_per_second_drawn_ahead"]
+    if args.results:
+        Path(args.results).with_name("radial.json").write_text(json.dumps(out, indent=2))
+        throughput = Path(args.results).with_name("throughput.json")
+        if throughput.is_file() and "ratio" in out:
+            write_results(json.loads(throughput.read_text()), Path(args.results))
+    print(json.dumps(out, indent=None if args.json else 2))
     return 0
 
 

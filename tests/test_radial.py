@@ -140,9 +140,10 @@ def test_surface_core_and_mean_records_and_the_hottest_ring():
     line, p, final, history = radial_run(8, n_segments=3)
     rings = np.asarray(line.ring_temperature(p, final))
     assert rings.shape == (1, 3, 8)
-    # Records: surface is what the step records and the pyrometers see; the mean lies between core and surface.
+    # Records: the core lags, the mean lies near the surface (most of the mass is in the outer rings; the surface
+    # cools in the last open gap, so it can end a little below the mean).
     s, c, m = (np.asarray(getattr(final, f)) for f in ("exit_temperature", "exit_core", "exit_mean"))
-    assert np.all(c < m) and np.all(m < s)
+    assert np.all(c < m) and np.all(np.abs(m - s) < 0.2 * (s - c))
     assert history.temperature.shape == (line.steps_to_clear(p), 1, 3)
     # The peak is the hottest ring seen: at least the hottest surface recorded (records are at step ends).
     assert float(final.peak_temperature) >= float(np.max(history.temperature)) - 1e-3

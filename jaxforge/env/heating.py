@@ -123,7 +123,8 @@ class EnvConfig:
     def model(self) -> LineConfig:
         """The controller's twin (the estimator's model): ``line`` without the physics the line file of
         ``plant`` does not have (a test plant may add axial conduction)."""
-        return dataclasses.replace(self.line, axial_conduction=self.plant.axial_conductivity > 0)
+        return dataclasses.replace(self.line, axial_conduction=self.plant.axial_conductivity > 0,
+                                   n_radial=self.plant.radial_rings)
 
     @property
     def fixed(self) -> tuple:

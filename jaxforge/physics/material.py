@@ -78,6 +78,23 @@ def temperature_numpy(enthalpy, cp_scale=1.0):
     return np.where(h > H_MAX, TABLE_T_MAX + (h - H_MAX) / C_HIGH, t)
 
 
+def temperature_and_heat_capacity(specific_enthalpy: jnp.ndarray, cp_scale=1.0):
+    """:func:`temperature` of a specific enthalpy and the specific heat (J/kg/K) there, the latter the slope
+    of the same table (the secant ``dh / dT`` over its interval), from the same index and gathers."""
+    h = jnp.asarray(specific_enthalpy) / cp_scale
+    dtype = h.dtype
+    table = jnp.asarray(_T_OF_H_UNIFORM, dtype)
+    u = jnp.clip(h / _DH_UNIFORM, 0.0, _N_H - 1.000001)
+    i = jnp.floor(u).astype(jnp.int32)
+    frac = u - i
+    lo, hi = table[i], table[i + 1]
+    t = lo + frac * (hi - lo)
+    t = jnp.where(h < 0.0, TABLE_T_MIN + h / C_LOW, t)
+    t = jnp.where(h > H_MAX, TABLE_T_MAX + (h - H_MAX) / C_HIGH, t)
+    c = jnp.where(h < 0.0, C_LOW, jnp.where(h > H_MAX, C_HIGH, _DH_UNIFORM / jnp.maximum(hi - lo, 1e-9)))
+    return t, cp_scale * c
+
+
 def enthalpy(temperature_c: jnp.ndarray, cp_scale=1.0) -> jnp.ndarray:
     """Specific enthalpy, J/kg relative to 0 C, of a temperature in C.
 

@@ -14,7 +14,10 @@ Material functions (all carbon steel, temperatures in C):
   the mean-field (Weiss) model, which falls to 0 at the Curie point; at the field strengths of an induction
   coil the steel is saturated, so ``B = mu_0 H + J_s(T)`` and ``mu_r - 1`` is proportional to ``J_s(T)``.
 
-Pure functions of arrays (the ring axis last); nothing here knows of the line.
+Pure functions of arrays with the ring axis FIRST (``(n, ...)``): each ring is then a contiguous slab, and the
+sweeps of the tridiagonal solve and the sums over the rings are element-wise operations XLA:CPU vectorises (the
+ring axis last made the twin's radial step about twice as slow, docs/physics.md).  Nothing here knows of the
+line.
 """
 
 from __future__ import annotations
@@ -59,11 +62,28 @@ def specific_heat(temperature_c, cp_scale=1.0):
     return cp_scale * c
 
 
+def _uniform_lookup(x, x0, step, values):
+    """Linear interpolation of ``values`` (on the uniform grid ``x0 + step k``) at ``x``, held constant outside:
+    an index computation and two gathers (``jnp.interp`` searches the grid, far slower on the CPU)."""
+    table = jnp.asarray(values, x.dtype)
+    u = jnp.clip((x - x0) / step, 0.0, len(values) - 1.000001)
+    i = jnp.floor(u).astype(jnp.int32)
+    return table[i] + (u - i) * (table[i + 1] - table[i])
+
+
+#: :data:`RESISTIVITY_TABLE` on a uniform 10 K grid (the same piecewise-linear function: every tabulated
+#: temperature is a grid point).
+_RHO_T0, _RHO_STEP = 20.0, 10.0
+_RHO_UNIFORM = np.interp(np.arange(_RHO_T0, RESISTIVITY_TABLE[-1, 0] + 1e-9, _RHO_STEP), RESISTIVITY_TABLE[:, 0],
+                         RESISTIVITY_TABLE[:, 1])
+
+
 def electrical_resistivity(temperature_c):
-    """Electrical resistivity of carbon steel, ohm m (:data:`RESISTIVITY_TABLE`)."""
+    """Electrical resistivity of carbon steel, ohm m (:data:`RESISTIVITY_TABLE`, linear in between, held
+    constant outside)."""
     t = jnp.asarray(temperature_c)
-    table = RESISTIVITY_TABLE.astype(np.float64)
-    return 1e-6 * jnp.interp(t, jnp.asarray(table[:, 0], t.dtype), jnp.asarray(table[:, 1], t.dtype))
+    t = t.astype(jnp.result_type(t, float))
+    return 1e-6 * _uniform_lookup(t, _RHO_T0, _RHO_STEP, _RHO_UNIFORM)
 
 
 def _mean_field_magnetisation(n: int = 401) -> tuple[np.ndarray, np.ndarray]:
@@ -91,8 +111,9 @@ def relative_permeability(temperature_c, permeability_cold, curie_c):
     ``1 + (mu_r0 - 1) m(T / T_Curie)`` (temperatures in K inside ``m``), ``mu_r0`` the cold value; exactly 1 at
     and above the Curie point."""
     t = jnp.asarray(temperature_c)
-    reduced = jnp.clip((t + KELVIN) / (curie_c + KELVIN), 0.0, 1.0)
-    m = jnp.interp(reduced, jnp.asarray(REDUCED_TEMPERATURE, t.dtype), jnp.asarray(REDUCED_MAGNETISATION, t.dtype))
+    t = t.astype(jnp.result_type(t, float))
+    reduced = (t + KELVIN) / (curie_c + KELVIN)
+    m = _uniform_lookup(reduced, 0.0, 1.0 / (len(REDUCED_TEMPERATURE) - 1), REDUCED_MAGNETISATION)
     return 1.0 + (permeability_cold - 1.0) * m
 
 
@@ -116,18 +137,37 @@ def ring_area_fractions(n: int) -> np.ndarray:
     return f[1:] ** 2 - f[:-1] ** 2
 
 
+def ring_sum(x, weights=None):
+    """Sum over the ring axis (first) of ``x`` (times ``weights`` (n,), numbers): unrolled element-wise adds.
+    XLA:CPU hands a reduction over a short leading axis to a library kernel that took about 10x the time of the
+    adds in the twin's step (bench/NOTES.md)."""
+    terms = [x[j] if weights is None else x[j] * weights[j] for j in range(x.shape[0])]
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def ring_max(x):
+    """Maximum over the ring axis (first), unrolled (as :func:`ring_sum`)."""
+    out = x[0]
+    for j in range(1, x.shape[0]):
+        out = jnp.maximum(out, x[j])
+    return out
+
+
 def ring_geometry(n: int, radius, length):
     """Mass share and conduction geometry of the ``n`` rings of a segment of radius ``radius`` and length
-    ``length`` (m): ``(area_fraction (n,), conductance_per_conductivity (..., n - 1))``, the latter the
+    ``length`` (m, a scalar): ``(area_fraction (n,), conductance_per_conductivity (n - 1,))``, the latter the
     ``2 pi r_face L / dr`` (m) between neighbouring nodes, so that the conductance is ``lambda`` times it."""
     faces = ring_faces(n)
     area_fraction = faces[1:] ** 2 - faces[:-1] ** 2
     inner = jnp.asarray(faces[1:-1]) * (n - 1)  # r_face / dr, dr = R / (n - 1): the radius cancels
-    return area_fraction, 2.0 * math.pi * inner * jnp.asarray(length)[..., None]
+    return area_fraction, 2.0 * math.pi * inner * jnp.asarray(length)
 
 
 def ring_power_fractions(depth, radius, n: int):
-    """(..., n) share of a segment's induced power in each ring, for a penetration depth ``depth`` (m, shape
+    """(n, ...) share of a segment's induced power in each ring, for a penetration depth ``depth`` (m, shape
     (...)) in a bar of radius ``radius`` (m).
 
     The induced power density falls off as ``exp(-2 (R - r) / delta)`` from the surface (the current density as
@@ -137,57 +177,132 @@ def ring_power_fractions(depth, radius, n: int):
     profile is the large-``R / delta`` limit of the Bessel-function solution for a solid cylinder; where
     ``delta`` approaches ``R`` (above the Curie point at low frequency) it puts somewhat too little power
     near the axis (docs/physics.md)."""
-    faces = jnp.asarray(ring_faces(n), jnp.result_type(depth, float)) * radius[..., None]
-    a = 2.0 / jnp.maximum(depth, 1e-6 * radius)[..., None]  # 1/m
-    # F(r) = integral of r exp(a (r - R)) dr = exp(a (r - R)) (r / a - 1 / a^2)
-    big_f = jnp.exp(a * (faces - radius[..., None])) * (faces / a - 1.0 / a**2)
-    share = big_f[..., 1:] - big_f[..., :-1]
-    return share / jnp.sum(share, axis=-1, keepdims=True)
+    depth = jnp.asarray(depth)
+    radius = jnp.asarray(radius)
+    faces = ring_faces(n)
+    a = 2.0 / jnp.maximum(depth, 1e-6 * radius)  # 1/m
+    # F(r) = integral of r exp(a (r - R)) dr = exp(a (r - R)) (r / a - 1 / a^2) at the faces.  The inner faces
+    # are equally spaced (R - r = (n - 1/2 - k) dr), so their exponentials are powers of one: a single exp
+    # and products instead of n + 1 exps (the exps were the largest cost of the twin's radial step).
+    half = jnp.exp(-0.5 * a * radius / (n - 1))  # exp(-a dr / 2)
+    step = half * half
+    e = [None] * (n + 1)
+    e[n] = jnp.ones_like(half)
+    e[n - 1] = half
+    for k in range(n - 2, 0, -1):
+        e[k] = e[k + 1] * step
+    e[0] = e[1] * half  # exp(-a R)
+    inv_a = 0.5 * jnp.maximum(depth, 1e-6 * radius)
+    big_f = [e[k] * (float(faces[k]) * radius - inv_a) * inv_a for k in range(n + 1)]
+    share = jnp.stack([big_f[k + 1] - big_f[k] for k in range(n)])
+    return share * (1.0 / ring_sum(share))
 
 
-def solve_tridiagonal(lower, diag, upper, rhs):
-    """Thomas algorithm over the last axis (length ``n``, static, unrolled): solves ``lower_j x_{j-1} + diag_j
-    x_j + upper_j x_{j+1} = rhs_j`` (``lower_0`` and ``upper_{n-1}`` are ignored).  Stable without pivoting for
-    the diagonally dominant systems of the implicit conduction step."""
-    n = diag.shape[-1]
-    c_prime = [upper[..., 0] / diag[..., 0]]
-    d_prime = [rhs[..., 0] / diag[..., 0]]
+def solve_tridiagonal(lower, diag, upper, *rhs):
+    """Thomas algorithm over the first axis (length ``n``, static, unrolled): solves ``lower_j x_{j-1} + diag_j
+    x_j + upper_j x_{j+1} = rhs_j`` (``lower_0`` and ``upper_{n-1}`` are ignored) for one or more right-hand
+    sides, which share the elimination.  Stable without pivoting for the diagonally dominant systems of the
+    implicit conduction step.  Returns one solution per right-hand side (a tuple if several)."""
+    n = diag.shape[0]
+    inv = [1.0 / diag[0]]
+    c_prime = [upper[0] * inv[0]]
     for j in range(1, n):
-        denom = diag[..., j] - lower[..., j] * c_prime[j - 1]
-        c_prime.append(upper[..., j] / denom if j < n - 1 else jnp.zeros_like(denom))
-        d_prime.append((rhs[..., j] - lower[..., j] * d_prime[j - 1]) / denom)
-    x = [None] * n
-    x[n - 1] = d_prime[n - 1]
-    for j in range(n - 2, -1, -1):
-        x[j] = d_prime[j] - c_prime[j] * x[j + 1]
-    return jnp.stack(x, axis=-1)
+        inv.append(1.0 / (diag[j] - lower[j] * c_prime[j - 1]))  # one division per row
+        c_prime.append(upper[j] * inv[j] if j < n - 1 else jnp.zeros_like(inv[j]))
+    out = []
+    for b in rhs:
+        d_prime = [b[0] * inv[0]]
+        for j in range(1, n):
+            d_prime.append((b[j] - lower[j] * d_prime[j - 1]) * inv[j])
+        x = [None] * n
+        x[n - 1] = d_prime[n - 1]
+        for j in range(n - 2, -1, -1):
+            x[j] = d_prime[j] - c_prime[j] * x[j + 1]
+        out.append(jnp.stack(x, axis=0))
+    return out[0] if len(out) == 1 else tuple(out)
 
 
 def conduct_radially(temperature_c, heat_capacity, source, conductance, dt):
     """One implicit (backward Euler, linearised) step of conduction between the rings of a segment.
 
-    ``temperature_c`` (..., n) at the start of the step, ``heat_capacity`` (..., n) J/K of each ring (its mass
-    times the specific heat at that temperature), ``source`` (..., n) W put into each ring over the step
-    (induced power minus the surface losses on the outer ring), ``conductance`` (..., n - 1) W/K between
+    ``temperature_c`` (n, ...) at the start of the step, ``heat_capacity`` (n, ...) J/K of each ring (its mass
+    times the specific heat at that temperature), ``source`` (n, ...) W put into each ring over the step
+    (induced power minus the surface losses on the outer ring), ``conductance`` (n - 1, ...) W/K between
     neighbouring nodes.  The temperature change ``y`` solves ``C y / dt = source + div(G grad(T + y))``, a
     symmetric diagonally dominant tridiagonal system; unconditionally stable.
 
     Returns ``(heat, flow)``: the heat (J) each ring gains over the step, ``dt (source + inflow)``, with the
     inflow computed from the new temperatures' fluxes, so that the heat of the rings adds up to ``dt *
     sum(source)`` whatever the solver's rounding (conduction only moves heat between rings); and the flow
-    (W, (..., n - 1)) from each node to the one inside it.  The caller adds ``heat / mass`` to the enthalpy,
+    (W, (n - 1, ...)) from each node to the one inside it.  The caller adds ``heat / mass`` to the enthalpy,
     so the step conserves energy exactly even though ``T(h)`` is linearised on the specific heat at the start
     of the step.
     """
-    g = conductance
-    zero = jnp.zeros_like(g[..., :1])
-    g_in = jnp.concatenate([zero, g], -1)  # to the node inside (none for the core)
-    g_out = jnp.concatenate([g, zero], -1)  # to the node outside (none for the surface)
     t = temperature_c
-    flow = g * (t[..., 1:] - t[..., :-1])  # W from node j+1 to node j at the start-of-step temperatures
-    inflow = jnp.concatenate([flow, zero], -1) - jnp.concatenate([zero, flow], -1)
+    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
+    zero = jnp.zeros_like(g[:1])
+    g_in = jnp.concatenate([zero, g], 0)  # to the node inside (none for the core)
+    g_out = jnp.concatenate([g, zero], 0)  # to the node outside (none for the surface)
+    flow = g * (t[1:] - t[:-1])  # W from node j+1 to node j at the start-of-step temperatures
+    inflow = jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
     y = solve_tridiagonal(-g_in, heat_capacity / dt + g_in + g_out, -g_out, source + inflow)
     t_new = t + y
-    flow = g * (t_new[..., 1:] - t_new[..., :-1])
-    inflow = jnp.concatenate([flow, zero], -1) - jnp.concatenate([zero, flow], -1)
+    flow = g * (t_new[1:] - t_new[:-1])
+    inflow = jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
     return dt * (source + inflow), flow
+
+
+def _conduction_system(t, heat_capacity, conductance, dt):
+    """The tridiagonal matrix of :func:`conduct_radially` and the conduction inflow (W) at temperatures ``t``."""
+    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
+    zero = jnp.zeros_like(g[:1])
+    g_in = jnp.concatenate([zero, g], 0)
+    g_out = jnp.concatenate([g, zero], 0)
+    return (-g_in, heat_capacity / dt + g_in + g_out, -g_out), lambda temp: _inflow(g, temp)
+
+
+def _inflow(g, t):
+    flow = g * (t[1:] - t[:-1])
+    zero = jnp.zeros_like(flow[:1])
+    return jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
+
+
+def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_above, loss, conductance, curie_c, dt):
+    """One implicit step of :func:`conduct_radially` with the induced power switching at the Curie point of the
+    surface: ``gain_below`` (W) while the surface is below ``curie_c``, ``gain_above`` above it, shared over the
+    rings by ``share`` (n, ...); ``loss`` (W) leaves the surface ring.
+
+    The new temperatures are linear in the induced power ``P``: ``T(P) = T_0 + P T_1`` (two right-hand sides of
+    one tridiagonal system).  The step takes the power of the side the surface starts on, unless that takes the
+    surface across the Curie point; then the step splits, by the linear estimate of when the surface crosses,
+    into that power and the far side's; and if the far side's power would bring the surface back (the surface
+    is held at the Curie point, as the lumped twin's exact integration holds a segment there), the power is the
+    one that ends the step with the surface exactly at the Curie point, between the two.  Without this a switch
+    on the start-of-step surface temperature chatters around the Curie point and the exit temperatures depend
+    on the ring width and the time step by several K (docs/physics.md).
+
+    Returns ``(heat, gain)``: the heat (J) each ring gains (conserving energy as :func:`conduct_radially`), and
+    the induced power (W) the step used.
+    """
+    t = temperature_c
+    matrix, inflow = _conduction_system(t, heat_capacity, conductance, dt)
+    base = jnp.zeros_like(t).at[-1].add(-loss) + inflow(t)
+    y0, y1 = solve_tridiagonal(*matrix, base, share)
+    surface0 = t[-1] + y0[-1]  # surface at the end of the step without induction
+    per_watt = jnp.maximum(y1[-1], 1e-30)  # K per W of induced power (> 0: the system is an M-matrix)
+    below = t[-1] < curie_c
+    first = jnp.where(below, gain_below, gain_above)
+    other = jnp.where(below, gain_above, gain_below)
+    end_first = surface0 + first * per_watt
+    crosses = jnp.where(below, end_first > curie_c, end_first < curie_c)
+    travel = end_first - t[-1]
+    before = jnp.clip((curie_c - t[-1]) / jnp.where(travel == 0, 1.0, travel), 0.0, 1.0)
+    split = before * first + (1.0 - before) * other
+    end_split = surface0 + split * per_watt
+    held = jnp.where(below, end_split < curie_c, end_split > curie_c)
+    hold = (curie_c - surface0) / per_watt
+    gain = jnp.where(crosses, jnp.where(held, hold, split), first)
+    t_new = t + y0 + gain * y1
+    source = gain * share
+    source = source.at[-1].add(-loss)
+    return dt * (source + inflow(t_new)), gain

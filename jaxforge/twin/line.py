@@ -33,15 +33,17 @@ from jaxforge.physics import (
     radiative_loss,
     temperature,
 )
+from jaxforge.physics.material import temperature_and_heat_capacity
 from jaxforge.physics.radial import (
-    conduct_radially,
     electrical_resistivity,
+    induce_and_conduct,
     relative_permeability,
     ring_area_fractions,
     ring_geometry,
+    ring_max,
     ring_power_fractions,
+    ring_sum,
     skin_depth,
-    specific_heat,
     thermal_conductivity_en1993,
 )
 from jaxforge.twin.config import LineConfig, LineParams, default_params, validate_params
@@ -70,7 +72,8 @@ class LineState:
     mode_time: jnp.ndarray  # s in the current mode
     hold_done: jnp.ndarray  # bool: the automatic warm hold (params.hold_start) has happened
     tail: jnp.ndarray  # (n_bars,) m, position of each bar's tail (rear end); head = tail + bar_length
-    enthalpy: jnp.ndarray  # (n_bars, n_segments) J/kg relative to 0 C; (n_bars, n_segments, n_radial) with rings
+    enthalpy: jnp.ndarray  # (n_bars, n_segments) J/kg relative to 0 C; with rings (n_radial, n_bars, n_segments), core
+    #                         first (ring axis first: each ring a contiguous slab, docs/physics.md)
     max_temperature: jnp.ndarray  # (n_bars, n_segments) C, highest temperature each segment (its hottest ring) reached
     exit_temperature: jnp.ndarray  # (n_bars, n_segments) C, surface temperature at the shear (valid where sheared)
     exit_core: jnp.ndarray  # (n_bars, n_segments) C, core (axis) temperature at the shear; = exit_temperature in 1-D
@@ -192,7 +195,7 @@ class HeatingLine:
             h0 = enthalpy(t0, params.cp_scale)
             initial_heat = jnp.sum(h0) * segment_mass
         else:  # every ring of a segment at the segment's temperature
-            h0 = enthalpy(jnp.broadcast_to(t0[..., None], t0.shape + (cfg.n_radial,)), params.cp_scale)
+            h0 = enthalpy(jnp.broadcast_to(t0, (cfg.n_radial,) + t0.shape), params.cp_scale)
             initial_heat = jnp.sum(h0 * self._ring_area_fraction(dtype)) * segment_mass
         zero = jnp.zeros((), dtype)
         return LineState(
@@ -220,27 +223,31 @@ class HeatingLine:
         the pyrometers see."""
         if self.config.n_radial == 1:
             return temperature(state.enthalpy, params.cp_scale)
-        return temperature(state.enthalpy[..., -1], params.cp_scale)
+        return temperature(state.enthalpy[-1], params.cp_scale)
 
     def ring_temperature(self, params: LineParams, state: LineState):
         """(n_bars, n_segments, n_radial) C, every ring of every segment, core first (one ring in 1-D)."""
-        h = state.enthalpy if self.config.n_radial > 1 else state.enthalpy[..., None]
-        return temperature(h, params.cp_scale)
+        if self.config.n_radial == 1:
+            return temperature(state.enthalpy, params.cp_scale)[..., None]
+        return jnp.moveaxis(temperature(state.enthalpy, params.cp_scale), 0, -1)
 
     def core_temperature(self, params: LineParams, state: LineState):
         """(n_bars, n_segments) C on the bar's axis (the segment temperature in 1-D)."""
-        return self.ring_temperature(params, state)[..., 0]
+        if self.config.n_radial == 1:
+            return temperature(state.enthalpy, params.cp_scale)
+        return temperature(state.enthalpy[0], params.cp_scale)
 
     def mean_temperature(self, params: LineParams, state: LineState):
         """(n_bars, n_segments) C of each segment's mass-weighted mean enthalpy (the temperature it would
         equalise to; the segment temperature in 1-D)."""
         if self.config.n_radial == 1:
             return temperature(state.enthalpy, params.cp_scale)
-        h = jnp.sum(state.enthalpy * self._ring_area_fraction(state.enthalpy.dtype), -1)
+        h = ring_sum(state.enthalpy, ring_area_fractions(self.config.n_radial))
         return temperature(h, params.cp_scale)
 
     def _ring_area_fraction(self, dtype):
-        return jnp.asarray(ring_area_fractions(self.config.n_radial), dtype)
+        """(n_radial, 1, 1): each ring's share of the cross-section, shaped against the ring-first enthalpy."""
+        return jnp.asarray(ring_area_fractions(self.config.n_radial), dtype)[:, None, None]
 
     def coil_powers(self, params: LineParams, zone_power):
         """Power of every coil (W): each zone's power shared among its coils in proportion to length."""
@@ -391,8 +398,9 @@ class HeatingLine:
         active = ~state.sheared
         power = jnp.where(active, power, 0.0)
         power_above = jnp.where(active, power_above, 0.0)
-        t_rings = temperature(state.enthalpy, params.cp_scale)  # (n_bars, n_segments, n)
-        t_now = t_rings[..., -1]  # surface
+        # Ring temperatures and the specific heat the implicit step linearises on (the table's own slope).
+        t_rings, c_rings = temperature_and_heat_capacity(state.enthalpy, params.cp_scale)  # (n, n_bars, n_segments)
+        t_now = t_rings[-1]  # surface
         radius = 0.5 * params.diameter
         area = math.pi * params.diameter * dx
         eps = params.emissivity * (1.0 - inside) + params.liner_emissivity * inside
@@ -403,27 +411,27 @@ class HeatingLine:
         loss = conv + rad
 
         gain_below = params.efficiency_below_curie * power
-        w_above = jnp.where(params.curie_width > 0,
-                            above_curie_weight(t_now, params.curie_temperature, params.curie_width),
-                            (t_now >= params.curie_temperature).astype(dtype))
-        gain = gain_below + (power_above - gain_below) * w_above  # W induced in the segment
+        # The logistic transition (curie_width > 0) blends the two efficiencies on the start-of-step surface
+        # temperature; the sharp switch is resolved within the step (``induce_and_conduct``).
+        w_above = above_curie_weight(t_now, params.curie_temperature, params.curie_width)
+        smooth = params.curie_width > 0
+        gain_smooth = gain_below + (power_above - gain_below) * w_above
         depth = skin_depth(electrical_resistivity(t_now),
                            relative_permeability(t_now, params.relative_permeability, params.curie_temperature),
                            frequency)
-        share = ring_power_fractions(depth, jnp.broadcast_to(radius, depth.shape), n)
-        source = gain[..., None] * share
-        source = source.at[..., -1].add(-loss)
+        share = ring_power_fractions(depth, radius, n)  # (n, n_bars, n_segments)
 
-        area_fraction, geometry = ring_geometry(n, radius, dx)
-        area_fraction = jnp.asarray(area_fraction, dtype)
-        mass = params.mass_per_metre * dx * area_fraction  # (n,) kg per ring
+        _, geometry = ring_geometry(n, radius, dx)
+        area_fraction = self._ring_area_fraction(dtype)
+        mass = params.mass_per_metre * dx * area_fraction  # (n, 1, 1) kg per ring
         # Conductivity at the mean of the two nodes' start-of-sub-step temperatures (lagged: the step stays linear).
-        t_face = 0.5 * (t_rings[..., 1:] + t_rings[..., :-1])
-        conductance = thermal_conductivity_en1993(t_face) * geometry.astype(dtype)
-        heat, _ = conduct_radially(t_rings, mass * specific_heat(t_rings, params.cp_scale), source, conductance, dt)
-        h_new = jnp.where(active[..., None], state.enthalpy + heat / mass, state.enthalpy)
-        if self.config.materialise_enthalpy:
-            h_new = materialise(h_new)
+        t_face = 0.5 * (t_rings[1:] + t_rings[:-1])
+        conductance = thermal_conductivity_en1993(t_face) * geometry.astype(dtype)[:, None, None]
+        heat, gain = induce_and_conduct(t_rings, mass * c_rings, share, jnp.where(smooth, gain_smooth, gain_below),
+                                        jnp.where(smooth, gain_smooth, power_above), loss, conductance,
+                                        params.curie_temperature, dt)
+        # No materialise hint here: with rings it cost time (bench/NOTES.md, "The radial model").
+        h_new = jnp.where(active, state.enthalpy + heat * (1.0 / mass), state.enthalpy)
         t_rings_new = temperature(h_new, params.cp_scale)
 
         # The shear, as in 1-D: every ring, the surface, the core and the mean enthalpy interpolated within the
@@ -433,14 +441,15 @@ class HeatingLine:
         cut = active & (centre_new >= params.line_length)
         span = jnp.where(cut, centre_new - centre_old, 1.0)
         frac = jnp.clip((params.line_length - centre_old) / span, 0.0, 1.0)
-        t_cut = t_rings + frac[..., None] * (t_rings_new - t_rings)
-        h_mean_old = jnp.sum(state.enthalpy * area_fraction, -1)
-        h_mean_new = jnp.sum(h_new * area_fraction, -1)
+        t_cut = t_rings + frac * (t_rings_new - t_rings)
+        fractions = ring_area_fractions(n)
+        h_mean_old = ring_sum(state.enthalpy, fractions)
+        h_mean_new = ring_sum(h_new, fractions)
         t_mean_cut = temperature(h_mean_old + frac * (h_mean_new - h_mean_old), params.cp_scale)
-        t_seen = jnp.where(cut[..., None], t_cut, t_rings_new)
-        hottest = jnp.max(t_seen, -1)  # the 1100 C limit holds for the hottest ring
-        exit_temperature = jnp.where(cut, t_cut[..., -1], state.exit_temperature)
-        exit_core = jnp.where(cut, t_cut[..., 0], state.exit_core)
+        t_seen = jnp.where(cut, t_cut, t_rings_new)
+        hottest = ring_max(t_seen)  # the 1100 C limit holds for the hottest ring
+        exit_temperature = jnp.where(cut, t_cut[-1], state.exit_temperature)
+        exit_core = jnp.where(cut, t_cut[0], state.exit_core)
         exit_mean = jnp.where(cut, t_mean_cut, state.exit_mean)
         max_temperature = jnp.where(active, jnp.maximum(state.max_temperature, hottest), state.max_temperature)
 
