@@ -218,3 +218,40 @@ def load_line_text(text, tmp_path):
     path = tmp_path / "x.toml"
     path.write_text(text)
     return load_line(path)
+
+
+# ------------------------------------------------------------------------- env and evaluation judge both
+def test_metrics_and_cost_judge_the_windows_on_through_heated_pieces():
+    from jaxforge.evaluate.rollout import cost, metrics
+
+    exit_t = np.array([[1070.0, 1065.0, 1085.0, np.nan]])
+    core = np.array([[1050.0, 900.0, 1080.0, np.nan]])  # the second piece is 165 K colder inside: not heated through
+    rec = dict(exit_temperature=exit_t, exit_core=core, peak_temperature=np.array([1080.0]),
+               kwh_per_tonne=np.array([450.0]), episode_return=np.array([1.0]), truncated=np.array([False]),
+               shield_steps=np.array([0]))
+    m = metrics(rec)
+    assert m["fraction_through_heated"] == pytest.approx(2 / 3) and m["max_core_to_surface"] == pytest.approx(165.0)
+    assert m["fraction_desired"] == pytest.approx(1 / 3) and m["fraction_required"] == pytest.approx(2 / 3)
+    one_d = metrics({k: v for k, v in rec.items() if k != "exit_core"})
+    assert one_d["fraction_desired"] == pytest.approx(2 / 3) and "fraction_through_heated" not in one_d
+    assert float(cost({k: jnp.asarray(v) for k, v in rec.items()})) > float(
+        cost({k: jnp.asarray(v) for k, v in rec.items() if k != "exit_core"}))
+
+
+def test_env_on_a_radial_line_observes_the_surface_and_reports_the_core(tmp_path):
+    from jaxforge.evaluate import controllers as ctl
+    from jaxforge.evaluate.rollout import episode_keys, metrics, run_episodes
+    from jaxforge.experiment import Experiment, build_env
+
+    path = tmp_path / "radial.toml"
+    path.write_text(line_to_toml(default_line()).replace("radial_rings = 1", "radial_rings = 4")
+                    .replace("core_to_surface_c = 100.0", "core_to_surface_c = 20.0"))
+    env, params = build_env(Experiment().replace(line=dict(file=str(path), segments=4)))
+    assert env.config.line.n_radial == 4 and env.config.model.n_radial == 4
+    rec = run_episodes(env, params, ctl.recipe(env, params, 0.2 * MW), episode_keys(jax.random.PRNGKey(0), 2))
+    assert rec["finished"].all() and rec["exit_core"].shape == rec["exit_temperature"].shape == (2, 4)
+    gap = rec["exit_temperature"] - rec["exit_core"]
+    assert np.all(gap > 5.0)  # the core lags the surface
+    m = metrics(rec, env.spec)
+    assert m["fraction_through_heated"] == pytest.approx(float(np.mean(np.abs(gap) <= 20.0)))
+    assert m["max_core_to_surface"] == pytest.approx(float(np.max(np.abs(gap))), rel=1e-6)

@@ -522,7 +522,10 @@ class HeatingEnv:
         r_even = jnp.where(jnp.sum(weight) > 0, jnp.clip(-jnp.log10(jnp.maximum(mean_err, 1e-6)), -2.0, 1.0), 0.0)
         cut = ls.sheared[0] & ~state_old.line.sheared[0]
         n_cut = jnp.sum(cut)
-        exit_err = jnp.sum(jnp.where(cut, jnp.abs(ls.exit_temperature[0] - params.target), 0.0)) / jnp.maximum(n_cut, 1)
+        deviation = jnp.abs(ls.exit_temperature[0] - params.target)
+        if self.line.config.n_radial > 1:  # a piece not heated through is off by its excess over the criterion
+            deviation = deviation + self.through_heating_excess(ls)
+        exit_err = jnp.sum(jnp.where(cut, deviation, 0.0)) / jnp.maximum(n_cut, 1)
         r_exit = jnp.where(n_cut > 0, jnp.clip(-jnp.log10(jnp.maximum(exit_err, 1e-6)), -2.0, 1.0), 0.0)
         overheated = jnp.max(jnp.where(~state_old.line.sheared[0], ls.max_temperature[0], -jnp.inf)) > \
             self.spec.max_temperature
@@ -533,11 +536,21 @@ class HeatingEnv:
         return total, {"r_even": r_even, "r_heat": r_heat, "r_move": r_move, "r_exit": r_exit,
                        "overheated": overheated}
 
+    def through_heating_excess(self, ls):
+        """(n_segments,) K by which each piece's core-to-surface difference at the shear exceeds the line's
+        through-heating criterion (``[limits] core_to_surface_c``); 0 where it meets it or is not cut yet.  Only
+        a radial twin (``n_radial > 1``) has a core apart from the surface."""
+        diff = jnp.abs(ls.exit_temperature[0] - ls.exit_core[0])
+        return jnp.where(ls.sheared[0], jax.nn.relu(diff - self.spec.core_to_surface), 0.0)
+
     def objective_terms(self, state_old: EnvState, state: EnvState, params: EnvParams) -> dict:
         """The differentiable per-step terms of the process objective (see :func:`episode_objective`)."""
         ls, old = state.line, state_old.line
         cut = ls.sheared[0] & ~old.sheared[0]
         t_exit = jnp.where(cut, ls.exit_temperature[0], params.target)  # no NaN reaches the gradient
+        if self.line.config.n_radial > 1:  # the through-heating excess counts as an exit error (radial twin)
+            excess_k = jnp.where(cut, self.through_heating_excess(ls), 0.0)
+            t_exit = t_exit + jnp.where(t_exit >= params.target, excess_k, -excess_k)
         limit = self.spec.max_temperature - OVERHEAT_MARGIN
         excess = lambda t: jnp.sum(jax.nn.relu(t - limit) ** 2)  # noqa: E731
         return {
@@ -572,12 +585,18 @@ class HeatingEnv:
         cut = line_state.sheared[0]
         info = dict(parts)
         info.update(self.objective_terms(state, stepped, params))
+        good = cut
+        if self.line.config.n_radial > 1:  # radial twin: a piece counts only if heated through as well
+            through = cut & (jnp.abs(exit_t - line_state.exit_core[0]) <= spec.core_to_surface)
+            good = through
+            info.update(exit_core=jnp.where(cut, line_state.exit_core[0], jnp.nan),
+                        pieces_through_heated=jnp.sum(through))
         info.update(
             zone_power=zone_power,
             power_fault=fault,
             pieces=jnp.sum(cut),
-            pieces_desired=jnp.sum(cut & (exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
-            pieces_required=jnp.sum(cut & (exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
+            pieces_desired=jnp.sum(good & (exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
+            pieces_required=jnp.sum(good & (exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
             episode_overheated=line_state.peak_temperature > spec.max_temperature,
             exit_temperature=jnp.where(cut, exit_t, jnp.nan),
             peak_temperature=line_state.peak_temperature,

@@ -44,6 +44,7 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
     n_steps = int(env_params.max_steps)
     n_seg = env.config.line.n_segments
     estimated = env.config.observation == "estimated"
+    radial = env.config.line.n_radial > 1  # the twin has a core: the records judge it too
 
     def one(ctrl_params, key):
         k_reset, k_run = jax.random.split(key)
@@ -59,6 +60,8 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
             new = dict(exit_temperature=info["exit_temperature"], episode_return=info["episode_return"],
                        peak_temperature=info["peak_temperature"], truncated=trunc,
                        kwh_per_tonne=info["energy_kwh_per_tonne"], length=info["episode_length"])
+            if radial:
+                new["exit_core"] = info["exit_core"]
             record = dict(record, **{k_: jnp.where(first, v, record[k_]) for k_, v in new.items()})
             record["shield_steps"] = record["shield_steps"] + live * jnp.sum(info["shield_active"])
             record["power_faults"] = record["power_faults"] + live * jnp.sum(info["power_fault"])
@@ -84,6 +87,8 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
                       peak_temperature=jnp.asarray(0.0), truncated=jnp.asarray(False),
                       kwh_per_tonne=jnp.asarray(0.0), length=jnp.asarray(0, jnp.int32),
                       shield_steps=jnp.asarray(0, jnp.int32), power_faults=jnp.asarray(0, jnp.int32))
+        if radial:
+            record["exit_core"] = jnp.full(n_seg, jnp.nan)
         if estimated:
             record.update(estimate_sq_exit=jnp.asarray(0.0), estimate_n_exit=jnp.asarray(0, jnp.int32),
                           estimate_sq_upstream=jnp.asarray(0.0), estimate_n_upstream=jnp.asarray(0, jnp.int32),
@@ -125,8 +130,11 @@ def cost(record, spec=SPEC) -> jnp.ndarray:
     ok = jnp.isfinite(t)
     t0 = jnp.where(ok, t, 0.0)
     n = jnp.maximum(jnp.sum(ok), 1)
-    desired = jnp.sum(ok & (t0 >= spec.desired_low) & (t0 <= spec.desired_high)) / n
-    required = jnp.sum(ok & (t0 >= spec.required_low) & (t0 <= spec.required_high)) / n
+    good = ok
+    if "exit_core" in record:  # a radial twin: only pieces heated through count as in a window
+        good = ok & (jnp.abs(t0 - jnp.where(ok, record["exit_core"], 0.0)) <= spec.core_to_surface)
+    desired = jnp.sum(good & (t0 >= spec.desired_low) & (t0 <= spec.desired_high)) / n
+    required = jnp.sum(good & (t0 >= spec.required_low) & (t0 <= spec.required_high)) / n
     overheated = jnp.mean(record["peak_temperature"] > spec.max_temperature)
     err = jnp.sum(jnp.where(ok, jnp.abs(t0 - spec.target), 0.0)) / n
     return (1.0 - desired) + 2.0 * (1.0 - required) + 10.0 * overheated + err / 100.0
@@ -139,12 +147,23 @@ def metrics(record: dict, spec=SPEC) -> dict:
     err = np.abs(pieces - spec.target)
     frac = spec.fractions(pieces)
     n_missing = int(np.sum(~np.isfinite(exit_t)))
+    radial = {}
+    if "exit_core" in record:  # a radial twin: the windows count only pieces heated through
+        core = np.asarray(record["exit_core"], np.float64)[np.isfinite(exit_t)]
+        through = np.abs(pieces - core) <= spec.core_to_surface
+        if pieces.size:
+            frac = {"desired": float(np.mean(through & (pieces >= spec.desired_low) & (pieces <= spec.desired_high))),
+                    "required": float(np.mean(through & (pieces >= spec.required_low)
+                                              & (pieces <= spec.required_high)))}
+        radial = {"fraction_through_heated": float(np.mean(through)) if pieces.size else float("nan"),
+                  "max_core_to_surface": float(np.max(np.abs(pieces - core))) if pieces.size else float("nan")}
     return {
         "episodes": int(exit_t.shape[0]),
         "pieces": int(pieces.size),
         "pieces_not_sheared": n_missing,
         "fraction_desired": frac["desired"],
         "fraction_required": frac["required"],
+        **radial,
         "pieces_scrapped": int(np.sum((pieces < spec.required_low) | (pieces > spec.required_high))),
         "episodes_overheated": int(np.sum(np.asarray(record["peak_temperature"]) > spec.max_temperature)),
         "max_peak_temperature": float(np.max(record["peak_temperature"])),

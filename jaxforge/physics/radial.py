@@ -180,7 +180,10 @@ def ring_power_fractions(depth, radius, n: int):
     depth = jnp.asarray(depth)
     radius = jnp.asarray(radius)
     faces = ring_faces(n)
-    a = 2.0 / jnp.maximum(depth, 1e-6 * radius)  # 1/m
+    # Depths beyond 10 R (frequencies below about 1 Hz, or a segment with no power) count as 10 R: the profile
+    # is nearly flat there, and the closed form below loses its precision to cancellation for larger ones.
+    depth = jnp.clip(depth, 1e-6 * radius, 10.0 * radius)
+    a = 2.0 / depth  # 1/m
     # F(r) = integral of r exp(a (r - R)) dr = exp(a (r - R)) (r / a - 1 / a^2) at the faces.  The inner faces
     # are equally spaced (R - r = (n - 1/2 - k) dr), so their exponentials are powers of one: a single exp
     # and products instead of n + 1 exps (the exps were the largest cost of the twin's radial step).
@@ -192,7 +195,7 @@ def ring_power_fractions(depth, radius, n: int):
     for k in range(n - 2, 0, -1):
         e[k] = e[k + 1] * step
     e[0] = e[1] * half  # exp(-a R)
-    inv_a = 0.5 * jnp.maximum(depth, 1e-6 * radius)
+    inv_a = 0.5 * depth
     big_f = [e[k] * (float(faces[k]) * radius - inv_a) * inv_a for k in range(n + 1)]
     share = jnp.stack([big_f[k + 1] - big_f[k] for k in range(n)])
     return share * (1.0 / ring_sum(share))
@@ -300,7 +303,8 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
     split = before * first + (1.0 - before) * other
     end_split = surface0 + split * per_watt
     held = jnp.where(below, end_split < curie_c, end_split > curie_c)
-    hold = (curie_c - surface0) / per_watt
+    # Between the two powers (it is, up to rounding; and 0 where the segment gets no power at all).
+    hold = jnp.clip((curie_c - surface0) / per_watt, jnp.minimum(first, other), jnp.maximum(first, other))
     gain = jnp.where(crosses, jnp.where(held, hold, split), first)
     t_new = t + y0 + gain * y1
     source = gain * share

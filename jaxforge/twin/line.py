@@ -432,7 +432,8 @@ class HeatingLine:
                                         params.curie_temperature, dt)
         # No materialise hint here: with rings it cost time (bench/NOTES.md, "The radial model").
         h_new = jnp.where(active, state.enthalpy + heat * (1.0 / mass), state.enthalpy)
-        t_rings_new = temperature(h_new, params.cp_scale)
+        # The same call as the next sub-step's start (XLA computes it once for both).
+        t_rings_new, _ = temperature_and_heat_capacity(h_new, params.cp_scale)
 
         # The shear, as in 1-D: every ring, the surface, the core and the mean enthalpy interpolated within the
         # sub-step to the moment the piece's centre passes the line end.
