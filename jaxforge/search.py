@@ -149,6 +149,9 @@ class WarmHoldSearch:
     def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 1024, devices: int = 0,
                  line=None):
         plant = resolve_line(line)
+        if plant.radial_rings > 1:
+            raise ValueError(f"{plant.source}: heat_transfer.radial_rings must be 1 for the warm-hold search (its score "
+                             f"judges the surface only, not the through-heating criterion), got {plant.radial_rings}")
         grid.validate_for(plant)
         self.grid, self.plant, self.spec = grid, plant, plant.spec
         self.batch_size = batch_size

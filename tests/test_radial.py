@@ -255,3 +255,23 @@ def test_env_on_a_radial_line_observes_the_surface_and_reports_the_core(tmp_path
     m = metrics(rec, env.spec)
     assert m["fraction_through_heated"] == pytest.approx(float(np.mean(np.abs(gap) <= 20.0)))
     assert m["max_core_to_surface"] == pytest.approx(float(np.max(np.abs(gap))), rel=1e-6)
+
+
+def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
+    from jaxforge.calibrate.fit import Calibrator, parse_fit
+    from jaxforge.estimate.enkf import Estimator, EstimatorConfig
+    from jaxforge.search import GridSpec, WarmHoldSearch
+
+    path = tmp_path / "radial.toml"
+    path.write_text(line_to_toml(default_line()).replace("radial_rings = 1", "radial_rings = 4"))
+    radial = load_line(path)
+    with pytest.raises(ValueError, match="EstimatorConfig.line.n_radial"):
+        Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4)))
+    with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
+        Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
+    with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
+        WarmHoldSearch(GridSpec(), n_segments=4, line=str(path))
+    from jaxforge.env import EnvConfig
+
+    with pytest.raises(ValueError, match="EnvConfig.observation 'estimated'"):
+        EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")

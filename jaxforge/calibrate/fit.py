@@ -167,6 +167,9 @@ class Calibrator:
     ENTRY_SCALE = 10.0  # K per unit of the optimiser's per-bar unknowns (conditioning)
 
     def __init__(self, line, fit: tuple, config: CalibrationConfig = CalibrationConfig(), n_segments: int = 40):
+        if line.radial_rings > 1:
+            raise ValueError(f"{line.source}: heat_transfer.radial_rings must be 1 for the calibration (it fits the "
+                             f"lumped twin's parameters), got {line.radial_rings}")
         self.line_desc, self.fit, self.config = line, tuple(fit), config
         conduction = line.axial_conductivity > 0 or any(p.field == "axial_conductivity" for p in self.fit)
         self.twin = HeatingLine(line_config(line, n_segments=n_segments, axial_conduction=conduction))

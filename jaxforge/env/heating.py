@@ -104,6 +104,10 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.line.n_bars != 1:
             raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode), got {self.line.n_bars}")
+        if self.observation == "estimated" and max(self.line.n_radial, self.plant.radial_rings) > 1:
+            raise ValueError("EnvConfig.observation 'estimated' needs a lumped twin: the estimator has no radial "
+                             f"model (LineConfig.n_radial = {self.line.n_radial}, the line's radial_rings = "
+                             f"{self.plant.radial_rings}); use another observation or radial_rings = 1")
         layout = (self.plant.n_zones, self.plant.coils_per_zone)
         if (self.line.n_zones, self.line.coils_per_zone) != layout:
             raise ValueError(f"EnvConfig.line has {self.line.n_zones} zones x {self.line.coils_per_zone} coils, the "
@@ -203,7 +207,10 @@ class HeatingEnv:
         self.config = config
         self.line = HeatingLine(config.line)
         self.spec = config.plant.spec
-        self.estimator = Estimator(EstimatorConfig(line=config.model, n_members=config.estimator_members))
+        # The estimator has no radial model: with rings it is built lumped, and used only by the "estimated"
+        # observation, which EnvConfig refuses with rings.
+        self.estimator = Estimator(EstimatorConfig(line=dataclasses.replace(config.model, n_radial=1),
+                                                   n_members=config.estimator_members))
         self._pyrometer_zones = config.plant.pyrometer_zones()
 
     # ------------------------------------------------------------------------------------ params

@@ -161,6 +161,10 @@ class Estimator:
     """The ensemble filter for a static :class:`EstimatorConfig` (stateless, like the twin)."""
 
     def __init__(self, config: EstimatorConfig = EstimatorConfig()):
+        if config.line.n_radial > 1:
+            raise ValueError(f"EstimatorConfig.line.n_radial must be 1: the filter's members and its corrections are "
+                             f"lumped segments (one enthalpy each); got n_radial = {config.line.n_radial} (a line file "
+                             f"with [heat_transfer] radial_rings > 1)")
         self.config = config
         self.line = HeatingLine(config.line)
 
