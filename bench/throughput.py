@@ -263,8 +263,9 @@ def write_results(results: dict, path: Path) -> None:
         lines += _rows([rad["lumped"], rad["radial"]], 1, lambda r: [
             "1-D" if r["n_radial"] == 1 else f"{r['n_radial']} rings", f"{r['env_steps_per_second']:,.0f}",
             f"{r['env_steps_per_second_drawn_ahead']:,.0f}"])
+        met = "met" if min(rad["ratio"], rad["ratio_drawn_ahead"]) >= 0.25 else "not met"
         lines += ["", f"Radial / 1-D: {rad['ratio']:.3f} (fresh draw), {rad['ratio_drawn_ahead']:.3f} (drawn ahead); "
-                  "the target is at least 0.25.", ""]
+                  f"the target is at least 0.25 ({met}; bench/NOTES.md, \"The radial model\").", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
