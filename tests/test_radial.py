@@ -275,3 +275,22 @@ def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
 
     with pytest.raises(ValueError, match="EnvConfig.observation 'estimated'"):
         EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
+
+
+def test_the_radial_line_meets_the_windows_and_the_through_heating_criterion_at_the_recipe():
+    """jaxforge/data/lines/radial.toml (docs/physics.md, "Calibration of the radial line"), at 10 segments."""
+    radial = load_line(Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml")
+    line = HeatingLine(line_config(radial, n_segments=10))
+    assert line.config.n_radial == 16
+    p = line_params(radial, line.config)
+    spec, n = radial.spec, line.steps_to_clear(p)
+
+    def run(level):
+        powers = jnp.asarray(radial.recipe_power, jnp.float32).at[2:].set(level)
+        final, _ = line.simulate(p, line.initial_state(p), jnp.broadcast_to(powers, (n, 5)))
+        return final.exit_temperature, final.exit_core, final.peak_temperature
+
+    surface, core, peak = (np.asarray(x) for x in jax.jit(jax.vmap(run))(jnp.asarray([0.0, 0.2, 0.4]) * MW))
+    assert np.all((surface[1] >= spec.desired_low) & (surface[1] <= spec.desired_high))
+    assert np.all(np.abs(surface[1] - core[1]) <= spec.core_to_surface) and peak[1] <= spec.max_temperature
+    assert surface[0].mean() <= 1030.0 and surface[2].mean() >= 1090.0  # zones 3-5 have authority
