@@ -50,6 +50,14 @@ def summarise(line: HeatingLine, params, final, history, plant: LineDescription 
     plant = plant or resolve_line(None)
     frac = plant.spec.fractions(pieces)
     peak_pos = float(final.peak_position)
+    radial = {}
+    if line.config.n_radial > 1:  # the core and the mean at the shear, and the through-heating criterion
+        core = np.asarray(final.exit_core, np.float64)[sheared]
+        mean = np.asarray(final.exit_mean, np.float64)[sheared]
+        th = plant.spec.through_heated(pieces, core)
+        radial = {"exit_core_mean": float(np.mean(core)) if core.size else float("nan"),
+                  "exit_mean_mean": float(np.mean(mean)) if mean.size else float("nan"),
+                  "fraction_through_heated": th["through_heated"], "core_to_surface_max": th["core_to_surface_max"]}
     return {
         "exit_temperatures": [round(float(t), 3) for t in exit_t.reshape(-1)],
         "exit_min": float(np.min(pieces)) if pieces.size else float("nan"),
@@ -70,6 +78,7 @@ def summarise(line: HeatingLine, params, final, history, plant: LineDescription 
         "energy_balance_residual": float(line.energy_balance_residual(params, final)),
         "power_faults": int(final.power_faults),
         "duration_s": float(final.time),
+        **radial,
     }
 
 
@@ -88,6 +97,10 @@ def _format(summary: dict, zone_power_mw, plant: LineDescription) -> str:
         f"convection {s['convection_kwh']:.2f}, radiation {s['radiation_kwh']:.2f}",
         f"specific energy: {s['kwh_per_tonne']:.1f} kWh/t   energy-balance residual: {s['energy_balance_residual']:.2e}",
     ]
+    if "exit_core_mean" in s:
+        lines.insert(3, f"core at the shear (C): mean {s['exit_core_mean']:.1f}, mean enthalpy's {s['exit_mean_mean']:.1f};"
+                        f" heated through (core within {SPEC.core_to_surface:.0f} K): {100 * s['fraction_through_heated']:.1f} %"
+                        f" (largest difference {s['core_to_surface_max']:.1f} K)")
     if s["power_faults"]:
         lines.append(f"note: {s['power_faults']} zone-power requests were out of range or NaN and were clipped")
     return "\n".join(lines)
