@@ -11,6 +11,11 @@ Also: end-to-end PPO training env steps/s (rollout + GAE + epochs, the default n
 settings) at ``--e2e-envs`` and with 8 seeds vmapped, and a profile of where an env step's time goes
 (the twin's sub-steps, reward, observation, auto-reset), each part jitted and timed on its own.
 The comparison with the usual stack is bench/vs_baseline.py.
+
+    python bench/throughput.py --radial 8 [--envs 2048]
+
+compares only the env step with 8 rings per segment (the radial model) against 1-D, writes bench/radial.json and
+re-renders RESULTS.md from the JSON files already there.
 """
 
 from __future__ import annotations
