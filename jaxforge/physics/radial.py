@@ -51,17 +51,6 @@ def thermal_conductivity_en1993(temperature_c):
     return jnp.where(t < 800.0, 54.0 - 3.33e-2 * t, 27.3)
 
 
-def specific_heat(temperature_c, cp_scale=1.0):
-    """EN 1993-1-2 specific heat (J/kg/K, times ``cp_scale``) as a JAX function: the slope ``dh/dT`` of
-    :func:`jaxforge.physics.enthalpy` away from the table's ends (the implicit radial step linearises on it)."""
-    t = jnp.clip(jnp.asarray(temperature_c), 0.0, 1500.0)
-    cubic = 425.0 + 0.773 * t - 1.69e-3 * t**2 + 2.22e-6 * t**3
-    rising = 666.0 + 13002.0 / (738.0 - jnp.minimum(t, 737.999))
-    falling = 545.0 + 17820.0 / (jnp.maximum(t, 731.001) - 731.0)
-    c = jnp.where(t < 600.0, cubic, jnp.where(t < 735.0, rising, jnp.where(t < 900.0, falling, 650.0)))
-    return cp_scale * c
-
-
 def _uniform_lookup(x, x0, step, values):
     """Linear interpolation of ``values`` (on the uniform grid ``x0 + step k``) at ``x``, held constant outside:
     an index computation and two gathers (``jnp.interp`` searches the grid, far slower on the CPU)."""
@@ -242,16 +231,12 @@ def conduct_radially(temperature_c, heat_capacity, source, conductance, dt):
     of the step.
     """
     t = temperature_c
-    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
-    zero = jnp.zeros_like(g[:1])
-    g_in = jnp.concatenate([zero, g], 0)  # to the node inside (none for the core)
-    g_out = jnp.concatenate([g, zero], 0)  # to the node outside (none for the surface)
-    flow = g * (t[1:] - t[:-1])  # W from node j+1 to node j at the start-of-step temperatures
-    inflow = jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
-    y = solve_tridiagonal(-g_in, heat_capacity / dt + g_in + g_out, -g_out, source + inflow)
+    matrix, inflow = _conduction_system(t, heat_capacity, conductance, dt)
+    y = solve_tridiagonal(*matrix, source + inflow(t))
     t_new = t + y
+    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
     flow = g * (t_new[1:] - t_new[:-1])
-    inflow = jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
+    inflow = inflow(t_new)
     return dt * (source + inflow), flow
 
 
