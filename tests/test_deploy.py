@@ -50,7 +50,20 @@ def make_plc(cfg, endpoint, speedup=250.0):
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0)
 
 
-def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
+async def line_nodes(client, *names):
+    idx = await client.get_namespace_index(NAMESPACE_URI)
+    obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+    return [await obj.get_child(f"{idx}:{n}") for n in names]
+
+
+def codes(results):
+    return [r.name for r in results]
+
+
+def test_every_write_is_checked_item_by_item_and_the_valid_items_are_applied(tiny_run):
+    """One request with good and bad items: each bad one answered with its own code (type, range, array to a
+    scalar, a Bad or Uncertain status, another attribute, a read-only node, an unknown node), the good ones
+    applied, and what is applied is what the nodes show.  No one may add or delete nodes."""
     _, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plc(cfg, endpoint, speedup=100.0)
@@ -60,32 +73,65 @@ def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
         loop = asyncio.create_task(plc.run())
         try:
             async with Client(endpoint, timeout=2) as client:
-                idx = await client.get_namespace_index(NAMESPACE_URI)
-                obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
-                sp = [await obj.get_child(f"{idx}:{n}") for n in SETPOINTS]
-                cycle = await obj.get_child(f"{idx}:Cycle")
+                sp = await line_nodes(client, *SETPOINTS)
+                lease = await line_nodes(client, "ControllerId", "ControllerHeartbeat")
+                pyro, cycle = await line_nodes(client, "PyrometerTemperature", "Cycle")
                 before = await client.read_values(sp)
+                # Without the lease nothing is taken (the PLC has one writer), whatever the value.
+                assert codes(await client.write_values(sp, [0.1e6] * 3, raise_on_partial_error=False)) == [
+                    "BadLocked"] * 3
+                assert await client.read_values(sp) == before and plc.alarm_intruder
+                await client.write_values(lease, ["test", 1])
                 bad = [ua.Variant(-1.0, ua.VariantType.Double), ua.Variant(1e9, ua.VariantType.Double),
                        ua.Variant(math.nan, ua.VariantType.Double)]
-                res = await client.write_values(sp, bad, raise_on_partial_error=False)
-                assert [r.value for r in res] == [ua.StatusCodes.BadOutOfRange] * 3
-                for wrong in (ua.Variant("0.3", ua.VariantType.String), ua.Variant(3, ua.VariantType.Int64)):
+                assert codes(await client.write_values(sp, bad, raise_on_partial_error=False)) == [
+                    "BadOutOfRange"] * 3
+                for wrong in (ua.Variant("0.3", ua.VariantType.String), ua.Variant(3, ua.VariantType.Int64),
+                              ua.Variant(0.3, ua.VariantType.Float), ua.Variant([0.1e6, 0.2e6], ua.VariantType.Double)):
                     res = await client.write_values(sp[:1], [wrong], raise_on_partial_error=False)
-                    assert res[0].value == ua.StatusCodes.BadTypeMismatch
+                    assert codes(res) == ["BadTypeMismatch"], wrong
                 assert await client.read_values(sp) == before
                 np.testing.assert_allclose(plc.setpoints, before)
-                # The server keeps going and a good batch is taken.
+                # One request: an array to a scalar, a value with a Bad and one with an Uncertain status, a good
+                # value, another attribute, a read-only node, an unknown node, a good value.
+                dv = lambda v, status=None: ua.DataValue(ua.Variant(v, ua.VariantType.Double),  # noqa: E731
+                                                         StatusCode=None if status is None else ua.StatusCode(status))
+                items = [(sp[0].nodeid, ua.AttributeIds.Value, dv([0.1e6, 0.1e6])),
+                         (sp[0].nodeid, ua.AttributeIds.Value, dv(0.3e6, ua.StatusCodes.BadSensorFailure)),
+                         (sp[1].nodeid, ua.AttributeIds.Value, dv(0.3e6, ua.StatusCodes.UncertainLastUsableValue)),
+                         (sp[1].nodeid, ua.AttributeIds.Value, dv(0.25e6)),
+                         (sp[2].nodeid, ua.AttributeIds.AccessLevel, ua.DataValue(ua.Variant(3, ua.VariantType.Byte))),
+                         (pyro.nodeid, ua.AttributeIds.Value, dv([0.0] * 20)),
+                         (ua.NodeId("NoSuchNode", 2), ua.AttributeIds.Value, dv(1.0)),
+                         (sp[2].nodeid, ua.AttributeIds.Value, dv(0.4e6))]
+                request = ua.WriteParameters()
+                for node, attr, value in items:
+                    request.NodesToWrite.append(ua.WriteValue(NodeId=node, AttributeId=attr, Value=value))
+                res = await client.uaclient.write(request)
+                assert codes(res) == ["BadTypeMismatch", "BadWriteNotSupported", "BadWriteNotSupported", "Good",
+                                      "BadNotWritable", "BadNotWritable", "BadNodeIdUnknown", "Good"]
+                await asyncio.sleep(0.05)
+                np.testing.assert_allclose(plc.setpoints, [before[0], 0.25e6, 0.4e6])
+                assert await client.read_values(sp) == [before[0], 0.25e6, 0.4e6]  # the nodes show what is applied
+                assert await sp[2].read_attribute(ua.AttributeIds.AccessLevel) != 3
+                # The server keeps going.
                 c0 = await cycle.read_value()
-                await client.write_values(sp, [0.1e6, 0.25e6, 0.4e6])
                 await asyncio.sleep(0.2)
                 assert await cycle.read_value() > c0
-                np.testing.assert_allclose(plc.setpoints, [0.1e6, 0.25e6, 0.4e6])
-                assert plc.rejected == 5
+                assert plc.rejected == 10  # 3 out of range, 4 of the wrong type, 3 in the request
+                # The address space is not the clients': no AddNodes, no DeleteNodes, for any role.
+                objects = client.nodes.objects
+                with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                    await objects.add_variable(2, "Evil", 1.0)
+                with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                    await client.delete_nodes([sp[0]])
+                assert await client.read_values(sp) == [before[0], 0.25e6, 0.4e6]
         finally:
             loop.cancel()
             await plc.stop_server()
 
     asyncio.run(asyncio.wait_for(main(), 60))
+    assert any("DeleteNodes" in text for _, text in plc.intrusions)
 
 
 def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path):

@@ -1,5 +1,6 @@
-"""``python -m jaxforge.deploy {serve-twin, control, plot}``: the twin as an OPC-UA PLC, the edge
-controller that drives a line (or the twin) with trained policies, and plots of its log."""
+"""``python -m jaxforge.deploy {serve-twin, control, plot, certs, user}``: the twin as an OPC-UA PLC, the edge
+controller that drives a line (or the twin) with trained policies, plots of its log, and the endpoint's
+certificates and users."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import argparse
 import asyncio
 import csv
 import json
+import getpass
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -16,11 +19,34 @@ import numpy as np
 from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, SetupError
 
 
+PKI_DEFAULT = {"plc": Path("pki/plc"), "controller": Path("pki/controller"), "client": Path("pki/client")}
+USERS_DEFAULT = Path("pki/users.txt")
+PASSWORD_ENV = "JAXFORGE_OPCUA_PASSWORD"
+INSECURE_WARNING = ("WARNING: --insecure: SecurityPolicy None, no certificates, anonymous clients. Anyone who can "
+                    "reach the endpoint can read the line and (without --insecure's lease holder) fight for it. "
+                    "A local demo only, never on a plant network.")
+
+
+def _security_args(parser, app: str):
+    g = parser.add_argument_group("security (default: Basic256Sha256 / Aes256Sha256RsaPss, SignAndEncrypt)")
+    g.add_argument("--pki", type=Path, default=PKI_DEFAULT[app], metavar="DIR",
+                   help=f"certificate folder: own/ (made on first start), trusted/ (the peers accepted), rejected/ "
+                        f"(default {PKI_DEFAULT[app]})")
+    g.add_argument("--insecure", action="store_true",
+                   help="SecurityPolicy None and anonymous clients: a local demo only (a warning is printed)")
+    return g
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="python -m jaxforge.deploy", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("serve-twin", help="run the twin behind an OPC-UA server (the line's PLC)")
     s.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    g = _security_args(s, "plc")
+    g.add_argument("--users", type=Path, default=USERS_DEFAULT, metavar="FILE",
+                   help=f"password file (python -m jaxforge.deploy user add; default {USERS_DEFAULT})")
+    g.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a host name or address the PLC is reached at, for its certificate (repeatable)")
     s.add_argument("--speedup", type=float, default=1.0, help="line seconds per wall second (default 1: real time)")
     s.add_argument("--mode", choices=("normal", "warm-hold"), default="normal",
                    help="'warm-hold': every bar goes through a downstream stop and warm hold")
@@ -58,6 +84,14 @@ def build_parser():
     c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
     c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
     c.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    g = _security_args(c, "controller")
+    g.add_argument("--user", default="controller", help="user name on the PLC (role controller; default controller)")
+    g.add_argument("--password-file", type=Path, default=None, metavar="FILE",
+                   help=f"file holding the password (default: the environment variable {PASSWORD_ENV})")
+    g.add_argument("--policy", choices=("Basic256Sha256", "Aes256Sha256RsaPss"), default="Basic256Sha256",
+                   help="security policy, SignAndEncrypt (default Basic256Sha256)")
+    g.add_argument("--controller-id", default=None,
+                   help="this controller's id in the lease (ControllerId; default HOST:PID)")
     c.add_argument("--log", type=Path, default=Path("deploy_log.csv"), help="per-cycle CSV log")
     c.add_argument("--bars", type=int, default=None, help="stop after this many finished bars (default: never)")
     c.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
@@ -82,7 +116,93 @@ def build_parser():
     g.add_argument("--line", default="default", metavar="FILE",
                    help="line description of the logged line: which pyrometer is after each controlled zone "
                         "(default: the shipped line)")
+    k = sub.add_parser("certs", help="make an application's certificate (if it has none) and trust peers")
+    k.add_argument("--app", choices=sorted(PKI_DEFAULT), default="plc",
+                   help="whose certificate: the PLC (serve-twin), the controller, or another client (default plc)")
+    k.add_argument("--pki", type=Path, default=None, metavar="DIR", help="certificate folder (default pki/<app>)")
+    k.add_argument("--host", action="append", default=[], metavar="NAME", help="host name or address (repeatable)")
+    k.add_argument("--trust", type=Path, action="append", default=[], metavar="CERT",
+                   help="copy a peer's certificate (DER or PEM) into trusted/ (repeatable)")
+    u = sub.add_parser("user", help="add, remove or list the users of the PLC's password file")
+    u.add_argument("action", choices=("add", "remove", "list"))
+    u.add_argument("name", nargs="?", default=None)
+    u.add_argument("--role", choices=("operator", "controller", "engineer"), default="operator")
+    u.add_argument("--users", type=Path, default=USERS_DEFAULT, metavar="FILE", help=f"default {USERS_DEFAULT}")
+    u.add_argument("--password-file", type=Path, default=None, metavar="FILE",
+                   help=f"read the password from a file (default: {PASSWORD_ENV}, else asked)")
     return p
+
+
+def _password(args) -> str | None:
+    if args.password_file is not None:
+        if not args.password_file.is_file():
+            raise FileNotFoundError(f"--password-file {args.password_file} does not exist")
+        return args.password_file.read_text().strip()
+    return os.environ.get(PASSWORD_ENV)
+
+
+def _server_security(args):
+    from jaxforge.deploy.security import PasswordFile, Pki, ServerSecurity
+
+    users = PasswordFile(args.users) if args.users.is_file() else None
+    if args.insecure:
+        print(INSECURE_WARNING, file=sys.stderr)
+        return ServerSecurity(users=users, insecure=True)
+    if users is None or not users.users:
+        raise ValueError(f"no users in {args.users}: add one with python -m jaxforge.deploy user add controller "
+                         f"--role controller --users {args.users} (or --insecure for a local demo)")
+    return ServerSecurity(pki=Pki(args.pki), users=users, hosts=tuple(args.host))
+
+
+def _client_security(args):
+    from jaxforge.deploy.security import ClientSecurity, Pki
+
+    if args.insecure:
+        print(INSECURE_WARNING, file=sys.stderr)
+        return ClientSecurity(insecure=True)
+    password = _password(args)
+    if password is None:
+        raise ValueError(f"no password for user {args.user!r}: --password-file FILE or {PASSWORD_ENV}")
+    return ClientSecurity(pki=Pki(args.pki), user=args.user, password=password, policy=args.policy)
+
+
+def _certs(args) -> int:
+    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, SERVER_URI, Pki, fingerprint
+
+    uri = {"plc": SERVER_URI, "controller": CONTROLLER_URI, "client": CLIENT_URI}[args.app]
+    pki = Pki(args.pki or PKI_DEFAULT[args.app])
+    made = pki.ensure(f"jaxforge {args.app}", uri, tuple(args.host))
+    print(f"{'made' if made else 'kept'} {pki.cert} ({uri}, sha256 {fingerprint(pki.cert.read_bytes())}...)")
+    for cert in args.trust:
+        if not cert.is_file():
+            raise FileNotFoundError(f"--trust {cert} does not exist")
+        out = pki.trust(cert, cert.parent.parent.name if cert.parent.name == "own" else None)
+        print(f"trusted {cert} as {out} (sha256 {fingerprint(out.read_bytes())}...)")
+    return 0
+
+
+def _user(args) -> int:
+    from jaxforge.deploy.security import PasswordFile
+
+    users = PasswordFile(args.users)
+    if args.action == "list":
+        for name, (role, _) in sorted(users.users.items()):
+            print(f"{name} {role}")
+        return 0
+    if not args.name:
+        raise ValueError(f"user {args.action} needs a user name")
+    if args.action == "remove":
+        users.remove(args.name)
+        print(f"removed {args.name} from {args.users}")
+        return 0
+    password = _password(args)
+    if password is None:
+        password = getpass.getpass(f"password for {args.name}: ")
+        if getpass.getpass("again: ") != password:
+            raise ValueError("the two passwords differ")
+    users.add(args.name, args.role, password)
+    print(f"{args.name} ({args.role}) in {args.users}")
+    return 0
 
 
 def _mw(values):
@@ -105,7 +225,8 @@ def _serve(args) -> int:
     env, params = build_env(exp.validate(), observation="full", sensors="faulty" if faulty else "ideal",
                             plant=args.plant, pyrometer_faults=faults if faulty else None)
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
-                  recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift)
+                  recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift,
+                  security=_server_security(args))
 
     async def main():
         await plc.start_server()
@@ -115,13 +236,14 @@ def _serve(args) -> int:
             await plc.stop_server()
 
     asyncio.run(main())
-    print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected}))
+    print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected, "intrusions": len(plc.intrusions)}))
     return 0
 
 
 def _control(args) -> int:
     from jaxforge.deploy.edge import EdgeController, PolicyModel
 
+    security = _client_security(args)  # a missing password is an error before the models load
     normal = PolicyModel.load(args.run_dir)
     hold = PolicyModel.load(args.hold_run) if args.hold_run else None
     if args.line is not None:
@@ -136,7 +258,7 @@ def _control(args) -> int:
         thresholds = thresholds_from_dict(normal.plant.n_zones, data.get("thresholds", data))
     ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
                          stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor,
-                         drift_thresholds=thresholds)
+                         drift_thresholds=thresholds, security=security, controller_id=args.controller_id)
     try:
         summary = asyncio.run(ctl.run(bars=args.bars))
     except KeyboardInterrupt:
@@ -206,6 +328,10 @@ def main(argv=None) -> int:
             return _serve(args)
         if args.command == "control":
             return _control(args)
+        if args.command == "certs":
+            return _certs(args)
+        if args.command == "user":
+            return _user(args)
         for path in plot_log(args.log, args.out or args.log.parent, args.line):
             print(f"wrote {path}")
         return 0

@@ -42,6 +42,8 @@ import asyncio
 import csv
 import dataclasses
 import logging
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -49,8 +51,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, MEASUREMENTS, NAMESPACE_URI, OBJECT,
+from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
                                    SOFT_SENSOR, SetupError, setpoint_names)
+from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
 from jaxforge.env.wrappers import controlled_zone_bounds
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
@@ -357,8 +360,16 @@ class EdgeController:
     def __init__(self, normal: PolicyModel, hold: PolicyModel | None = None, endpoint: str = DEFAULT_ENDPOINT,
                  recipe_w=None, log_csv: Path | None = None, stale_periods: float = 3.0,
                  request_timeout: float = 2.0, max_backoff: float = 5.0, shadow: bool = False,
-                 soft_sensor: bool = False, drift_thresholds=None, drift_config=None):
+                 soft_sensor: bool = False, drift_thresholds=None, drift_config=None,
+                 security: ClientSecurity | None = None, controller_id: str | None = None):
         self.models = {"normal": normal, "hold": hold}
+        # Security (jaxforge.deploy.security.ClientSecurity): None connects without (an insecure demo server).
+        self.security = security if security is not None else ClientSecurity(insecure=True)
+        # The lease: the PLC takes setpoints from one controller, the one whose id holds ControllerId and
+        # whose heartbeat (ControllerHeartbeat, +1 per write) feeds its watchdog.
+        self.controller_id = controller_id or f"{socket.gethostname()}:{os.getpid()}"
+        self._heartbeat = 0
+        self.lease_refusals = 0
         self.shadow, self.soft_sensor = bool(shadow), bool(soft_sensor)
         # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for; the drift
         # detector runs on it (``drift_thresholds``: jaxforge.estimate.drift.DriftThresholds, None: the
@@ -473,11 +484,11 @@ class EdgeController:
         if self.soft_sensor:
             needed += SOFT_SENSOR
         nodes, missing = {}, []
-        for n in needed + CONTROLLER_STATUS:
+        for n in needed + CONTROLLER_STATUS + LEASE:
             try:
                 nodes[n] = await obj.get_child(f"{idx}:{n}")
             except ua.UaStatusCodeError:
-                if n not in CONTROLLER_STATUS:  # optional: a line may not offer the status nodes
+                if n not in CONTROLLER_STATUS + LEASE:  # optional: a line may not offer the status or lease nodes
                     missing.append(n)
         if missing:
             hint = (" (the soft sensor: start serve-twin with --soft-sensor, or control without --soft-sensor to "
@@ -505,10 +516,31 @@ class EdgeController:
                             f"are written as usual")
                 self._status_warned = True
 
+    async def _write_setpoints(self, client, lease_nodes, write_nodes, powers) -> str:
+        """The setpoints, after the lease (ControllerId) and a heartbeat, in one request; "" if every item was
+        taken, else what was refused (the PLC applies none of a refused lease's setpoints)."""
+        self._heartbeat += 1
+        values = ([self.controller_id, self._heartbeat] if lease_nodes else []) + [float(p) for p in powers]
+        results = await client.write_values(lease_nodes + write_nodes, values, raise_on_partial_error=False)
+        bad = [(n, r.name) for n, r in zip(LEASE[:len(lease_nodes)] + self.setpoint_names, results) if not r.is_good()]
+        if not bad:
+            if self.lease_refusals:
+                self._event(f"lease taken as {self.controller_id!r}: writing again")
+                self.lease_refusals = 0
+            return ""
+        if lease_nodes and not results[0].is_good():
+            self.lease_refusals += 1
+            if self.lease_refusals == 1:
+                self._event(f"the line refused the lease to {self.controller_id!r} ({results[0].name}: another "
+                            f"controller holds it): nothing written until it is free")
+            return f"lease refused ({results[0].name}): nothing written"
+        return "write refused (" + ", ".join(f"{n}: {c}" for n, c in bad) + ")"
+
     async def _session(self, bars: int | None):
         from asyncua import Client
 
         client = Client(self.endpoint, timeout=self.request_timeout)
+        await self.security.apply(client, on_refused=lambda text: self._event(f"server refused: {text}"))
         await client.connect()
         self.connections += 1
         if self.connections > 1:
@@ -525,6 +557,7 @@ class EdgeController:
             await sub.subscribe_data_change(nodes["Cycle"])
             read_nodes = [nodes[n] for n in read_names]
             write_nodes = [nodes[n] for n in self.setpoint_names]
+            lease_nodes = [nodes[n] for n in LEASE] if all(n in nodes for n in LEASE) else []
             while not self._stop.is_set():
                 try:
                     cycle = await asyncio.wait_for(queue.get(), timeout=self.stale_periods * period)
@@ -535,9 +568,10 @@ class EdgeController:
                                     f"(shadow mode: nothing written)", self._last_cycle)
                         await client.read_values(read_nodes[:1])  # raises if the connection is gone
                         continue
-                    await client.write_values(write_nodes, [float(p) for p in self.recipe_w])  # raises if gone
-                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; wrote the "
-                                f"recipe powers {' '.join(f'{p:.1f}' for p in self.recipe_w)} W", self._last_cycle)
+                    refused = await self._write_setpoints(client, lease_nodes, write_nodes, self.recipe_w)
+                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; "
+                                + (f"recipe powers {refused}" if refused else "wrote the recipe powers "
+                                   f"{' '.join(f'{p:.1f}' for p in self.recipe_w)} W"), self._last_cycle)
                     continue
                 while not queue.empty():  # only the newest cycle matters
                     cycle = queue.get_nowait()
@@ -570,14 +604,16 @@ class EdgeController:
                 else:
                     line_powers = None
                     try:
-                        await client.write_values(write_nodes, [float(p) for p in powers])
+                        refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers)
                     except Exception as err:  # the measurements are the line's all the same: logged, then the fault
                         self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
                                   f"write failed ({type(err).__name__}): nothing written", std_max, rejected)
                         self._last_cycle = m["Cycle"]
                         raise
-                    status = "ok"
-                    if status_nodes:
+                    status = refused or "ok"
+                    if refused:
+                        powers = None  # nothing (or not all) written: the row says so
+                    elif status_nodes:
                         await self._write_status(client, status_nodes, rejected, flags)
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)

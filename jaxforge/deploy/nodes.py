@@ -86,3 +86,5 @@ MEASUREMENTS = ("Cycle", "SimTime", "BarNumber", "BarTime", "Mode", "HoldTime", 
 SOFT_SENSOR = ("SegmentTemperature", "SegmentOnLine")
 #: What the controller writes beside the setpoints (nothing in shadow mode); a line may offer none of them.
 CONTROLLER_STATUS = ("ControllerStatus", "PyrometerFlags", "AlarmDrift", "DriftText")
+#: The lease: the controller that holds the line writes its id and a heartbeat (+1) with every setpoint write.
+LEASE = ("ControllerId", "ControllerHeartbeat")

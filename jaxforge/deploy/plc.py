@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import datetime
 import logging
 import math
 import time
@@ -37,7 +38,9 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import CONTROLLER_STATUS, DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
+from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
+from jaxforge.deploy.security import ROLES, ServerSecurity, guard_none_channel, secure_server
+from jaxforge.estimate import STATUS_NAMES
 from jaxforge.twin import WARM_HOLD
 
 log = logging.getLogger("jaxforge.deploy.plc")
@@ -98,6 +101,16 @@ class EfficiencyDrift:
         return 1.0 + self.fraction * self.progress(time_s) * (np.arange(n_zones) == self.zone - 1)
 
 
+def _now():
+    return datetime.datetime.now(datetime.timezone.utc)
+
+
+def _scalar(value, kind):
+    """None if ``value`` is one ``kind`` (float: a Double; int: an Int64 not a bool), else "BadTypeMismatch"."""
+    ok = type(value) is kind
+    return None if ok else "BadTypeMismatch"
+
+
 def _ua():
     try:
         from asyncua import Server, ua
@@ -111,7 +124,7 @@ class TwinPLC:
 
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
                  recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False,
-                 drift: EfficiencyDrift | None = None):
+                 drift: EfficiencyDrift | None = None, security: ServerSecurity | None = None):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
@@ -142,7 +155,12 @@ class TwinPLC:
         self._key = jax.random.PRNGKey(seed)
         self.cycle, self.bar, self.sim_time = 0, 0, 0.0
         self.finished = []  # exit temperatures (C) of every finished bar
-        self.rejected = 0
+        self.rejected = 0  # writes refused for their value (type, range, status code)
+        # Security (jaxforge.deploy.security): None is an insecure demo endpoint (logged as such).
+        self.security = security if security is not None else ServerSecurity(insecure=True)
+        self.intrusions = []  # (wall time, text) of every refused write, request, login or certificate
+        self.alarm_intruder = False
+        self.lease = None  # the controller that holds the line: user (its session), name, id, heartbeat, time
         self.setpoint_writes = 0  # accepted writes to the setpoints (a shadow controller makes none)
         self.controller_status, self.pyrometer_flags = "", [0] * plant.n_pyrometers
         self.alarm_drift, self.drift_text = False, ""  # written by the controller
@@ -168,6 +186,7 @@ class TwinPLC:
 
     @property
     def watchdog_tripped(self) -> bool:
+        """No heartbeat of the lease holder for ``watchdog`` s (other clients' writes do not count)."""
         return time.monotonic() - self._last_write > self.watchdog_s
 
     def step(self):
@@ -205,7 +224,9 @@ class TwinPLC:
         over = bool(m["max_temperature"] > self.spec.max_temperature)
         alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped),
                                   (f"drift: {self.drift_text or 'the line is off its twin'}: {DRIFT_ADVICE}",
-                                   self.alarm_drift)) if on]
+                                   self.alarm_drift),
+                                  (f"intruder: {len(self.intrusions)} refused ("
+                                   f"{self.intrusions[-1][1] if self.intrusions else ''})", self.alarm_intruder)) if on]
         zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
         soft = {"SegmentTemperature": temps.tolist(),
                 "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])]} if self.soft_sensor else {}
@@ -223,19 +244,159 @@ class TwinPLC:
             **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
             "ControllerStatus": self.controller_status, "PyrometerFlags": list(self.pyrometer_flags),
             "AlarmDrift": bool(self.alarm_drift), "DriftText": self.drift_text,
+            "ControllerId": self.lease["id"] if self.lease_alive else "",
+            "ControllerHeartbeat": int(max(self.lease["heartbeat"], 0)) if self.lease_alive else 0,
+            "AlarmIntruder": bool(self.alarm_intruder), "IntruderCount": len(self.intrusions),
+            **{f"RecipePower{z + 1}": float(v) for z, v in zip(self.env.config.plant.controlled_zones, self.recipe_w)},
         }
 
     # ----------------------------------------------------------------------------------- server
-    def _check_setpoint(self, i: int, datavalue):
-        """None if the written DataValue is acceptable for setpoint ``i``, else the bad StatusCode."""
-        _, ua = _ua()
-        variant = datavalue.Value
-        if variant is None or variant.VariantType != ua.VariantType.Double or variant.Value is None:
-            return ua.StatusCode(ua.StatusCodes.BadTypeMismatch)
-        v = float(variant.Value)
-        if not (math.isfinite(v) and 0.0 <= v <= self.p_max[i]):
-            return ua.StatusCode(ua.StatusCodes.BadOutOfRange)
+    def _writable_nodes(self) -> dict:
+        """name -> (kind, check): what a client may write.  ``kind`` says which roles may (security.ROLES) and
+        whether the lease is needed; ``check(value)`` returns None or the name of the bad status code."""
+        n_pyro = self.env.config.plant.n_pyrometers
+
+        def power(i):
+            return lambda v: (_scalar(v, float) or (None if math.isfinite(v) and 0.0 <= v <= self.p_max[i]
+                                                    else "BadOutOfRange"))
+
+        def text(v):
+            return _scalar(v, str) or (None if len(v) <= 1000 else "BadOutOfRange")
+
+        def flags(v):
+            if not isinstance(v, list) or len(v) != n_pyro or not all(type(x) is int for x in v):
+                return "BadTypeMismatch"
+            return None if all(0 <= x < len(STATUS_NAMES) for x in v) else "BadOutOfRange"
+
+        def heartbeat(v):
+            return _scalar(v, int) or (None if self.lease is not None and v > self.lease["heartbeat"]
+                                       else "BadOutOfRange")
+
+        out = {name: ("setpoint", power(i)) for i, name in enumerate(self.setpoint_names)}
+        out.update({f"RecipePower{z + 1}": ("parameter", power(i))
+                    for i, z in enumerate(self.env.config.plant.controlled_zones)})
+        out.update(ControllerStatus=("status", text), PyrometerFlags=("status", flags),
+                   AlarmDrift=("status", lambda v: _scalar(v, bool)), DriftText=("status", text),
+                   ControllerId=("lease", lambda v: _scalar(v, str) or (None if len(v) <= 200 else "BadOutOfRange")),
+                   ControllerHeartbeat=("lease", heartbeat), AlarmIntruder=("alarm", lambda v: _scalar(v, bool)))
+        return out
+
+    def intrusion(self, text: str) -> None:
+        """A refused write, request, login or certificate: counted, latched in ``AlarmIntruder`` until an
+        engineer resets it, the last one in ``AlarmText``."""
+        self.intrusions.append((time.time(), text))
+        self.alarm_intruder = True
+        log.warning("intruder alarm: %s", text)
+
+    @property
+    def lease_alive(self) -> bool:
+        return self.lease is not None and time.monotonic() - self.lease["time"] <= self.watchdog_s
+
+    def _take_lease(self, user, controller_id: str):
+        """None if ``user``'s session may hold the lease as ``controller_id`` ("" releases it), else the code."""
+        name, role = getattr(user, "name", None), getattr(user, "line_role", None)
+        if controller_id == "":
+            if self.lease is None or not self.lease_alive or self.lease["user"] is user or role == "engineer":
+                self.lease = None
+                return None
+            return "BadLocked"
+        if self.lease_alive and self.lease["user"] is not user and not (
+                self.lease["name"] == name and self.lease["id"] == controller_id):
+            return "BadLocked"
+        if self.lease_alive and self.lease["user"] is user and self.lease["id"] != controller_id:
+            return "BadLocked"  # one session, one controller
+        if not (self.lease_alive and self.lease["name"] == name and self.lease["id"] == controller_id):
+            self.lease = dict(user=user, name=name, id=controller_id, heartbeat=-(2 ** 63), time=time.monotonic())
+            log.info("lease to %r (user %r)", controller_id, name)
+        else:
+            self.lease["user"] = user  # the same controller on a new session (a reconnect)
         return None
+
+    def _apply(self, name: str, value) -> None:
+        if name in self.setpoint_names:
+            self.setpoints[self.setpoint_names.index(name)] = float(value)
+            self.setpoint_writes += 1
+        elif name.startswith("RecipePower"):
+            i = [f"RecipePower{z + 1}" for z in self.env.config.plant.controlled_zones].index(name)
+            self.recipe_w[i] = float(value)
+        elif name == "ControllerStatus":
+            self.controller_status = value
+        elif name == "PyrometerFlags":
+            self.pyrometer_flags = list(value)
+        elif name == "AlarmDrift":
+            self.alarm_drift = value
+        elif name == "DriftText":
+            self.drift_text = value
+        elif name == "ControllerHeartbeat":
+            self.lease["heartbeat"], self.lease["time"] = value, time.monotonic()
+            self._last_write = self.lease["time"]
+        elif name == "AlarmIntruder":
+            self.alarm_intruder = value
+
+    async def _write(self, params, user):
+        """Every write item checked the same way, in order, each answered with its own status code; an accepted
+        item is applied to the line and to its node together, the others change nothing."""
+        _, ua = _ua()
+        role = getattr(user, "line_role", "operator")
+        allowed = ROLES.get(role, frozenset())
+        results = []
+        for wv in params.NodesToWrite:
+            name, code = self._node_names.get(wv.NodeId), None
+            spec = self._writable.get(name)
+            value = wv.Value.Value.Value if wv.Value is not None and wv.Value.Value is not None else None
+            if wv.NodeId not in self.server.iserver.aspace:
+                code = "BadNodeIdUnknown"
+            elif spec is None or wv.AttributeId != ua.AttributeIds.Value:
+                code = "BadNotWritable"
+            elif spec[0] not in allowed:
+                code = "BadUserAccessDenied"
+                self.intrusion(f"{role} {getattr(user, 'name', None)!r} wrote {name}: refused (not its role)")
+            elif wv.IndexRange:
+                code = "BadWriteNotSupported"  # no partial writes
+            elif wv.Value.StatusCode is not None and not wv.Value.StatusCode.is_good():
+                code = "BadWriteNotSupported"  # a Bad or Uncertain value is no setpoint
+            elif spec[0] in ("setpoint", "status") or name == "ControllerHeartbeat":
+                if not (self.lease_alive and self.lease["user"] is user):
+                    code = "BadLocked"
+                    holder = self.lease["id"] if self.lease_alive else "nobody"
+                    self.intrusion(f"{getattr(user, 'name', None)!r} wrote {name} without the lease (held by "
+                                   f"{holder!r}): refused")
+            if code is None:
+                variant, array = wv.Value.Value, isinstance(self._shapes[name], list)
+                if (variant is None or variant.VariantType != self._types[name] or isinstance(value, list) != array
+                        or (not array and variant.Dimensions)):
+                    code = "BadTypeMismatch"
+                else:
+                    code = spec[1](value)
+            if code is None and name == "ControllerId":
+                code = self._take_lease(user, value)
+                if code is not None:
+                    self.intrusion(f"{getattr(user, 'name', None)!r} asked for the lease as {value!r}, held by "
+                                   f"{self.lease['id']!r}: refused")
+            if code is None:
+                self._apply(name, value)
+                dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=wv.Value.SourceTimestamp,
+                                  ServerTimestamp=_now())
+                if name in ("ControllerId", "ControllerHeartbeat"):
+                    dv = self._lease_values()[name]
+                await self.server.write_attribute_value(wv.NodeId, dv)
+                results.append(ua.StatusCode(ua.StatusCodes.Good))
+                continue
+            if code in ("BadTypeMismatch", "BadOutOfRange", "BadWriteNotSupported") and spec is not None:
+                self.rejected += 1
+                log.warning("rejected write to %s: %r (%s)", name, value, code)
+            results.append(ua.StatusCode(getattr(ua.StatusCodes, code)))
+        return results
+
+    def _lease_values(self) -> dict:
+        _, ua = _ua()
+        alive = self.lease_alive
+        return {"ControllerId": ua.DataValue(ua.Variant(self.lease["id"] if alive else "", ua.VariantType.String),
+                                             ServerTimestamp=_now(), SourceTimestamp=_now()),
+                "ControllerHeartbeat": ua.DataValue(ua.Variant(int(self.lease["heartbeat"]) if alive and
+                                                               self.lease["heartbeat"] > -(2 ** 63) else 0,
+                                                               ua.VariantType.Int64),
+                                                    ServerTimestamp=_now(), SourceTimestamp=_now())}
 
     async def start_server(self):
         Server, ua = _ua()
@@ -243,68 +404,37 @@ class TwinPLC:
         await server.init()
         server.set_endpoint(self.endpoint)
         server.set_server_name("jaxforge twin PLC")
-        server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        await secure_server(server, self.security, self.intrusion)
         idx = await server.register_namespace(NAMESPACE_URI)
         obj = await server.nodes.objects.add_object(idx, OBJECT)
-        self._types = {}
-        self.nodes = {}
-        for name, value in self.values().items():
+        self._types, self.nodes = {}, {}
+        self._writable = self._writable_nodes()
+        self._shapes = self.values()
+        for name, value in self._shapes.items():
             vtype = self._variant_type(value, ua)
             self._types[name] = vtype
             self.nodes[name] = await obj.add_variable(idx, name, ua.Variant(value, vtype))
-        self._setpoint_ids = {}
-        for i, name in enumerate(self.setpoint_names):
-            await self.nodes[name].set_writable()
-            self._setpoint_ids[self.nodes[name].nodeid] = i
-        self._status_ids = {}
-        for name in CONTROLLER_STATUS:
-            await self.nodes[name].set_writable()
-            self._status_ids[self.nodes[name].nodeid] = name
-        service = server.iserver.attribute_service
-        original = service.write
-
-        async def checked_write(params, user=None, **kw):
-            if user is not None:
-                kw["user"] = user
-            results = [None] * len(params.NodesToWrite)
-            forward = []
-            for k, wv in enumerate(params.NodesToWrite):
-                i = self._setpoint_ids.get(wv.NodeId)
-                if i is not None and wv.AttributeId == ua.AttributeIds.Value:
-                    bad = self._check_setpoint(i, wv.Value)
-                    if bad is not None:
-                        self.rejected += 1
-                        log.warning("rejected write to %s: %s (%s)", self.setpoint_names[i], wv.Value.Value, bad.name)
-                        results[k] = bad
-                        continue
-                forward.append(k)
-            if forward:
-                sub = ua.WriteParameters()
-                sub.NodesToWrite = [params.NodesToWrite[k] for k in forward]
-                for k, status in zip(forward, await original(sub, **kw)):
-                    results[k] = status
-                    i = self._setpoint_ids.get(params.NodesToWrite[k].NodeId)
-                    if i is not None and status.is_good():
-                        self.setpoints[i] = float(params.NodesToWrite[k].Value.Value.Value)
-                        self._last_write = time.monotonic()
-                        self.setpoint_writes += 1
-                    name = self._status_ids.get(params.NodesToWrite[k].NodeId)
-                    if name is not None and status.is_good():
-                        value = params.NodesToWrite[k].Value.Value.Value
-                        if name == "ControllerStatus":
-                            self.controller_status = str(value)
-                        elif name == "PyrometerFlags":
-                            self.pyrometer_flags = [int(v) for v in value]
-                        elif name == "AlarmDrift":
-                            self.alarm_drift = bool(value)
-                        elif name == "DriftText":
-                            self.drift_text = str(value)
-            return results
-
-        service.write = checked_write
-        await server.start()
+            if name in self._writable:
+                await self.nodes[name].set_writable()
+        self._node_names = {node.nodeid: name for name, node in self.nodes.items()}
         self.server = server
-        log.info("twin PLC serving on %s (speedup %g)", self.endpoint, self.speedup)
+        from asyncua.crypto.permission_rules import UserRole
+
+        original = server.iserver.attribute_service.write
+
+        async def write(params, user=None, **kw):
+            # The server's own session (Admin: asyncua's internal writes) as asyncua does it; every client's
+            # session (our user manager gives no Admin) through the line's checks.
+            if getattr(user, "role", None) == UserRole.Admin and not hasattr(user, "line_role"):
+                return await original(params, user=user)
+            return await self._write(params, user)
+
+        server.iserver.attribute_service.write = write
+        await server.start()
+        if not self.security.insecure:
+            guard_none_channel(server, self.intrusion)
+        log.info("twin PLC serving on %s (speedup %g, %s)", self.endpoint, self.speedup,
+                 "INSECURE" if self.security.insecure else "Basic256Sha256/Aes256Sha256RsaPss SignAndEncrypt")
 
     @staticmethod
     def _variant_type(value, ua):
@@ -319,19 +449,23 @@ class TwinPLC:
 
     async def stop_server(self):
         if self.server is not None:
-            await self.server.stop()
-            self.server = None
+            server, self.server = self.server, None
+            await server.stop()
             log.info("twin PLC server stopped (the line runs on)")
 
     async def publish(self):
         if self.server is None:
             return
         _, ua = _ua()
+        now = _now()
         for name, value in self.values().items():
-            if name in self.setpoint_names or name in CONTROLLER_STATUS:
+            if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
                 continue  # written by clients; the server side never overwrites them
-            await self.server.write_attribute_value(self.nodes[name].nodeid,
-                                                    ua.DataValue(ua.Variant(value, self._types[name])))
+            if name in ("ControllerId", "ControllerHeartbeat"):
+                dv = self._lease_values()[name]
+            else:
+                dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=now, ServerTimestamp=now)
+            await self.server.write_attribute_value(self.nodes[name].nodeid, dv)
 
     async def run(self, cycles: int | None = None, bars: int | None = None):
         """Advance in real time / speedup until ``cycles`` cycles or ``bars`` finished bars (None: forever)."""
