@@ -216,6 +216,7 @@ def _serve(args) -> int:
 
     # The drift flag first: a typo is an error at once, not after the env is built.
     drift = EfficiencyDrift.parse(args.drift, resolve_line(args.line).n_zones) if args.drift else None
+    security = _server_security(args)  # and no users: an error before the env is built
     exp = Experiment().replace(line={"file": args.line}, env={"mode": args.mode, "scenario": args.scenario})
     faults = dict(noise=args.pyrometer_noise, zone_bias=args.pyrometer_bias, dropout=args.pyrometer_dropout,
                   stuck_rate=args.pyrometer_stuck, scale_fraction=args.scale)
@@ -226,7 +227,7 @@ def _serve(args) -> int:
                             plant=args.plant, pyrometer_faults=faults if faulty else None)
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
                   recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift,
-                  security=_server_security(args))
+                  security=security)
 
     async def main():
         await plc.start_server()
@@ -236,7 +237,7 @@ def _serve(args) -> int:
             await plc.stop_server()
 
     asyncio.run(main())
-    print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected, "intrusions": len(plc.intrusions)}))
+    print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected, "intrusions": plc.intrusion_count}))
     return 0
 
 

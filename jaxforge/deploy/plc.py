@@ -159,6 +159,7 @@ class TwinPLC:
         # Security (jaxforge.deploy.security): None is an insecure demo endpoint (logged as such).
         self.security = security if security is not None else ServerSecurity(insecure=True)
         self.intrusions = []  # (wall time, text) of every refused write, request, login or certificate
+        self.intrusion_count = 0
         self.alarm_intruder = False
         self.lease = None  # the controller that holds the line: user (its session), name, id, heartbeat, time
         self.setpoint_writes = 0  # accepted writes to the setpoints (a shadow controller makes none)
@@ -225,7 +226,7 @@ class TwinPLC:
         alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped),
                                   (f"drift: {self.drift_text or 'the line is off its twin'}: {DRIFT_ADVICE}",
                                    self.alarm_drift),
-                                  (f"intruder: {len(self.intrusions)} refused ("
+                                  (f"intruder: {self.intrusion_count} refused ("
                                    f"{self.intrusions[-1][1] if self.intrusions else ''})", self.alarm_intruder)) if on]
         zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
         soft = {"SegmentTemperature": temps.tolist(),
@@ -246,7 +247,7 @@ class TwinPLC:
             "AlarmDrift": bool(self.alarm_drift), "DriftText": self.drift_text,
             "ControllerId": self.lease["id"] if self.lease_alive else "",
             "ControllerHeartbeat": int(max(self.lease["heartbeat"], 0)) if self.lease_alive else 0,
-            "AlarmIntruder": bool(self.alarm_intruder), "IntruderCount": len(self.intrusions),
+            "AlarmIntruder": bool(self.alarm_intruder), "IntruderCount": self.intrusion_count,
             **{f"RecipePower{z + 1}": float(v) for z, v in zip(self.env.config.plant.controlled_zones, self.recipe_w)},
         }
 
@@ -285,6 +286,9 @@ class TwinPLC:
         """A refused write, request, login or certificate: counted, latched in ``AlarmIntruder`` until an
         engineer resets it, the last one in ``AlarmText``."""
         self.intrusions.append((time.time(), text))
+        self.intrusion_count += 1
+        if len(self.intrusions) > 2000:  # a standby controller is refused every cycle: keep the last 1000
+            del self.intrusions[:1000]
         self.alarm_intruder = True
         log.warning("intruder alarm: %s", text)
 
