@@ -3,6 +3,7 @@ server restart.  Needs the deploy extra (asyncua)."""
 
 import asyncio
 import csv
+import json
 import math
 import socket
 
@@ -228,13 +229,16 @@ def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_pa
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["deploy_cycles.png", "deploy_exit_per_piece.png"]
 
 
-def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
-    """Two controllers one after the other on the same --log: the second appends to the first's files."""
+def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path):
+    """Two controllers one after the other on the same record (SQLite): the second continues the first's,
+    the bar the first left unfinished is recorded once, and the export is one valid line log of both."""
+    from jaxforge.deploy.record import export
+
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plc(cfg, endpoint, speedup=100.0)
     model = PolicyModel.load(run_dir)
-    log = tmp_path / "line.csv"
+    record = tmp_path / "record.sqlite"
     counts = []
 
     async def main():
@@ -242,20 +246,19 @@ def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
         line = asyncio.create_task(plc.run())
         try:
             for _ in range(2):
-                ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
-                await ctl.run(bars=1, timeout=90)
-                counts.append(len(list(csv.DictReader(open(log)))))
+                ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=1.0, max_backoff=0.2)
+                summary = await ctl.run(bars=1, timeout=90)
+                json.dumps(summary, allow_nan=False)  # strict JSON
+                counts.append(export(record, tmp_path / "line.csv"))
         finally:
             line.cancel()
             await plc.stop_server()
 
     asyncio.run(asyncio.wait_for(main(), 200))
-    assert counts[1] > counts[0] > 0
-    text = open(log).read()
-    assert text.count("time_s,") == 1  # one header: continued, never emptied
-    line_log = read_log(log, model.plant)  # one valid log: line time goes on from the first controller's rows
-    assert sorted(line_log.pieces) == [0, 1] and len(line_log.time) == counts[1]
-    assert len(list(csv.DictReader(open(pieces_path(log))))) == 2 * cfg.line.segments
+    assert counts[1]["cycles"] > counts[0]["cycles"] > 0
+    line_log = read_log(tmp_path / "line.csv", model.plant)  # one valid log: line time goes on
+    assert sorted(line_log.pieces) == [0, 1] and len(line_log.time) == counts[1]["cycles"]
+    assert counts[1]["pieces"] == 2 * cfg.line.segments
 
 
 # --------------------------------------------------------------------------- a line without a soft sensor
@@ -383,9 +386,9 @@ def test_a_control_cycle_compiles_nothing(tiny_run, count_compiles):
 def test_serve_twin_refuses_bad_sensor_settings_naming_them(capsys):
     from jaxforge.deploy.cli import main
 
-    assert main(["serve-twin", "--pyrometer-dropout", "1.5"]) == 2
+    assert main(["serve-twin", "--insecure", "--pyrometer-dropout", "1.5"]) == 2
     assert "PyrometerFaults.dropout must be in [0, 1]" in capsys.readouterr().err
     from pathlib import Path
 
-    assert main(["serve-twin", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
+    assert main(["serve-twin", "--insecure", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
     assert "must have the layout of the line" in capsys.readouterr().err

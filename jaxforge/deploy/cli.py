@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, SetupError
+from jaxforge.deploy.record import RecordLocked
 
 
 PKI_DEFAULT = {"plc": Path("pki/plc"), "controller": Path("pki/controller"), "client": Path("pki/client")}
@@ -92,7 +93,13 @@ def build_parser():
                    help="security policy, SignAndEncrypt (default Basic256Sha256)")
     g.add_argument("--controller-id", default=None,
                    help="this controller's id in the lease (ControllerId; default HOST:PID)")
-    c.add_argument("--log", type=Path, default=Path("deploy_log.csv"), help="per-cycle CSV log")
+    c.add_argument("--record", type=Path, default=None, metavar="DB",
+                   help="the record: cycles, pieces, events in SQLite (WAL, one transaction per cycle, continued "
+                        "after a restart, one controller at a time; default deploy/record.sqlite unless --log); "
+                        "python -m jaxforge.deploy export DB --out FILE.csv for the line log")
+    c.add_argument("--log", type=Path, default=None, metavar="CSV",
+                   help="instead of the record: the line log as CSV files directly (FILE, FILE.pieces.csv, "
+                        "FILE.events.csv; not safe against a crash mid-row)")
     c.add_argument("--bars", type=int, default=None, help="stop after this many finished bars (default: never)")
     c.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
                    help="fallback recipe powers (MW), one per controlled zone, for stale data (default: the line "
@@ -111,11 +118,15 @@ def build_parser():
                    help="the drift detector's thresholds (bench/drift.py's output, or its 'thresholds' entry alone; "
                         "default: the shipped ones of the default line)")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
-    g.add_argument("log", type=Path, help="the line log written by `control --log` (and its .pieces.csv)")
+    g.add_argument("log", type=Path, help="the record of `control` (.sqlite) or a line log (CSV, and its .pieces.csv)")
     g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
     g.add_argument("--line", default="default", metavar="FILE",
                    help="line description of the logged line: which pyrometer is after each controlled zone "
                         "(default: the shipped line)")
+    e = sub.add_parser("export", help="a controller's record as the line log (CSV: what the calibration reads)")
+    e.add_argument("record", type=Path, help="the SQLite record of control --record")
+    e.add_argument("--out", type=Path, required=True, metavar="FILE.csv",
+                   help="the cycle log; FILE.pieces.csv and FILE.events.csv beside it")
     k = sub.add_parser("certs", help="make an application's certificate (if it has none) and trust peers")
     k.add_argument("--app", choices=sorted(PKI_DEFAULT), default="plc",
                    help="whose certificate: the PLC (serve-twin), the controller, or another client (default plc)")
@@ -257,14 +268,18 @@ def _control(args) -> int:
 
         data = json.loads(args.drift_thresholds.read_text())
         thresholds = thresholds_from_dict(normal.plant.n_zones, data.get("thresholds", data))
+    record = args.record if args.record is not None or args.log is not None else Path("deploy/record.sqlite")
     ctl = EdgeController(normal, hold, endpoint=args.endpoint, recipe_w=_mw(args.recipe), log_csv=args.log,
+                         record=record,
                          stale_periods=args.stale_periods, shadow=args.shadow, soft_sensor=args.soft_sensor,
                          drift_thresholds=thresholds, security=security, controller_id=args.controller_id)
     try:
         summary = asyncio.run(ctl.run(bars=args.bars))
     except KeyboardInterrupt:
         summary = ctl.summary()
-    print(json.dumps(summary, indent=2))
+    finally:
+        ctl.close()
+    print(json.dumps(summary, indent=2, allow_nan=False))
     return 0
 
 
@@ -281,6 +296,12 @@ def plot_log(log_path: Path, out_dir: Path, line="default") -> list[Path]:
 
     if not log_path.is_file():
         raise FileNotFoundError(f"log file {log_path} does not exist")
+    if log_path.suffix in (".sqlite", ".db"):  # a record: drawn from its export
+        from jaxforge.deploy.record import export
+
+        csv_path = out_dir / f"{log_path.stem}.csv"
+        export(log_path, csv_path)
+        log_path = csv_path
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     ppath = pieces_path(log_path)
@@ -329,6 +350,11 @@ def main(argv=None) -> int:
             return _serve(args)
         if args.command == "control":
             return _control(args)
+        if args.command == "export":
+            from jaxforge.deploy.record import export
+
+            print(json.dumps(export(args.record, args.out)))
+            return 0
         if args.command == "certs":
             return _certs(args)
         if args.command == "user":
@@ -336,7 +362,7 @@ def main(argv=None) -> int:
         for path in plot_log(args.log, args.out or args.log.parent, args.line):
             print(f"wrote {path}")
         return 0
-    except (ValueError, FileNotFoundError, SetupError) as err:
+    except (ValueError, FileNotFoundError, SetupError, RecordLocked) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ImportError as err:

@@ -53,6 +53,7 @@ import numpy as np
 
 from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
                                    SOFT_SENSOR, SetupError, setpoint_names)
+from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
 from jaxforge.env.wrappers import controlled_zone_bounds
@@ -126,25 +127,10 @@ class ControllerLog:
 
     def refusal(self, m: dict) -> str:
         """Why the measurements ``m`` cannot be a row of the line log ("" if they can)."""
-        p = self.plant
-        try:
-            t, bar, head = float(m["SimTime"]), int(m["BarNumber"]), float(m["HeadPosition"])
-            power = np.asarray(m["ZonePower"], np.float64)
-        except (KeyError, TypeError, ValueError) as err:
-            return f"measurements incomplete ({type(err).__name__}: {err})"
-        if not np.isfinite(t) or t <= self.last_time:
-            return (f"line time {t:g} s not after the last logged {self.last_time:g} s (a restarted PLC: give "
-                    f"control a new --log)")
-        if bar < max(self.last_bar, 0):
-            return f"bar {bar} after bar {self.last_bar} (a restarted PLC: give control a new --log)"
-        if m.get("Mode") not in MODES:
-            return f"mode {m.get('Mode')!r} is none of {sorted(MODES)}"
-        if not (np.isfinite(head) and -p.bar_length <= head <= p.line_length + p.bar_length):
-            return f"head position {head:g} m outside [{-p.bar_length:g}, {p.line_length + p.bar_length:g}] m"
-        if power.shape != (p.n_zones,) or not np.all(np.isfinite(power)) or np.any(power < 0) or np.any(
-                power > p.zone_max_power * 1.001):
-            return f"zone powers {power.tolist()} W not {p.n_zones} values in [0, P_max]"
-        return ""
+        return refusal(self.plant, m, self.last_time, self.last_bar)
+
+    def close(self):
+        pass
 
     def row(self, m: dict, **extra) -> bool:
         """The cycle's row (False, with an event, when the measurements cannot be one)."""
@@ -161,14 +147,16 @@ class ControllerLog:
         self.bars.add(self.last_bar)
         return True
 
-    def pieces(self, bar: int, exits) -> None:
+    def pieces(self, bar: int, exits) -> bool:
+        """A finished bar's pieces (False: logged before, or the log has no cycle of the bar)."""
         if bar in self.pieces_logged:
-            return  # a controller before this one logged them
+            return False  # a controller before this one logged them
         if bar not in self.bars:
             self.event(None, f"pieces of bar {bar} not logged: the log has no cycle of that bar")
-            return
+            return False
         self.writer.pieces(bar, exits)
         self.pieces_logged.add(bar)
+        return True
 
 
 def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -361,7 +349,7 @@ class EdgeController:
                  recipe_w=None, log_csv: Path | None = None, stale_periods: float = 3.0,
                  request_timeout: float = 2.0, max_backoff: float = 5.0, shadow: bool = False,
                  soft_sensor: bool = False, drift_thresholds=None, drift_config=None,
-                 security: ClientSecurity | None = None, controller_id: str | None = None):
+                 security: ClientSecurity | None = None, controller_id: str | None = None, record=None):
         self.models = {"normal": normal, "hold": hold}
         # Security (jaxforge.deploy.security.ClientSecurity): None connects without (an insecure demo server).
         self.security = security if security is not None else ClientSecurity(insecure=True)
@@ -406,7 +394,15 @@ class EdgeController:
         self._last_bar = None
         self._last_cycle = None  # the last cycle controlled, across sessions (a reconnect may see it again)
         self._stop = asyncio.Event()
-        self.log = ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None
+        # The record: SQLite (``record``, jaxforge.deploy.record: one transaction per cycle, continued after a
+        # restart, one process at a time) or the CSV line log (``log_csv``, ControllerLog).
+        if record is not None and log_csv is not None:
+            raise ValueError("give the controller a record (SQLite) or a CSV log, not both")
+        self.record_path = Path(record) if record is not None else None
+        self.log = (Record(self.record_path, self.plant, self.log_fields) if record is not None
+                    else ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None)
+        if self.log is not None and self.log.last_bar >= 0:
+            self._last_bar = self.log.last_bar  # a restart: a bar that finished meanwhile is still recorded
 
     # ---------------------------------------------------------------------------------- helpers
     def _event(self, text: str, cycle=None, fault: bool = True):
@@ -451,14 +447,30 @@ class EdgeController:
             self._event(text, m.get("Cycle"), fault=False)
 
     def _record_pieces(self, m):
-        """When the bar number advances, the finished bar's exit temperatures are in PieceExitTemperature."""
+        """When the bar number advances, the finished bar's (the one before the current: ``BarNumber - 1``) exit
+        temperatures are in PieceExitTemperature.  Recorded once, and only for a bar that really finished: a bar
+        number going back (a restarted PLC) or exit temperatures that are not all finite (a PLC that has
+        finished no bar since it started) record nothing but an event."""
         bar = int(m["BarNumber"])
-        if self._last_bar is not None and bar != self._last_bar:
-            t = np.asarray(m["PieceExitTemperature"], np.float64)
-            self.pieces[self._last_bar] = t
-            if self.log:
-                self.log.pieces(self._last_bar, t)
-        self._last_bar = bar
+        last, self._last_bar = self._last_bar, bar
+        if last is None or bar == last:
+            return
+        t = np.asarray(m["PieceExitTemperature"], np.float64)
+        if bar < last:
+            self._event(f"bar number went back from {last} to {bar} (a restarted PLC?): no pieces recorded",
+                        m.get("Cycle"))
+            return
+        if t.size == 0 or not np.all(np.isfinite(t)):
+            self._event(f"bar {bar - 1} finished with exit temperatures that are not all finite "
+                        f"({int(np.sum(~np.isfinite(t)))} of {t.size}): not recorded", m.get("Cycle"))
+            return
+        if bar - last > 1:
+            self._event(f"bars {last} to {bar - 2} finished unseen: their pieces are not known", m.get("Cycle"))
+        finished = bar - 1
+        if finished in self.pieces:
+            return
+        if self.log is None or self.log.pieces(finished, t):
+            self.pieces[finished] = t
 
     def choose(self, m) -> str:
         if self.models["hold"] is None:
@@ -630,31 +642,42 @@ class EdgeController:
         """Control until ``bars`` bars have finished (None: until :meth:`stop`), reconnecting on faults."""
         delay = 0.1
         deadline = None if timeout is None else time.monotonic() + timeout
-        while not self._stop.is_set():
-            if deadline is not None and time.monotonic() > deadline:
-                raise TimeoutError(f"controller did not finish {bars} bar(s) within {timeout} s")
-            try:
-                await self._session(bars)
-                delay = 0.1
-            except (asyncio.CancelledError, SetupError):
-                raise
-            except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
-                self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}): "
-                            f"disconnected, nothing written; new client in {delay:.1f} s", self._last_cycle)
-                await asyncio.sleep(delay)
-                delay = min(2.0 * delay, self.max_backoff)
+        try:
+            while not self._stop.is_set():
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"controller did not finish {bars} bar(s) within {timeout} s")
+                try:
+                    await self._session(bars)
+                    delay = 0.1
+                except (asyncio.CancelledError, SetupError):
+                    raise
+                except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
+                    self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}): "
+                                f"disconnected, nothing written; new client in {delay:.1f} s", self._last_cycle)
+                    await asyncio.sleep(delay)
+                    delay = min(2.0 * delay, self.max_backoff)
+        finally:
+            self.close()  # the record's lock is released when the controller stops (it runs once)
         return self.summary()
 
     def stop(self):
         self._stop.set()
 
+    def close(self):
+        """Close the record (its lock goes with it)."""
+        if self.log is not None:
+            self.log.close()
+
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([np.nan])
         pieces = np.concatenate(list(self.pieces.values())) if self.pieces else np.array([])
         frac = self.plant.spec.fractions(pieces) if pieces.size else {"desired": float("nan"), "required": float("nan")}
-        return {"cycles": len(self.latencies_ms), "latency_ms_median": float(np.median(lat)),
+        out = {"cycles": len(self.latencies_ms), "latency_ms_median": float(np.median(lat)),
                 "latency_ms_p95": float(np.percentile(lat, 95)), "latency_ms_max": float(np.max(lat)),
                 "connections": self.connections, "faults": len(self.events), "bars": len(self.pieces),
                 "rejected_readings": self.rejected_readings, "shadow": self.shadow,
                 "drift_alarms": [text for _, text in self.drift_alarms],
-                "fraction_desired": frac["desired"], "fraction_required": frac["required"]}
+                "fraction_desired": frac["desired"], "fraction_required": frac["required"],
+                "lease_refusals": self.lease_refusals}
+        # Strict JSON: no NaN or inf (null: not measured, e.g. no cycle or no finished bar yet).
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
