@@ -392,3 +392,59 @@ def test_serve_twin_refuses_bad_sensor_settings_naming_them(capsys):
 
     assert main(["serve-twin", "--insecure", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
     assert "must have the layout of the line" in capsys.readouterr().err
+
+
+def test_the_address_space_follows_the_opcua_conventions(tiny_run):
+    """Measurements and setpoints are AnalogItemType with EURange and UNECE EngineeringUnits, arrays have
+    ArrayDimensions, values carry source and server timestamps, the server has the project's application URI
+    and build info, and the alarms come as AlarmConditionType events an ordinary client subscribes to."""
+    _, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)
+    events = []
+
+    class Handler:
+        def event_notification(self, event):
+            events.append((event.ConditionName, event.Message.Text, getattr(event, "ActiveState/Id", None)))
+
+    async def main():
+        await plc.start_server()
+        loop = asyncio.create_task(plc.run())
+        try:
+            async with Client(endpoint, timeout=2) as client:
+                line = (await line_nodes(client, "Cycle"))[0]
+                obj = await line.get_parent()
+                sub = await client.create_subscription(20, Handler())
+                await sub.subscribe_events(obj, ua.ObjectIds.AlarmConditionType)
+                pyro, sp, bar = await line_nodes(client, "PyrometerTemperature", SETPOINTS[0], "BarNumber")
+                assert (await pyro.read_type_definition()) == ua.NodeId(ua.ObjectIds.AnalogItemType)
+                assert (await bar.read_type_definition()) == ua.NodeId(ua.ObjectIds.BaseDataVariableType)
+                assert await pyro.read_attribute(ua.AttributeIds.ArrayDimensions) is not None
+                assert (await pyro.read_array_dimensions()) == [20] and await pyro.read_value_rank() == 1
+                eu = await (await pyro.get_child("0:EngineeringUnits")).read_value()
+                assert eu.UnitId == 4408652 and eu.DisplayName.Text == "°C"  # UNECE CEL
+                rng = await (await sp.get_child("0:EURange")).read_value()
+                assert (rng.Low, rng.High) == (0.0, 0.4e6)
+                assert sp.nodeid.Identifier == f"{OBJECT}.{SETPOINTS[0]}"  # a stable string id
+                dv = await pyro.read_data_value()
+                assert dv.SourceTimestamp is not None and dv.ServerTimestamp is not None
+                uri = await client.nodes.server.get_child(["0:ServerArray"])
+                assert "urn:jaxforge:twin-plc" in await uri.read_value()
+                name = await client.get_node(ua.ObjectIds.Server_ServerStatus_BuildInfo_ProductName).read_value()
+                assert name == "jaxforge twin PLC"
+                lease = await line_nodes(client, "ControllerId", "ControllerHeartbeat")
+                await client.write_values(lease, ["test", 1])  # a heartbeat: the watchdog is off, ...
+                await asyncio.sleep(0.05)
+                while not plc.watchdog_tripped:  # ... and trips 3 periods later
+                    await asyncio.sleep(0.02)
+                await client.write_values(lease, ["", 2], raise_on_partial_error=False)  # release the lease
+                await client.write_values([sp], [0.1e6], raise_on_partial_error=False)  # an intruder
+                await asyncio.sleep(0.3)
+        finally:
+            loop.cancel()
+            await plc.stop_server()
+
+    asyncio.run(asyncio.wait_for(main(), 60))
+    names = {(n, active) for n, _, active in events}
+    assert {("Watchdog", False), ("Watchdog", True), ("Intruder", True)} <= names, events
+    assert any("without the lease" in text for n, text, _ in events if n == "Intruder")

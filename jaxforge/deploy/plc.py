@@ -39,9 +39,10 @@ import jax
 import numpy as np
 
 from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
-from jaxforge.deploy.security import ROLES, ServerSecurity, guard_none_channel, secure_server
+from jaxforge.deploy.security import SERVER_URI, ROLES, ServerSecurity, guard_none_channel, secure_server
 from jaxforge.estimate import STATUS_NAMES
 from jaxforge.twin import WARM_HOLD
+from jaxforge.twin.linelog import TEMPERATURE_RANGE_C
 
 log = logging.getLogger("jaxforge.deploy.plc")
 
@@ -109,6 +110,33 @@ def _scalar(value, kind):
     """None if ``value`` is one ``kind`` (float: a Double; int: an Int64 not a bool), else "BadTypeMismatch"."""
     ok = type(value) is kind
     return None if ok else "BadTypeMismatch"
+
+
+#: The alarms raised as AlarmConditionType events: condition name -> (Boolean node, severity 1-1000).
+ALARMS = {"OverTemperature": ("AlarmOverTemperature", 900), "Intruder": ("AlarmIntruder", 800),
+          "Watchdog": ("AlarmWatchdog", 700), "Drift": ("AlarmDrift", 500)}
+UNECE_URI = "http://www.opcfoundation.org/UA/units/un/cefact"
+UNITS = {"CEL": ("°C", "degree Celsius"), "MTR": ("m", "metre"), "WTT": ("W", "watt"), "SEC": ("s", "second")}
+
+
+def engineering_units(code: str):
+    """OPC-UA EUInformation of a UNECE (CEFACT) unit code; UnitId is the code's characters, 8 bits each."""
+    _, ua = _ua()
+    unit_id = 0
+    for c in code:
+        unit_id = (unit_id << 8) | ord(c)
+    symbol, name = UNITS[code]
+    return ua.EUInformation(NamespaceUri=UNECE_URI, UnitId=unit_id, DisplayName=ua.LocalizedText(symbol),
+                            Description=ua.LocalizedText(name))
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("jaxforge")
+    except Exception:  # noqa: BLE001 - not installed as a package
+        return "0"
 
 
 def _ua():
@@ -402,25 +430,73 @@ class TwinPLC:
                                                                ua.VariantType.Int64),
                                                     ServerTimestamp=_now(), SourceTimestamp=_now())}
 
+    def analog_ranges(self) -> dict:
+        """name -> (UNECE unit code, low, high) of the nodes published as AnalogItemType: measurements and
+        setpoints with their engineering units and ranges."""
+        plant = self.env.config.plant
+        lo, hi = TEMPERATURE_RANGE_C
+        out = {n: ("CEL", lo, hi) for n in ("PyrometerTemperature", "SegmentTemperature", "PieceExitTemperature")}
+        out.update({n: ("MTR", -plant.bar_length, plant.line_length + plant.bar_length)
+                    for n in ("HeadPosition", "TailPosition")})
+        out["ZonePower"] = ("WTT", 0.0, float(np.max(plant.zone_max_power)))
+        for i, z in enumerate(plant.controlled_zones):
+            out[self.setpoint_names[i]] = out[f"RecipePower{z + 1}"] = ("WTT", 0.0, float(self.p_max[i]))
+        out.update({n: ("SEC", 0.0, 1e9) for n in ("SimTime", "BarTime", "HoldTime", "ControlPeriod")})
+        return out
+
+    async def _add_variable(self, server, obj, idx, name, value, vtype, analog):
+        """A variable with a stable string id (``HeatingLine.<name>``), its ArrayDimensions, access level, and
+        for a measurement or setpoint the AnalogItemType with EURange and EngineeringUnits (UNECE code)."""
+        _, ua = _ua()
+        array = isinstance(value, list)
+        item = ua.AddNodesItem(RequestedNewNodeId=ua.NodeId(f"{OBJECT}.{name}", idx),
+                               BrowseName=ua.QualifiedName(name, idx), NodeClass=ua.NodeClass.Variable,
+                               ParentNodeId=obj.nodeid, ReferenceTypeId=ua.NodeId(ua.ObjectIds.HasComponent),
+                               TypeDefinition=ua.NodeId(ua.ObjectIds.AnalogItemType if analog
+                                                        else ua.ObjectIds.BaseDataVariableType))
+        access = ua.AccessLevel.CurrentRead.mask | (ua.AccessLevel.CurrentWrite.mask if name in self._writable else 0)
+        item.NodeAttributes = ua.VariableAttributes(
+            DisplayName=ua.LocalizedText(name), Description=ua.LocalizedText(name),
+            Value=ua.Variant(value, vtype, Dimensions=[len(value)] if array else None),
+            DataType=ua.NodeId(vtype.value), ValueRank=1 if array else ua.ValueRank.Scalar,
+            ArrayDimensions=[len(value)] if array else None, AccessLevel=access, UserAccessLevel=access,
+            WriteMask=0, UserWriteMask=0, Historizing=False)
+        result = (await server.iserver.isession.add_nodes([item]))[0]
+        result.StatusCode.check()
+        node = server.get_node(result.AddedNodeId)
+        if analog:
+            code, lo, hi = analog
+            await node.add_property(0, "EURange", ua.Variant(ua.Range(Low=lo, High=hi)))
+            await node.add_property(0, "EngineeringUnits", ua.Variant(engineering_units(code)))
+        return node
+
     async def start_server(self):
         Server, ua = _ua()
         server = Server()
         await server.init()
         server.set_endpoint(self.endpoint)
         server.set_server_name("jaxforge twin PLC")
+        server.product_uri = "urn:jaxforge"
+        await server.set_application_uri(SERVER_URI)
+        await server.set_build_info("urn:jaxforge", "jaxforge", "jaxforge twin PLC", _version(), _version(),
+                                    datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc))
         await secure_server(server, self.security, self.intrusion)
         idx = await server.register_namespace(NAMESPACE_URI)
-        obj = await server.nodes.objects.add_object(idx, OBJECT)
+        obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT, idx), ua.QualifiedName(OBJECT, idx))
         self._types, self.nodes = {}, {}
         self._writable = self._writable_nodes()
         self._shapes = self.values()
+        ranges = self.analog_ranges()
         for name, value in self._shapes.items():
             vtype = self._variant_type(value, ua)
             self._types[name] = vtype
-            self.nodes[name] = await obj.add_variable(idx, name, ua.Variant(value, vtype))
-            if name in self._writable:
-                await self.nodes[name].set_writable()
+            self.nodes[name] = await self._add_variable(server, obj, idx, name, value, vtype, ranges.get(name))
         self._node_names = {node.nodeid: name for name, node in self.nodes.items()}
+        # The alarms as OPC-UA AlarmCondition events from HeatingLine, on every change (an ordinary client
+        # subscribes to HeatingLine's events); the Boolean nodes stay for a client that reads.
+        self._alarm_events = await server.get_event_generator(ua.ObjectIds.AlarmConditionType, obj)
+        self._alarm_source = obj.nodeid
+        self._alarm_seen = {}
         self.server = server
         from asyncua.crypto.permission_rules import UserRole
 
@@ -457,12 +533,39 @@ class TwinPLC:
             await server.stop()
             log.info("twin PLC server stopped (the line runs on)")
 
+    async def _raise_alarm_events(self, values: dict):
+        """An AlarmConditionType event for each alarm that changed since the last publish."""
+        _, ua = _ua()
+        ev = self._alarm_events.event
+        for name, (node, severity) in ALARMS.items():
+            active = bool(values[node])
+            if self._alarm_seen.get(name, False) == active:
+                continue
+            self._alarm_seen[name] = active
+            text = {"Intruder": f"intruder: {self.intrusion_count} refused"
+                                f" ({self.intrusions[-1][1] if self.intrusions else ''})",
+                    "Drift": f"drift: {self.drift_text or 'the line is off its twin'}: {DRIFT_ADVICE}",
+                    "Watchdog": "watchdog: no heartbeat of the lease holder, the PLC runs the recipe powers",
+                    "OverTemperature": "over-temperature: an element of the bar is above the limit"}[name]
+            ev.ConditionName = name
+            ev.SourceName, ev.SourceNode = OBJECT, self._alarm_source
+            ev.Severity = severity if active else 1
+            ev.Retain = active
+            setattr(ev, "ActiveState", ua.LocalizedText("Active" if active else "Inactive"))
+            setattr(ev, "ActiveState/Id", active)
+            setattr(ev, "EnabledState", ua.LocalizedText("Enabled"))
+            setattr(ev, "EnabledState/Id", True)
+            setattr(ev, "AckedState/Id", not active)
+            await self._alarm_events.trigger(message=text if active else f"{name}: cleared")
+
     async def publish(self):
         if self.server is None:
             return
         _, ua = _ua()
         now = _now()
-        for name, value in self.values().items():
+        values = self.values()
+        await self._raise_alarm_events(values)
+        for name, value in values.items():
             if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
                 continue  # written by clients; the server side never overwrites them
             if name in ("ControllerId", "ControllerHeartbeat"):

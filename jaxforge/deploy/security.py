@@ -374,7 +374,6 @@ async def secure_server(server, security: ServerSecurity, on_refused) -> None:
         server.iserver.set_user_manager(LineUserManager(security.users, security.anonymous_role, on_refused))
         return
     security.pki.ensure("jaxforge twin PLC", SERVER_URI, security.hosts)
-    await server.set_application_uri(SERVER_URI)
     await server.load_certificate(str(security.pki.cert))
     await server.load_private_key(str(security.pki.key))
     server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,

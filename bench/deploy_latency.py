@@ -1,0 +1,215 @@
+"""``python bench/deploy_latency.py``: the edge controller's control-cycle latency (read the line's
+measurements, estimate, decide, write the lease, heartbeat and setpoints, write its status) over OPC-UA on
+loopback, without and with 50 other clients that subscribe to every measurement and read them every period,
+insecure and secured (Basic256Sha256 SignAndEncrypt), at the speed-up the issue measured (20: 250 ms per 5 s
+control period, the PLC's watchdog at 750 ms).  Target: p95 under 20 % of the control period.
+
+Three processes, as on a plant (the PLC, the controller, the other clients are separate programs): the twin
+PLC (``serve-twin``), the reading clients (this script with ``--clients``), the controller (this process, an
+untrained policy of the default line: its latency is the plumbing's, not the training's).
+
+Prints JSON, writes bench/deploy_latency.json and its section of bench/RESULTS.md.  About 4 minutes on the
+2-core CPU with the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+MARK = "<!-- bench/deploy_latency.py -->"
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
+
+
+async def reading_clients(endpoint: str, n: int, period: float, pki: str | None, password: str | None):
+    """``n`` clients, each subscribed to every measurement (publishing interval: the period) and reading them
+    all every period, until killed."""
+    from asyncua import Client
+
+    from jaxforge.deploy.nodes import MEASUREMENTS, NAMESPACE_URI, OBJECT
+    from jaxforge.deploy.security import CLIENT_URI, ClientSecurity, Pki
+
+    class Quiet:
+        def datachange_notification(self, node, val, data):
+            pass
+
+    async def one(k):
+        while True:
+            try:
+                client = Client(endpoint, timeout=10)
+                if pki:
+                    await ClientSecurity(pki=Pki(pki), user="hmi", password=password, uri=CLIENT_URI).apply(client)
+                await client.connect()
+                idx = await client.get_namespace_index(NAMESPACE_URI)
+                obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+                nodes = [await obj.get_child(f"{idx}:{m}") for m in MEASUREMENTS]
+                sub = await client.create_subscription(period * 1e3, Quiet())
+                await sub.subscribe_data_change(nodes)
+                print("ready", k, flush=True)
+                while True:
+                    await client.read_values(nodes)
+                    await asyncio.sleep(period)
+            except (OSError, asyncio.TimeoutError, Exception) as err:  # noqa: BLE001 - keep reading
+                print("client", k, "error", type(err).__name__, err, flush=True)
+                await asyncio.sleep(1.0)
+
+    await asyncio.gather(*(one(k) for k in range(n)))
+
+
+def tiny_run(root: Path) -> Path:
+    from jaxforge.experiment import Experiment, describe
+    from jaxforge.experiment.rundir import save_checkpoint, save_config
+    from jaxforge.training import Trainer
+
+    cfg = Experiment().replace(run=dict(name="bench", runs_dir=str(root)), env=dict(scenario="nominal"),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2))
+    run_dir = root / "bench"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    return run_dir
+
+
+def setup_pki(root: Path) -> dict:
+    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, SERVER_URI, PasswordFile, Pki
+
+    apps = {"plc": (Pki(root / "plc"), SERVER_URI), "controller": (Pki(root / "controller"), CONTROLLER_URI),
+            "client": (Pki(root / "client"), CLIENT_URI)}
+    for name, (p, uri) in apps.items():
+        p.ensure(f"bench {name}", uri)
+    for name in ("controller", "client"):
+        apps["plc"][0].trust(apps[name][0].cert, name)
+        apps[name][0].trust(apps["plc"][0].cert, "plc")
+    users = PasswordFile(root / "users.txt")
+    users.add("controller", "controller", "bench-controller")
+    users.add("hmi", "operator", "bench-hmi-pass")
+    return {k: v[0] for k, v in apps.items()} | {"users": root / "users.txt"}
+
+
+def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cycles: int, tmp: Path) -> dict:
+    from jaxforge.deploy.edge import EdgeController, PolicyModel
+    from jaxforge.deploy.security import ClientSecurity
+
+    endpoint = free_endpoint()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    serve = [sys.executable, "-m", "jaxforge.deploy", "serve-twin", "--endpoint", endpoint, "--speedup", str(speedup)]
+    serve += (["--pki", str(pki["plc"].folder), "--users", str(pki["users"])] if pki else ["--insecure"])
+    procs = [subprocess.Popen(serve, cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        time.sleep(12.0)  # the PLC compiles its step and starts its server
+        if n_clients:
+            cl = [sys.executable, __file__, "--clients", str(n_clients), "--endpoint", endpoint,
+                  "--period", str(5.0 / speedup)]
+            cl += ["--client-pki", str(pki["client"].folder), "--client-password", "bench-hmi-pass"] if pki else []
+            p = subprocess.Popen(cl, cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            procs.append(p)
+            ready = 0
+            deadline = time.monotonic() + 120
+            while ready < n_clients and time.monotonic() < deadline:
+                line = p.stdout.readline()
+                ready += line.startswith("ready")
+            if ready < n_clients:
+                raise RuntimeError(f"only {ready} of {n_clients} reading clients connected")
+        security = (ClientSecurity(pki=pki["controller"], user="controller", password="bench-controller")
+                    if pki else None)
+        ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, request_timeout=5.0, security=security,
+                             record=tmp / f"record-{n_clients}-{bool(pki)}.sqlite")
+
+        async def run():
+            task = asyncio.create_task(ctl.run())
+            while len(ctl.latencies_ms) < cycles + 5 and not task.done():
+                await asyncio.sleep(0.1)
+            ctl.stop()
+            await asyncio.wait_for(task, 30)
+
+        asyncio.run(run())
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    lat = np.asarray(ctl.latencies_ms[5:])  # after the first cycles (the connection settling)
+    period_ms = 5.0 / speedup * 1e3
+    return {"security": "Basic256Sha256 SignAndEncrypt" if pki else "none (--insecure)", "clients": n_clients,
+            "speedup": speedup, "period_ms": period_ms, "cycles": int(lat.size),
+            "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
+            "p95_fraction_of_period": float(np.percentile(lat, 95) / period_ms),
+            "faults": len(ctl.events)}
+
+
+def write_section(results: dict, path: Path) -> None:
+    m = results["machine"]
+    lines = [MARK, f"## OPC-UA control-cycle latency (`python bench/deploy_latency.py`, {m['cpu']}, {m['cores']} "
+             f"cores, {m['date']})", "",
+             "The edge controller's cycle (read, estimate, decide, write lease + heartbeat + setpoints, write its "
+             "status) on loopback; the PLC, the controller and the reading clients in three processes; each "
+             "reading client subscribes to every measurement and reads them all every period. Target: p95 under "
+             "20 % of the control period.", "",
+             "| security | reading clients | speed-up (period) | cycles | median (ms) | p95 (ms) | max (ms) | "
+             "p95 / period | faults |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in results["rows"]:
+        lines.append(f"| {r['security']} | {r['clients']} | {r['speedup']:g} ({r['period_ms']:.0f} ms) | "
+                     f"{r['cycles']} | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['max_ms']:.1f} | "
+                     f"{100 * r['p95_fraction_of_period']:.1f} % | {r['faults']} |")
+    lines += [MARK, ""]
+    text = path.read_text() if path.is_file() else "# Benchmark results\n"
+    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
+    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--speedup", type=float, default=20.0)
+    ap.add_argument("--cycles", type=int, default=100, help="cycles measured per row")
+    ap.add_argument("--n-clients", type=int, default=50)
+    ap.add_argument("--out", default=str(Path(__file__).with_name("deploy_latency.json")))
+    ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
+    ap.add_argument("--clients", type=int, default=0, help=argparse.SUPPRESS)  # the reading clients' process
+    ap.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--period", type=float, default=0.25, help=argparse.SUPPRESS)
+    ap.add_argument("--client-pki", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--client-password", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.clients:
+        asyncio.run(reading_clients(args.endpoint, args.clients, args.period, args.client_pki, args.client_password))
+        return
+    import logging
+
+    logging.basicConfig(level=logging.ERROR)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from throughput import machine
+
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        run_dir, pki = tiny_run(tmp / "runs"), setup_pki(tmp / "pki")
+        rows = []
+        for secure in (False, True):
+            for n in (0, args.n_clients):
+                rows.append(measure(run_dir, pki if secure else None, n, args.speedup, args.cycles, tmp))
+                print(json.dumps(rows[-1]), flush=True)
+    results = {"machine": machine(), "rows": rows}
+    Path(args.out).write_text(json.dumps(results, indent=2))
+    write_section(results, Path(args.results))
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
