@@ -194,6 +194,7 @@ def main():
     import logging
 
     logging.basicConfig(level=logging.ERROR)
+    logging.getLogger("jaxforge.deploy.edge").setLevel(logging.WARNING)  # the controller's faults, if any
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from throughput import machine
 

@@ -343,6 +343,11 @@ class _CycleHandler:
     def datachange_notification(self, node, val, data):
         self.queue.put_nowait(val)
 
+    def status_change_notification(self, status):
+        """The server ended the subscription (its lifetime ran out under load, a restart): the session is
+        rebuilt, as for a lost connection (a ``None`` on the queue)."""
+        self.queue.put_nowait(None)
+
 
 class EdgeController:
     def __init__(self, normal: PolicyModel, hold: PolicyModel | None = None, endpoint: str = DEFAULT_ENDPOINT,
@@ -357,6 +362,7 @@ class EdgeController:
         # whose heartbeat (ControllerHeartbeat, +1 per write) feeds its watchdog.
         self.controller_id = controller_id or f"{socket.gethostname()}:{os.getpid()}"
         self._heartbeat = 0
+        self._status_names = []
         self.lease_refusals = 0
         self.shadow, self.soft_sensor = bool(shadow), bool(soft_sensor)
         # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for; the drift
@@ -508,32 +514,33 @@ class EdgeController:
             raise SetupError(f"{self.endpoint} has no node(s) {missing} under {OBJECT}{hint}")
         return nodes
 
-    async def _write_status(self, client, status_nodes: dict, rejected: str, flags):
-        """The controller's status beside the setpoints, by node name, in a call of its own: a status node
-        that refuses the write costs a logged warning, never the setpoints."""
+    def _status_values(self, status_nodes: dict, rejected: str, flags) -> dict:
+        """The controller's status beside the setpoints, by node name (those the line offers)."""
         values = {"ControllerStatus": f"rejected: {rejected}" if rejected else "ok"}
         if flags is not None:  # without the estimator there are no flags to report
             values["PyrometerFlags"] = [int(f) for f in flags]
         if self.observer is not None:  # the drift detector runs on the estimator
             values["AlarmDrift"] = bool(self.observer.drift_alarm().any())
             values["DriftText"] = self.observer.drift_text(list(self.plant.zone_names))
-        names = [n for n in values if n in status_nodes]
-        try:
-            await client.write_values([status_nodes[n] for n in names], [values[n] for n in names])
-        except (ConnectionError, OSError, asyncio.TimeoutError):
-            raise
-        except Exception as err:  # noqa: BLE001 - a refused status write is not a lost connection
-            if not getattr(self, "_status_warned", False):
-                self._event(f"status nodes {names} refused the write ({type(err).__name__}: {err}); setpoints "
-                            f"are written as usual")
-                self._status_warned = True
+        return {n: values[n] for n in values if n in status_nodes}
 
-    async def _write_setpoints(self, client, lease_nodes, write_nodes, powers) -> str:
-        """The setpoints, after the lease (ControllerId) and a heartbeat, in one request; "" if every item was
-        taken, else what was refused (the PLC applies none of a refused lease's setpoints)."""
+    async def _write_setpoints(self, client, lease_nodes, write_nodes, powers, status=None) -> str:
+        """The setpoints, after the lease (ControllerId) and a heartbeat, and the status (``{node: value}``)
+        after them, in one request (one round trip: the PLC answers per item); "" if every lease and setpoint
+        item was taken, else what was refused (the PLC applies none of a refused lease's setpoints).  A status
+        node that refuses its item costs a logged warning, never the setpoints."""
         self._heartbeat += 1
+        status = status or {}
         values = ([self.controller_id, self._heartbeat] if lease_nodes else []) + [float(p) for p in powers]
-        results = await client.write_values(lease_nodes + write_nodes, values, raise_on_partial_error=False)
+        results = await client.write_values(lease_nodes + write_nodes + list(status), values + list(status.values()),
+                                            raise_on_partial_error=False)
+        results, status_results = results[:len(values)], results[len(values):]
+        refused_status = [(n, r.name) for n, r in zip(self._status_names, status_results) if not r.is_good()]
+        if refused_status and not getattr(self, "_status_warned", False) and not any(
+                not r.is_good() for r in results):
+            self._event(f"status nodes refused the write ({', '.join(f'{n}: {c}' for n, c in refused_status)}); "
+                        f"setpoints are written as usual")
+            self._status_warned = True
         bad = [(n, r.name) for n, r in zip(LEASE[:len(lease_nodes)] + self.setpoint_names, results) if not r.is_good()]
         if not bad:
             if self.lease_refusals:
@@ -570,10 +577,15 @@ class EdgeController:
             read_nodes = [nodes[n] for n in read_names]
             write_nodes = [nodes[n] for n in self.setpoint_names]
             lease_nodes = [nodes[n] for n in LEASE] if all(n in nodes for n in LEASE) else []
+            stale = 0
             while not self._stop.is_set():
                 try:
                     cycle = await asyncio.wait_for(queue.get(), timeout=self.stale_periods * period)
+                    stale = 0
                 except asyncio.TimeoutError:
+                    stale += 1
+                    if stale > 2:  # still nothing: the subscription may be dead with the connection alive
+                        raise ConnectionError(f"no new cycle for {stale} x {self.stale_periods:g} control periods")
                     # No measurements: no line-log row, an event (what was written, or nothing).
                     if self.shadow:
                         self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods "
@@ -585,8 +597,10 @@ class EdgeController:
                                 + (f"recipe powers {refused}" if refused else "wrote the recipe powers "
                                    f"{' '.join(f'{p:.1f}' for p in self.recipe_w)} W"), self._last_cycle)
                     continue
-                while not queue.empty():  # only the newest cycle matters
+                while not queue.empty() and cycle is not None:  # only the newest cycle matters
                     cycle = queue.get_nowait()
+                if cycle is None:
+                    raise ConnectionError("the server ended the cycle subscription")
                 if cycle == self._last_cycle:
                     continue  # controlled already (before a reconnect)
                 t0 = time.perf_counter()
@@ -615,8 +629,11 @@ class EdgeController:
                     status = "shadow"
                 else:
                     line_powers = None
+                    names = self._status_values(status_nodes, rejected, flags)
+                    self._status_names = list(names)
                     try:
-                        refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers)
+                        refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers,
+                                                              {status_nodes[n]: v for n, v in names.items()})
                     except Exception as err:  # the measurements are the line's all the same: logged, then the fault
                         self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
                                   f"write failed ({type(err).__name__}): nothing written", std_max, rejected)
@@ -625,8 +642,6 @@ class EdgeController:
                     status = refused or "ok"
                     if refused:
                         powers = None  # nothing (or not all) written: the row says so
-                    elif status_nodes:
-                        await self._write_status(client, status_nodes, rejected, flags)
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,

@@ -559,20 +559,34 @@ class TwinPLC:
             await self._alarm_events.trigger(message=text if active else f"{name}: cleared")
 
     async def publish(self):
+        """The period's values: only those that changed (with 50 subscribed clients every write costs a
+        notification each), yielding to the server's clients between writes so that a controller's request is
+        not held behind the whole publish, and ``Cycle`` last: a client woken by it reads the period's values."""
         if self.server is None:
             return
         _, ua = _ua()
         now = _now()
         values = self.values()
         await self._raise_alarm_events(values)
-        for name, value in values.items():
+        last = getattr(self, "_published", {})
+        if last.get("_server") is not self.server:
+            last = {"_server": self.server}  # a new server: everything once
+        names = [n for n in values if n != "Cycle"] + ["Cycle"]
+        for k, name in enumerate(names):
+            value = values[name]
             if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
                 continue  # written by clients; the server side never overwrites them
+            if name in last and last[name] == value and name not in ("SimTime", "Cycle"):
+                continue
+            last[name] = value
             if name in ("ControllerId", "ControllerHeartbeat"):
                 dv = self._lease_values()[name]
             else:
                 dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=now, ServerTimestamp=now)
             await self.server.write_attribute_value(self.nodes[name].nodeid, dv)
+            if k % 4 == 3:
+                await asyncio.sleep(0)
+        self._published = last
 
     async def run(self, cycles: int | None = None, bars: int | None = None):
         """Advance in real time / speedup until ``cycles`` cycles or ``bars`` finished bars (None: forever)."""
