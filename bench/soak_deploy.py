@@ -3,8 +3,8 @@ the record loses nothing (docs/deployment.md, "The record").  Not part of the te
 and stops by itself.
 
 A PLC life: ``serve-twin`` (the line: killing it kills the line, whose time starts again, so every PLC life
-has its own record) and ``control --record`` on it; every 2-12 s (random) the controller is killed with
-SIGKILL and started again on the same record, and with probability ``--plc-kill`` the PLC is killed instead,
+has its own record) and ``control --record`` on it; once the (re)started controller records cycles, 0-8 s
+later (random) it is killed with SIGKILL and started again on the same record, and with probability ``--plc-kill`` the PLC is killed instead,
 which ends the life.  Until ``--bars`` bars are in the records.  Then, per record:
 
 * ``PRAGMA integrity_check`` ok; no cycle number twice, line time strictly increasing;
@@ -65,6 +65,26 @@ def recorded_bars(record: Path) -> int:
         return n
     except sqlite3.Error:
         return 0
+
+
+def rows(record: Path) -> int:
+    if not record.is_file():
+        return 0
+    try:
+        con = sqlite3.connect(f"file:{record}?mode=ro", uri=True, timeout=5)
+        n = con.execute("SELECT COUNT(*) FROM cycles").fetchone()[0]
+        con.close()
+        return n
+    except sqlite3.Error:
+        return 0
+
+
+def wait_rows(record: Path, more_than: int, proc, timeout: float = 90.0) -> None:
+    """Until the (re)started controller has recorded a new cycle: a kill then falls in its operation, not in
+    its start-up (loading and compiling the policy takes seconds)."""
+    deadline = time.monotonic() + timeout
+    while rows(record) <= more_than and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
 
 
 def check(record: Path, plant, n_pieces: int, tmp: Path) -> tuple[dict, list]:
@@ -137,7 +157,8 @@ def main():
                        endpoint, "--record", str(record), "--controller-id", "soak"]
             ctl = subprocess.Popen(control, cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             while True:
-                time.sleep(float(rng.uniform(2.0, 12.0)))
+                wait_rows(record, rows(record), ctl)
+                time.sleep(float(rng.uniform(0.0, 8.0)))
                 done = sum(recorded_bars(tmp / f"record-{k}.sqlite") for k in range(life + 1)) >= args.bars
                 if done or rng.random() < args.plc_kill:
                     plc.send_signal(signal.SIGKILL)

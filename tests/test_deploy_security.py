@@ -108,7 +108,7 @@ def test_password_file_holds_salted_hashes_and_refuses_bad_lines(tmp_path):
 
 def test_the_endpoint_offers_signed_and_encrypted_channels_and_user_names_only(plc, pki):
     async def body():
-        async with Client(plc.endpoint, timeout=2) as probe:  # discovery only (GetEndpoints on a None channel)
+        async with Client(plc.endpoint, timeout=2):  # a session on a channel without security: none offered
             pass
     # An ordinary client without security finds no endpoint for it: none is offered.
     with pytest.raises(ua.UaError, match="No matching endpoints"):

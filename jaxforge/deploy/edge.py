@@ -60,7 +60,7 @@ from jaxforge.env.wrappers import controlled_zone_bounds
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.estimate import drift as drift_detector
 from jaxforge.experiment import load_policy
-from jaxforge.twin.linelog import MODES, TEMPERATURE_RANGE_C, LogWriter
+from jaxforge.twin.linelog import TEMPERATURE_RANGE_C, LogWriter
 
 log = logging.getLogger("jaxforge.deploy.edge")
 
