@@ -13,8 +13,10 @@ which ends the life.  Until ``--bars`` bars are in the records.  Then, per recor
 * every real bar recorded once: every bar with rows whose next bar has rows too has its pieces;
 * the export is a line log ``read_log`` accepts.
 
-Prints JSON (bars, kills, rows, failures) and exits 1 on any failure.  With the defaults (30 bars at speed-up
-150) about 4 minutes on the 2-core CPU.
+Prints JSON (bars, kills, rows, failures) and exits 1 on any failure; stops after ``--bars`` recorded bars or
+``--minutes``.  A restarted controller loads and compiles its policy (15-20 s on the loaded 2-core CPU): at
+speed-up 100 (8.5 s a bar) the bars that pass meanwhile are not seen, and are named in the events
+("bars 6 to 7 finished unseen"), not faked.
 """
 
 from __future__ import annotations
@@ -127,6 +129,7 @@ def main():
     ap.add_argument("--speedup", type=float, default=150.0)
     ap.add_argument("--plc-kill", type=float, default=0.15, help="probability that a kill is the PLC's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--minutes", type=float, default=10.0, help="stop (and check) after this long, bars or not")
     args = ap.parse_args()
     import logging
 
@@ -145,7 +148,11 @@ def main():
         tmp = Path(d)
         run_dir = tiny_run(tmp / "runs")  # the default line: 40 pieces a bar
         life = 0
-        while sum(recorded_bars(tmp / f"record-{k}.sqlite") for k in range(life + 1)) < args.bars:
+        def finished() -> bool:
+            return (sum(recorded_bars(tmp / f"record-{k}.sqlite") for k in range(life + 1)) >= args.bars
+                    or time.monotonic() - t_start > 60 * args.minutes)
+
+        while not finished():
             port = free_port()
             endpoint = f"opc.tcp://127.0.0.1:{port}/jaxforge/"
             record = tmp / f"record-{life}.sqlite"
@@ -159,7 +166,7 @@ def main():
             while True:
                 wait_rows(record, rows(record), ctl)
                 time.sleep(float(rng.uniform(0.0, 8.0)))
-                done = sum(recorded_bars(tmp / f"record-{k}.sqlite") for k in range(life + 1)) >= args.bars
+                done = finished()
                 if done or rng.random() < args.plc_kill:
                     plc.send_signal(signal.SIGKILL)
                     plc.wait()
