@@ -47,7 +47,23 @@ AlarmDrift                 Boolean                 R/W    written by the edge co
 DriftText                  String                  R/W    written by the edge controller: the drifting zones
                                                           and direction ("zone 2 heats less than the twin
                                                           (statistic 1.05)"), "" without drift
+ControllerId               String                  R/W    the lease: the id of the controller that holds the
+                                                          line ("" none); a controller takes a free or lapsed
+                                                          lease by writing its id, "" releases it
+ControllerHeartbeat        Int64                   R/W    the lease holder's heartbeat, rising by one per
+                                                          write; the PLC's watchdog counts only these
+RecipePower<k>             Double                  R/W    W, the recipe the PLC runs when its watchdog trips
+                                                          (an engineer's parameter)
+AlarmIntruder              Boolean                 R/W    a write, request, login or certificate was refused
+                                                          (latched; an engineer resets it by writing False)
+IntruderCount              Int64                   R      how many were refused since the PLC started
 =========================  ======================  =====  =================================================
+
+Who may write what (``jaxforge.deploy.security.ROLES``): an operator nothing; a controller the setpoints,
+its status nodes and the lease, the setpoints and status only from the session that holds the lease; an
+engineer also ``RecipePower<k>``, ``AlarmIntruder`` and the release of another's lease.  Node ids are
+strings, ``HeatingLine.<name>``; measurements and setpoints are AnalogItemType with EURange and
+EngineeringUnits.
 
 Why the drift alarm is the controller's and not the PLC's: only the controller has the twin (its
 estimator) that the line is compared with.  It is a Boolean of its own beside a text, as the PLC's other
