@@ -3,6 +3,7 @@ server restart.  Needs the deploy extra (asyncua)."""
 
 import asyncio
 import csv
+import json
 import math
 import socket
 
@@ -50,7 +51,20 @@ def make_plc(cfg, endpoint, speedup=250.0):
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0)
 
 
-def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
+async def line_nodes(client, *names):
+    idx = await client.get_namespace_index(NAMESPACE_URI)
+    obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+    return [await obj.get_child(f"{idx}:{n}") for n in names]
+
+
+def codes(results):
+    return [r.name for r in results]
+
+
+def test_every_write_is_checked_item_by_item_and_the_valid_items_are_applied(tiny_run):
+    """One request with good and bad items: each bad one answered with its own code (type, range, array to a
+    scalar, a Bad or Uncertain status, another attribute, a read-only node, an unknown node), the good ones
+    applied, and what is applied is what the nodes show.  No one may add or delete nodes."""
     _, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plc(cfg, endpoint, speedup=100.0)
@@ -60,32 +74,65 @@ def test_bad_setpoint_writes_are_rejected_and_change_nothing(tiny_run):
         loop = asyncio.create_task(plc.run())
         try:
             async with Client(endpoint, timeout=2) as client:
-                idx = await client.get_namespace_index(NAMESPACE_URI)
-                obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
-                sp = [await obj.get_child(f"{idx}:{n}") for n in SETPOINTS]
-                cycle = await obj.get_child(f"{idx}:Cycle")
+                sp = await line_nodes(client, *SETPOINTS)
+                lease = await line_nodes(client, "ControllerId", "ControllerHeartbeat")
+                pyro, cycle = await line_nodes(client, "PyrometerTemperature", "Cycle")
                 before = await client.read_values(sp)
+                # Without the lease nothing is taken (the PLC has one writer), whatever the value.
+                assert codes(await client.write_values(sp, [0.1e6] * 3, raise_on_partial_error=False)) == [
+                    "BadLocked"] * 3
+                assert await client.read_values(sp) == before and plc.alarm_intruder
+                await client.write_values(lease, ["test", 1])
                 bad = [ua.Variant(-1.0, ua.VariantType.Double), ua.Variant(1e9, ua.VariantType.Double),
                        ua.Variant(math.nan, ua.VariantType.Double)]
-                res = await client.write_values(sp, bad, raise_on_partial_error=False)
-                assert [r.value for r in res] == [ua.StatusCodes.BadOutOfRange] * 3
-                for wrong in (ua.Variant("0.3", ua.VariantType.String), ua.Variant(3, ua.VariantType.Int64)):
+                assert codes(await client.write_values(sp, bad, raise_on_partial_error=False)) == [
+                    "BadOutOfRange"] * 3
+                for wrong in (ua.Variant("0.3", ua.VariantType.String), ua.Variant(3, ua.VariantType.Int64),
+                              ua.Variant(0.3, ua.VariantType.Float), ua.Variant([0.1e6, 0.2e6], ua.VariantType.Double)):
                     res = await client.write_values(sp[:1], [wrong], raise_on_partial_error=False)
-                    assert res[0].value == ua.StatusCodes.BadTypeMismatch
+                    assert codes(res) == ["BadTypeMismatch"], wrong
                 assert await client.read_values(sp) == before
                 np.testing.assert_allclose(plc.setpoints, before)
-                # The server keeps going and a good batch is taken.
+                # One request: an array to a scalar, a value with a Bad and one with an Uncertain status, a good
+                # value, another attribute, a read-only node, an unknown node, a good value.
+                dv = lambda v, status=None: ua.DataValue(ua.Variant(v, ua.VariantType.Double),  # noqa: E731
+                                                         StatusCode=None if status is None else ua.StatusCode(status))
+                items = [(sp[0].nodeid, ua.AttributeIds.Value, dv([0.1e6, 0.1e6])),
+                         (sp[0].nodeid, ua.AttributeIds.Value, dv(0.3e6, ua.StatusCodes.BadSensorFailure)),
+                         (sp[1].nodeid, ua.AttributeIds.Value, dv(0.3e6, ua.StatusCodes.UncertainLastUsableValue)),
+                         (sp[1].nodeid, ua.AttributeIds.Value, dv(0.25e6)),
+                         (sp[2].nodeid, ua.AttributeIds.AccessLevel, ua.DataValue(ua.Variant(3, ua.VariantType.Byte))),
+                         (pyro.nodeid, ua.AttributeIds.Value, dv([0.0] * 20)),
+                         (ua.NodeId("NoSuchNode", 2), ua.AttributeIds.Value, dv(1.0)),
+                         (sp[2].nodeid, ua.AttributeIds.Value, dv(0.4e6))]
+                request = ua.WriteParameters()
+                for node, attr, value in items:
+                    request.NodesToWrite.append(ua.WriteValue(NodeId=node, AttributeId=attr, Value=value))
+                res = await client.uaclient.write(request)
+                assert codes(res) == ["BadTypeMismatch", "BadWriteNotSupported", "BadWriteNotSupported", "Good",
+                                      "BadNotWritable", "BadNotWritable", "BadNodeIdUnknown", "Good"]
+                await asyncio.sleep(0.05)
+                np.testing.assert_allclose(plc.setpoints, [before[0], 0.25e6, 0.4e6])
+                assert await client.read_values(sp) == [before[0], 0.25e6, 0.4e6]  # the nodes show what is applied
+                assert await sp[2].read_attribute(ua.AttributeIds.AccessLevel) != 3
+                # The server keeps going.
                 c0 = await cycle.read_value()
-                await client.write_values(sp, [0.1e6, 0.25e6, 0.4e6])
                 await asyncio.sleep(0.2)
                 assert await cycle.read_value() > c0
-                np.testing.assert_allclose(plc.setpoints, [0.1e6, 0.25e6, 0.4e6])
-                assert plc.rejected == 5
+                assert plc.rejected == 10  # 3 out of range, 4 of the wrong type, 3 in the request
+                # The address space is not the clients': no AddNodes, no DeleteNodes, for any role.
+                objects = client.nodes.objects
+                with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                    await objects.add_variable(2, "Evil", 1.0)
+                with pytest.raises(ua.UaStatusCodeError, match="BadUserAccessDenied"):
+                    await client.delete_nodes([sp[0]])
+                assert await client.read_values(sp) == [before[0], 0.25e6, 0.4e6]
         finally:
             loop.cancel()
             await plc.stop_server()
 
     asyncio.run(asyncio.wait_for(main(), 60))
+    assert any("DeleteNodes" in text for _, text in plc.intrusions)
 
 
 def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path):
@@ -182,13 +229,16 @@ def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_pa
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["deploy_cycles.png", "deploy_exit_per_piece.png"]
 
 
-def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
-    """Two controllers one after the other on the same --log: the second appends to the first's files."""
+def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path):
+    """Two controllers one after the other on the same record (SQLite): the second continues the first's,
+    the bar the first left unfinished is recorded once, and the export is one valid line log of both."""
+    from jaxforge.deploy.record import export
+
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plc(cfg, endpoint, speedup=100.0)
     model = PolicyModel.load(run_dir)
-    log = tmp_path / "line.csv"
+    record = tmp_path / "record.sqlite"
     counts = []
 
     async def main():
@@ -196,20 +246,19 @@ def test_a_restarted_controller_continues_the_log(tiny_run, tmp_path):
         line = asyncio.create_task(plc.run())
         try:
             for _ in range(2):
-                ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
-                await ctl.run(bars=1, timeout=90)
-                counts.append(len(list(csv.DictReader(open(log)))))
+                ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=1.0, max_backoff=0.2)
+                summary = await ctl.run(bars=1, timeout=90)
+                json.dumps(summary, allow_nan=False)  # strict JSON
+                counts.append(export(record, tmp_path / "line.csv"))
         finally:
             line.cancel()
             await plc.stop_server()
 
     asyncio.run(asyncio.wait_for(main(), 200))
-    assert counts[1] > counts[0] > 0
-    text = open(log).read()
-    assert text.count("time_s,") == 1  # one header: continued, never emptied
-    line_log = read_log(log, model.plant)  # one valid log: line time goes on from the first controller's rows
-    assert sorted(line_log.pieces) == [0, 1] and len(line_log.time) == counts[1]
-    assert len(list(csv.DictReader(open(pieces_path(log))))) == 2 * cfg.line.segments
+    assert counts[1]["cycles"] > counts[0]["cycles"] > 0
+    line_log = read_log(tmp_path / "line.csv", model.plant)  # one valid log: line time goes on
+    assert sorted(line_log.pieces) == [0, 1] and len(line_log.time) == counts[1]["cycles"]
+    assert counts[1]["pieces"] == 2 * cfg.line.segments
 
 
 # --------------------------------------------------------------------------- a line without a soft sensor
@@ -337,9 +386,65 @@ def test_a_control_cycle_compiles_nothing(tiny_run, count_compiles):
 def test_serve_twin_refuses_bad_sensor_settings_naming_them(capsys):
     from jaxforge.deploy.cli import main
 
-    assert main(["serve-twin", "--pyrometer-dropout", "1.5"]) == 2
+    assert main(["serve-twin", "--insecure", "--pyrometer-dropout", "1.5"]) == 2
     assert "PyrometerFaults.dropout must be in [0, 1]" in capsys.readouterr().err
     from pathlib import Path
 
-    assert main(["serve-twin", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
+    assert main(["serve-twin", "--insecure", "--plant", str(Path(__file__).parent / "data" / "lines" / "four_zones.toml")]) == 2
     assert "must have the layout of the line" in capsys.readouterr().err
+
+
+def test_the_address_space_follows_the_opcua_conventions(tiny_run):
+    """Measurements and setpoints are AnalogItemType with EURange and UNECE EngineeringUnits, arrays have
+    ArrayDimensions, values carry source and server timestamps, the server has the project's application URI
+    and build info, and the alarms come as AlarmConditionType events an ordinary client subscribes to."""
+    _, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=100.0)
+    events = []
+
+    class Handler:
+        def event_notification(self, event):
+            events.append((event.ConditionName, event.Message.Text, getattr(event, "ActiveState/Id", None)))
+
+    async def main():
+        await plc.start_server()
+        loop = asyncio.create_task(plc.run())
+        try:
+            async with Client(endpoint, timeout=2) as client:
+                line = (await line_nodes(client, "Cycle"))[0]
+                obj = await line.get_parent()
+                sub = await client.create_subscription(20, Handler())
+                await sub.subscribe_events(obj, ua.ObjectIds.AlarmConditionType)
+                pyro, sp, bar = await line_nodes(client, "PyrometerTemperature", SETPOINTS[0], "BarNumber")
+                assert (await pyro.read_type_definition()) == ua.NodeId(ua.ObjectIds.AnalogItemType)
+                assert (await bar.read_type_definition()) == ua.NodeId(ua.ObjectIds.BaseDataVariableType)
+                assert await pyro.read_attribute(ua.AttributeIds.ArrayDimensions) is not None
+                assert (await pyro.read_array_dimensions()) == [20] and await pyro.read_value_rank() == 1
+                eu = await (await pyro.get_child("0:EngineeringUnits")).read_value()
+                assert eu.UnitId == 4408652 and eu.DisplayName.Text == "°C"  # UNECE CEL
+                rng = await (await sp.get_child("0:EURange")).read_value()
+                assert (rng.Low, rng.High) == (0.0, 0.4e6)
+                assert sp.nodeid.Identifier == f"{OBJECT}.{SETPOINTS[0]}"  # a stable string id
+                dv = await pyro.read_data_value()
+                assert dv.SourceTimestamp is not None and dv.ServerTimestamp is not None
+                uri = await client.nodes.server.get_child(["0:ServerArray"])
+                assert "urn:jaxforge:twin-plc" in await uri.read_value()
+                name = await client.get_node(ua.ObjectIds.Server_ServerStatus_BuildInfo_ProductName).read_value()
+                assert name == "jaxforge twin PLC"
+                lease = await line_nodes(client, "ControllerId", "ControllerHeartbeat")
+                await client.write_values(lease, ["test", 1])  # a heartbeat: the watchdog is off, ...
+                await asyncio.sleep(0.05)
+                while not plc.watchdog_tripped:  # ... and trips 3 periods later
+                    await asyncio.sleep(0.02)
+                await client.write_values(lease, ["", 2], raise_on_partial_error=False)  # release the lease
+                await client.write_values([sp], [0.1e6], raise_on_partial_error=False)  # an intruder
+                await asyncio.sleep(0.3)
+        finally:
+            loop.cancel()
+            await plc.stop_server()
+
+    asyncio.run(asyncio.wait_for(main(), 60))
+    names = {(n, active) for n, _, active in events}
+    assert {("Watchdog", False), ("Watchdog", True), ("Intruder", True)} <= names, events
+    assert any("without the lease" in text for n, text, _ in events if n == "Intruder")

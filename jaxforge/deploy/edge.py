@@ -42,6 +42,8 @@ import asyncio
 import csv
 import dataclasses
 import logging
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -49,14 +51,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, MEASUREMENTS, NAMESPACE_URI, OBJECT,
+from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
                                    SOFT_SENSOR, SetupError, setpoint_names)
+from jaxforge.deploy.record import Record, refusal
+from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
 from jaxforge.env.wrappers import controlled_zone_bounds
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.estimate import drift as drift_detector
 from jaxforge.experiment import load_policy
-from jaxforge.twin.linelog import MODES, TEMPERATURE_RANGE_C, LogWriter
+from jaxforge.twin.linelog import TEMPERATURE_RANGE_C, LogWriter
 
 log = logging.getLogger("jaxforge.deploy.edge")
 
@@ -123,25 +127,10 @@ class ControllerLog:
 
     def refusal(self, m: dict) -> str:
         """Why the measurements ``m`` cannot be a row of the line log ("" if they can)."""
-        p = self.plant
-        try:
-            t, bar, head = float(m["SimTime"]), int(m["BarNumber"]), float(m["HeadPosition"])
-            power = np.asarray(m["ZonePower"], np.float64)
-        except (KeyError, TypeError, ValueError) as err:
-            return f"measurements incomplete ({type(err).__name__}: {err})"
-        if not np.isfinite(t) or t <= self.last_time:
-            return (f"line time {t:g} s not after the last logged {self.last_time:g} s (a restarted PLC: give "
-                    f"control a new --log)")
-        if bar < max(self.last_bar, 0):
-            return f"bar {bar} after bar {self.last_bar} (a restarted PLC: give control a new --log)"
-        if m.get("Mode") not in MODES:
-            return f"mode {m.get('Mode')!r} is none of {sorted(MODES)}"
-        if not (np.isfinite(head) and -p.bar_length <= head <= p.line_length + p.bar_length):
-            return f"head position {head:g} m outside [{-p.bar_length:g}, {p.line_length + p.bar_length:g}] m"
-        if power.shape != (p.n_zones,) or not np.all(np.isfinite(power)) or np.any(power < 0) or np.any(
-                power > p.zone_max_power * 1.001):
-            return f"zone powers {power.tolist()} W not {p.n_zones} values in [0, P_max]"
-        return ""
+        return refusal(self.plant, m, self.last_time, self.last_bar)
+
+    def close(self):
+        pass
 
     def row(self, m: dict, **extra) -> bool:
         """The cycle's row (False, with an event, when the measurements cannot be one)."""
@@ -158,14 +147,16 @@ class ControllerLog:
         self.bars.add(self.last_bar)
         return True
 
-    def pieces(self, bar: int, exits) -> None:
+    def pieces(self, bar: int, exits) -> bool:
+        """A finished bar's pieces (False: logged before, or the log has no cycle of the bar)."""
         if bar in self.pieces_logged:
-            return  # a controller before this one logged them
+            return False  # a controller before this one logged them
         if bar not in self.bars:
             self.event(None, f"pieces of bar {bar} not logged: the log has no cycle of that bar")
-            return
+            return False
         self.writer.pieces(bar, exits)
         self.pieces_logged.add(bar)
+        return True
 
 
 def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -352,13 +343,27 @@ class _CycleHandler:
     def datachange_notification(self, node, val, data):
         self.queue.put_nowait(val)
 
+    def status_change_notification(self, status):
+        """The server ended the subscription (its lifetime ran out under load, a restart): the session is
+        rebuilt, as for a lost connection (a ``None`` on the queue)."""
+        self.queue.put_nowait(None)
+
 
 class EdgeController:
     def __init__(self, normal: PolicyModel, hold: PolicyModel | None = None, endpoint: str = DEFAULT_ENDPOINT,
                  recipe_w=None, log_csv: Path | None = None, stale_periods: float = 3.0,
                  request_timeout: float = 2.0, max_backoff: float = 5.0, shadow: bool = False,
-                 soft_sensor: bool = False, drift_thresholds=None, drift_config=None):
+                 soft_sensor: bool = False, drift_thresholds=None, drift_config=None,
+                 security: ClientSecurity | None = None, controller_id: str | None = None, record=None):
         self.models = {"normal": normal, "hold": hold}
+        # Security (jaxforge.deploy.security.ClientSecurity): None connects without (an insecure demo server).
+        self.security = security if security is not None else ClientSecurity(insecure=True)
+        # The lease: the PLC takes setpoints from one controller, the one whose id holds ControllerId and
+        # whose heartbeat (ControllerHeartbeat, +1 per write) feeds its watchdog.
+        self.controller_id = controller_id or f"{socket.gethostname()}:{os.getpid()}"
+        self._heartbeat = 0
+        self._status_names = []
+        self.lease_refusals = 0
         self.shadow, self.soft_sensor = bool(shadow), bool(soft_sensor)
         # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for; the drift
         # detector runs on it (``drift_thresholds``: jaxforge.estimate.drift.DriftThresholds, None: the
@@ -395,7 +400,15 @@ class EdgeController:
         self._last_bar = None
         self._last_cycle = None  # the last cycle controlled, across sessions (a reconnect may see it again)
         self._stop = asyncio.Event()
-        self.log = ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None
+        # The record: SQLite (``record``, jaxforge.deploy.record: one transaction per cycle, continued after a
+        # restart, one process at a time) or the CSV line log (``log_csv``, ControllerLog).
+        if record is not None and log_csv is not None:
+            raise ValueError("give the controller a record (SQLite) or a CSV log, not both")
+        self.record_path = Path(record) if record is not None else None
+        self.log = (Record(self.record_path, self.plant, self.log_fields) if record is not None
+                    else ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None)
+        if self.log is not None and self.log.last_bar >= 0:
+            self._last_bar = self.log.last_bar  # a restart: a bar that finished meanwhile is still recorded
 
     # ---------------------------------------------------------------------------------- helpers
     def _event(self, text: str, cycle=None, fault: bool = True):
@@ -440,14 +453,30 @@ class EdgeController:
             self._event(text, m.get("Cycle"), fault=False)
 
     def _record_pieces(self, m):
-        """When the bar number advances, the finished bar's exit temperatures are in PieceExitTemperature."""
+        """When the bar number advances, the finished bar's (the one before the current: ``BarNumber - 1``) exit
+        temperatures are in PieceExitTemperature.  Recorded once, and only for a bar that really finished: a bar
+        number going back (a restarted PLC) or exit temperatures that are not all finite (a PLC that has
+        finished no bar since it started) record nothing but an event."""
         bar = int(m["BarNumber"])
-        if self._last_bar is not None and bar != self._last_bar:
-            t = np.asarray(m["PieceExitTemperature"], np.float64)
-            self.pieces[self._last_bar] = t
-            if self.log:
-                self.log.pieces(self._last_bar, t)
-        self._last_bar = bar
+        last, self._last_bar = self._last_bar, bar
+        if last is None or bar == last:
+            return
+        t = np.asarray(m["PieceExitTemperature"], np.float64)
+        if bar < last:
+            self._event(f"bar number went back from {last} to {bar} (a restarted PLC?): no pieces recorded",
+                        m.get("Cycle"))
+            return
+        if t.size == 0 or not np.all(np.isfinite(t)):
+            self._event(f"bar {bar - 1} finished with exit temperatures that are not all finite "
+                        f"({int(np.sum(~np.isfinite(t)))} of {t.size}): not recorded", m.get("Cycle"))
+            return
+        if bar - last > 1:
+            self._event(f"bars {last} to {bar - 2} finished unseen: their pieces are not known", m.get("Cycle"))
+        finished = bar - 1
+        if finished in self.pieces:
+            return
+        if self.log is None or self.log.pieces(finished, t):
+            self.pieces[finished] = t
 
     def choose(self, m) -> str:
         if self.models["hold"] is None:
@@ -473,11 +502,11 @@ class EdgeController:
         if self.soft_sensor:
             needed += SOFT_SENSOR
         nodes, missing = {}, []
-        for n in needed + CONTROLLER_STATUS:
+        for n in needed + CONTROLLER_STATUS + LEASE:
             try:
                 nodes[n] = await obj.get_child(f"{idx}:{n}")
             except ua.UaStatusCodeError:
-                if n not in CONTROLLER_STATUS:  # optional: a line may not offer the status nodes
+                if n not in CONTROLLER_STATUS + LEASE:  # optional: a line may not offer the status or lease nodes
                     missing.append(n)
         if missing:
             hint = (" (the soft sensor: start serve-twin with --soft-sensor, or control without --soft-sensor to "
@@ -485,30 +514,52 @@ class EdgeController:
             raise SetupError(f"{self.endpoint} has no node(s) {missing} under {OBJECT}{hint}")
         return nodes
 
-    async def _write_status(self, client, status_nodes: dict, rejected: str, flags):
-        """The controller's status beside the setpoints, by node name, in a call of its own: a status node
-        that refuses the write costs a logged warning, never the setpoints."""
+    def _status_values(self, status_nodes: dict, rejected: str, flags) -> dict:
+        """The controller's status beside the setpoints, by node name (those the line offers)."""
         values = {"ControllerStatus": f"rejected: {rejected}" if rejected else "ok"}
         if flags is not None:  # without the estimator there are no flags to report
             values["PyrometerFlags"] = [int(f) for f in flags]
         if self.observer is not None:  # the drift detector runs on the estimator
             values["AlarmDrift"] = bool(self.observer.drift_alarm().any())
             values["DriftText"] = self.observer.drift_text(list(self.plant.zone_names))
-        names = [n for n in values if n in status_nodes]
-        try:
-            await client.write_values([status_nodes[n] for n in names], [values[n] for n in names])
-        except (ConnectionError, OSError, asyncio.TimeoutError):
-            raise
-        except Exception as err:  # noqa: BLE001 - a refused status write is not a lost connection
-            if not getattr(self, "_status_warned", False):
-                self._event(f"status nodes {names} refused the write ({type(err).__name__}: {err}); setpoints "
-                            f"are written as usual")
-                self._status_warned = True
+        return {n: values[n] for n in values if n in status_nodes}
+
+    async def _write_setpoints(self, client, lease_nodes, write_nodes, powers, status=None) -> str:
+        """The setpoints, after the lease (ControllerId) and a heartbeat, and the status (``{node: value}``)
+        after them, in one request (one round trip: the PLC answers per item); "" if every lease and setpoint
+        item was taken, else what was refused (the PLC applies none of a refused lease's setpoints).  A status
+        node that refuses its item costs a logged warning, never the setpoints."""
+        self._heartbeat += 1
+        status = status or {}
+        values = ([self.controller_id, self._heartbeat] if lease_nodes else []) + [float(p) for p in powers]
+        results = await client.write_values(lease_nodes + write_nodes + list(status), values + list(status.values()),
+                                            raise_on_partial_error=False)
+        results, status_results = results[:len(values)], results[len(values):]
+        refused_status = [(n, r.name) for n, r in zip(self._status_names, status_results) if not r.is_good()]
+        if refused_status and not getattr(self, "_status_warned", False) and not any(
+                not r.is_good() for r in results):
+            self._event(f"status nodes refused the write ({', '.join(f'{n}: {c}' for n, c in refused_status)}); "
+                        f"setpoints are written as usual")
+            self._status_warned = True
+        bad = [(n, r.name) for n, r in zip(LEASE[:len(lease_nodes)] + self.setpoint_names, results) if not r.is_good()]
+        if not bad:
+            if self.lease_refusals:
+                self._event(f"lease taken as {self.controller_id!r}: writing again")
+                self.lease_refusals = 0
+            return ""
+        if lease_nodes and not results[0].is_good():
+            self.lease_refusals += 1
+            if self.lease_refusals == 1:
+                self._event(f"the line refused the lease to {self.controller_id!r} ({results[0].name}: another "
+                            f"controller holds it): nothing written until it is free")
+            return f"lease refused ({results[0].name}): nothing written"
+        return "write refused (" + ", ".join(f"{n}: {c}" for n, c in bad) + ")"
 
     async def _session(self, bars: int | None):
         from asyncua import Client
 
         client = Client(self.endpoint, timeout=self.request_timeout)
+        await self.security.apply(client, on_refused=lambda text: self._event(f"server refused: {text}"))
         await client.connect()
         self.connections += 1
         if self.connections > 1:
@@ -525,22 +576,31 @@ class EdgeController:
             await sub.subscribe_data_change(nodes["Cycle"])
             read_nodes = [nodes[n] for n in read_names]
             write_nodes = [nodes[n] for n in self.setpoint_names]
+            lease_nodes = [nodes[n] for n in LEASE] if all(n in nodes for n in LEASE) else []
+            stale = 0
             while not self._stop.is_set():
                 try:
                     cycle = await asyncio.wait_for(queue.get(), timeout=self.stale_periods * period)
+                    stale = 0
                 except asyncio.TimeoutError:
+                    stale += 1
+                    if stale > 2:  # still nothing: the subscription may be dead with the connection alive
+                        raise ConnectionError(f"no new cycle for {stale} x {self.stale_periods:g} control periods")
                     # No measurements: no line-log row, an event (what was written, or nothing).
                     if self.shadow:
                         self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods "
                                     f"(shadow mode: nothing written)", self._last_cycle)
                         await client.read_values(read_nodes[:1])  # raises if the connection is gone
                         continue
-                    await client.write_values(write_nodes, [float(p) for p in self.recipe_w])  # raises if gone
-                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; wrote the "
-                                f"recipe powers {' '.join(f'{p:.1f}' for p in self.recipe_w)} W", self._last_cycle)
+                    refused = await self._write_setpoints(client, lease_nodes, write_nodes, self.recipe_w)
+                    self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; "
+                                + (f"recipe powers {refused}" if refused else "wrote the recipe powers "
+                                   f"{' '.join(f'{p:.1f}' for p in self.recipe_w)} W"), self._last_cycle)
                     continue
-                while not queue.empty():  # only the newest cycle matters
+                while not queue.empty() and cycle is not None:  # only the newest cycle matters
                     cycle = queue.get_nowait()
+                if cycle is None:
+                    raise ConnectionError("the server ended the cycle subscription")
                 if cycle == self._last_cycle:
                     continue  # controlled already (before a reconnect)
                 t0 = time.perf_counter()
@@ -569,16 +629,19 @@ class EdgeController:
                     status = "shadow"
                 else:
                     line_powers = None
+                    names = self._status_values(status_nodes, rejected, flags)
+                    self._status_names = list(names)
                     try:
-                        await client.write_values(write_nodes, [float(p) for p in powers])
+                        refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers,
+                                                              {status_nodes[n]: v for n, v in names.items()})
                     except Exception as err:  # the measurements are the line's all the same: logged, then the fault
                         self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
                                   f"write failed ({type(err).__name__}): nothing written", std_max, rejected)
                         self._last_cycle = m["Cycle"]
                         raise
-                    status = "ok"
-                    if status_nodes:
-                        await self._write_status(client, status_nodes, rejected, flags)
+                    status = refused or "ok"
+                    if refused:
+                        powers = None  # nothing (or not all) written: the row says so
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
@@ -594,31 +657,42 @@ class EdgeController:
         """Control until ``bars`` bars have finished (None: until :meth:`stop`), reconnecting on faults."""
         delay = 0.1
         deadline = None if timeout is None else time.monotonic() + timeout
-        while not self._stop.is_set():
-            if deadline is not None and time.monotonic() > deadline:
-                raise TimeoutError(f"controller did not finish {bars} bar(s) within {timeout} s")
-            try:
-                await self._session(bars)
-                delay = 0.1
-            except (asyncio.CancelledError, SetupError):
-                raise
-            except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
-                self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}): "
-                            f"disconnected, nothing written; new client in {delay:.1f} s", self._last_cycle)
-                await asyncio.sleep(delay)
-                delay = min(2.0 * delay, self.max_backoff)
+        try:
+            while not self._stop.is_set():
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"controller did not finish {bars} bar(s) within {timeout} s")
+                try:
+                    await self._session(bars)
+                    delay = 0.1
+                except (asyncio.CancelledError, SetupError):
+                    raise
+                except Exception as err:  # noqa: BLE001 - any fault of the connection: rebuild it
+                    self._event(f"connection to {self.endpoint} lost or refused ({type(err).__name__}: {err}): "
+                                f"disconnected, nothing written; new client in {delay:.1f} s", self._last_cycle)
+                    await asyncio.sleep(delay)
+                    delay = min(2.0 * delay, self.max_backoff)
+        finally:
+            self.close()  # the record's lock is released when the controller stops (it runs once)
         return self.summary()
 
     def stop(self):
         self._stop.set()
 
+    def close(self):
+        """Close the record (its lock goes with it)."""
+        if self.log is not None:
+            self.log.close()
+
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_ms) if self.latencies_ms else np.array([np.nan])
         pieces = np.concatenate(list(self.pieces.values())) if self.pieces else np.array([])
         frac = self.plant.spec.fractions(pieces) if pieces.size else {"desired": float("nan"), "required": float("nan")}
-        return {"cycles": len(self.latencies_ms), "latency_ms_median": float(np.median(lat)),
+        out = {"cycles": len(self.latencies_ms), "latency_ms_median": float(np.median(lat)),
                 "latency_ms_p95": float(np.percentile(lat, 95)), "latency_ms_max": float(np.max(lat)),
                 "connections": self.connections, "faults": len(self.events), "bars": len(self.pieces),
                 "rejected_readings": self.rejected_readings, "shadow": self.shadow,
                 "drift_alarms": [text for _, text in self.drift_alarms],
-                "fraction_desired": frac["desired"], "fraction_required": frac["required"]}
+                "fraction_desired": frac["desired"], "fraction_required": frac["required"],
+                "lease_refusals": self.lease_refusals}
+        # Strict JSON: no NaN or inf (null: not measured, e.g. no cycle or no finished bar yet).
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
