@@ -25,6 +25,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import resource
 import statistics
 import subprocess
@@ -287,6 +288,10 @@ def write_results(results: dict, path: Path) -> None:
         met = "met" if min(rad["ratio"], rad["ratio_drawn_ahead"]) >= 0.25 else "not met"
         lines += ["", f"Radial / 1-D: {rad['ratio']:.3f} (fresh draw), {rad['ratio_drawn_ahead']:.3f} (drawn ahead); "
                   f"the target is at least 0.25 ({met}; bench/NOTES.md, \"The radial model\").", ""]
+    # Sections other benchmarks write between their own markers (bench/deploy_latency.py) are kept as they are.
+    if path.is_file():
+        kept = re.findall(r"(<!-- (bench/[\w.]+) -->\n.*?<!-- \2 -->)", path.read_text(), flags=re.S)
+        lines += [block for block, _ in kept] + [""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
