@@ -308,6 +308,49 @@ def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_w
     assert plc.setpoint_writes > 50 and plc.controller_status.startswith(("ok", "rejected"))
 
 
+def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_path):
+    """control --controller mpc: the receding-horizon controller on the run's twin and estimator (its policy
+    unused), the plan carried between cycles, on the mismatched plant with faulty pyrometers."""
+    from jaxforge.control import MpcConfig
+
+    run_dir, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plant(cfg, endpoint)
+    model = PolicyModel.mpc(run_dir, MpcConfig(horizon=6, iterations=3))
+    ctl = EdgeController(model, endpoint=endpoint, log_csv=tmp_path / "cycles.csv", request_timeout=1.0,
+                         max_backoff=0.2)
+    assert ctl.observer is not None and model.name == "mpc(tiny)"
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            return await ctl.run(bars=1, timeout=150)
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    summary = asyncio.run(asyncio.wait_for(main(), 180))
+    assert summary["bars"] == 1 and summary["faults"] == 0, summary
+    assert summary["fraction_required"] == 1.0 and summary["fraction_desired"] >= 0.9, (summary, ctl.pieces)
+    assert plc.setpoint_writes > 50
+    rows = list(csv.DictReader(open(tmp_path / "cycles.csv")))
+    powers = np.array([[float(r[f"zone_power_{k}_w"]) for k in (3, 4, 5)] for r in rows])
+    assert np.ptp(powers, axis=0).max() > 1e4  # it steers the controlled zones (a recipe would hold them constant)
+
+
+def test_control_refuses_bad_mpc_settings_before_loading(tiny_run, capsys):
+    from jaxforge.deploy.cli import main
+
+    run_dir, _ = tiny_run
+    for args, message in ((["--controller", "mpc", "--mpc-horizon", "0"], "MpcConfig.horizon must be an integer >= 1"),
+                          (["--controller", "mpc", "--mpc-iterations", "-2"], "MpcConfig.iterations"),
+                          (["--controller", "mpc", "--hold-run", str(run_dir)], "drives the warm hold"),
+                          (["--mpc-horizon", "8"], "need --controller mpc")):
+        assert main(["control", str(run_dir), "--insecure", *args]) == 2
+        assert message in capsys.readouterr().err
+
+
 def test_shadow_mode_writes_nothing(tiny_run, tmp_path):
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()

@@ -84,6 +84,15 @@ def build_parser():
     c = sub.add_parser("control", help="drive the line's OPC-UA server with trained policies")
     c.add_argument("run_dir", type=Path, help="DRL_n run directory (train.py)")
     c.add_argument("--hold-run", type=Path, default=None, help="DRL_wh run directory, used from a warm hold on")
+    c.add_argument("--controller", choices=("policy", "mpc"), default="policy",
+                   help="'policy': the run's trained policy (default); 'mpc': the receding-horizon controller "
+                        "(jaxforge/control/mpc.py) on the run's twin and estimator, warm hold included")
+    c.add_argument("--mpc-horizon", type=int, default=None, metavar="PERIODS",
+                   help="the MPC's horizon in control periods (default: MpcConfig's, 12)")
+    c.add_argument("--mpc-iterations", type=int, default=None, metavar="N",
+                   help="the MPC's projected Adam steps per period (default: MpcConfig's, 5)")
+    c.add_argument("--mpc-members", type=int, default=None, metavar="N",
+                   help="parameter draws of the robust MPC (default 1: the nominal twin)")
     c.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
     g = _security_args(c, "controller")
     g.add_argument("--user", default="controller", help="user name on the PLC (role controller; default controller)")
@@ -256,8 +265,21 @@ def _control(args) -> int:
     from jaxforge.deploy.edge import EdgeController, PolicyModel
 
     security = _client_security(args)  # a missing password is an error before the models load
-    normal = PolicyModel.load(args.run_dir)
-    hold = PolicyModel.load(args.hold_run) if args.hold_run else None
+    if args.controller == "mpc":
+        from jaxforge.control import MpcConfig
+
+        if args.hold_run is not None:
+            raise ValueError("--hold-run: with --controller mpc the MPC drives the warm hold and the restart itself")
+        settings = {k: v for k, v in (("horizon", args.mpc_horizon), ("iterations", args.mpc_iterations),
+                                      ("members", args.mpc_members)) if v is not None}
+        config = MpcConfig(**settings)
+        config.validate()  # bad settings fail here, before anything loads or compiles
+        normal, hold = PolicyModel.mpc(args.run_dir, config), None
+    else:
+        if any(v is not None for v in (args.mpc_horizon, args.mpc_iterations, args.mpc_members)):
+            raise ValueError("--mpc-horizon/--mpc-iterations/--mpc-members need --controller mpc")
+        normal = PolicyModel.load(args.run_dir)
+        hold = PolicyModel.load(args.hold_run) if args.hold_run else None
     if args.line is not None:
         from jaxforge.twin import load_line
 

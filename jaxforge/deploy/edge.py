@@ -166,6 +166,22 @@ def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, py
             np.asarray(pyrometer_ok, bool))
 
 
+def _shield(env, lp, limit: float, segments: bool):
+    """The env's shield on measurements: a controlled zone with an accepted pyrometer reading (or, given
+    ``segments``, an estimated segment) above ``limit`` inside it gets no power.  Traceable (used inside jit)."""
+    lo, hi = controlled_zone_bounds(env, lp)
+    pyro_pos = env.line.pyrometer_positions(lp)
+
+    def shield(power, temperature, present, tail, pyrometers, pyrometer_ok):
+        hot = hot_zones(pyro_pos, pyrometers, pyrometer_ok, lo, hi, limit)
+        if segments:
+            points = env.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
+            hot = hot | hot_zones(points, temperature, present, lo, hi, limit)
+        return jnp.where(hot, 0.0, power), hot
+
+    return shield
+
+
 @dataclasses.dataclass
 class PolicyModel:
     """A trained policy with what it needs to turn measurements into setpoints."""
@@ -186,9 +202,7 @@ class PolicyModel:
         lp = params.line
         plant = env.config.plant
         limit = plant.spec.max_temperature - shield_margin
-        lo, hi = controlled_zone_bounds(env, lp)
-        pyro_pos = env.line.pyrometer_positions(lp)
-        segments = env.config.observation != "pyrometer"
+        shield = _shield(env, lp, limit, segments=env.config.observation != "pyrometer")
 
         @jax.jit
         def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -196,17 +210,47 @@ class PolicyModel:
                                                     hold_time)
             action = art.act(obs[None])[0]
             power, _ = env.action_to_power(action, params)
-            # The env's shield, on the pyrometers the estimator accepted and (given segments) on those too.
-            hot = hot_zones(pyro_pos, pyrometers, pyrometer_ok, lo, hi, limit)
-            if segments:
-                points = env.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
-                hot = hot | hot_zones(points, temperature, present, lo, hi, limit)
-            return jnp.where(hot, 0.0, power), hot
+            return shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
 
         model = PolicyModel(run_dir.name, decide, env.config.observation,
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), plant,
                             env.config.line.n_segments, env, params)
         model.warm_up()
+        return model
+
+    @staticmethod
+    def mpc(run_dir: Path, config=None, shield_margin: float = 10.0) -> "PolicyModel":
+        """The receding-horizon controller (:class:`jaxforge.control.Planner`) in place of the run's policy: the
+        same line, twin and estimator (the run's env), the plan carried from cycle to cycle as the next warm
+        start and begun again from the recipe when a new bar enters; the same shield after it.  It drives the
+        warm hold and the restart itself (it plans on the line's mode).  ``config``: a
+        :class:`jaxforge.control.MpcConfig` (validated before anything compiles)."""
+        from jaxforge.control import MpcConfig, Planner
+
+        art = load_policy(run_dir)
+        env, params = art.env, art.env_params
+        if env.config.observation == "pyrometer":
+            raise SetupError(f"--controller mpc plans on the segment temperatures; {run_dir} is a pyrometer-only run "
+                             f"(train it with --observation full or estimated, whose env carries the estimator)")
+        planner = Planner(env, params, config or MpcConfig())  # validates the settings
+        next_powers = planner.compiled()
+        lp = params.line
+        shield = jax.jit(_shield(env, lp, env.config.plant.spec.max_temperature - shield_margin, segments=True))
+        carried = {"plan": planner.initial_plan(), "time": np.inf}
+
+        def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
+            if float(time_s) < carried["time"]:  # a new bar (its time starts again): plan from the recipe
+                carried["plan"] = planner.initial_plan()
+            carried["time"] = float(time_s)
+            bar = Planner.measured(temperature, present, tail, time_s, bool(in_hold), hold_time)
+            power, carried["plan"], _ = next_powers(bar, carried["plan"])
+            return shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
+
+        model = PolicyModel(f"mpc({run_dir.name})", decide, "full",
+                            np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
+                            env.config.line.n_segments, env, params)
+        model.warm_up()
+        carried.update(plan=planner.initial_plan(), time=np.inf)  # the warm-up's call is not a bar
         return model
 
     def warm_up(self):
