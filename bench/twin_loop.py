@@ -59,16 +59,16 @@ def free_endpoint() -> str:
 
 def opcua_run(run_dir: Path, log: Path, bars: int, seed: int, speedup: float, scenario: str = SCENARIO, extra_plant=(),
               timeout=3600):
-    """One OPC-UA session: the test plant served, the controller driving it for ``bars`` bars; the
-    controller's summary (JSON)."""
+    """One OPC-UA session on loopback (``--insecure``: both ends on this machine, no certificates to set up):
+    the test plant served, the controller driving it for ``bars`` bars; the controller's summary (JSON)."""
     endpoint = free_endpoint()
     server = subprocess.Popen(
-        [sys.executable, "-m", "jaxforge.deploy", "serve-twin", "--endpoint", endpoint, "--speedup", str(speedup),
+        [sys.executable, "-m", "jaxforge.deploy", "serve-twin", "--insecure", "--endpoint", endpoint, "--speedup", str(speedup),
          "--plant", str(MISMATCHED_LINE_FILE), "--scenario", scenario, "--seed", str(seed), *PLANT_FAULTS,
          *extra_plant],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        ctl = subprocess.run([sys.executable, "-m", "jaxforge.deploy", "control", str(run_dir), "--endpoint", endpoint,
+        ctl = subprocess.run([sys.executable, "-m", "jaxforge.deploy", "control", str(run_dir), "--insecure", "--endpoint", endpoint,
                               "--bars", str(bars), "--log", str(log)],
                              cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     finally:
