@@ -33,7 +33,7 @@ FINETUNE_CSV = "finetune.csv"
 #: Columns of progress.csv: the episode figures of the env (``<name>_100``) come after these.
 PPO_FIELDS = ("seed", "update", "env_steps", "episodes")
 PPO_TAIL = ("reward_mean", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "grad_norm",
-            "log_std", "shield_rate", "steps_per_second", "wall_seconds")
+            "log_std", "shield_rate", "filter_rate", "steps_per_second", "wall_seconds")
 FINETUNE_FIELDS = ("seed", "step", "loss", "desired", "overheated", "grad_norm", "lr", "wall_seconds")
 
 

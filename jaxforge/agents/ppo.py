@@ -287,7 +287,8 @@ def make_train(config: PPOConfig, env, env_params):
             final_value = network.apply(state.params, norm(state.obs_norm, info["final_obs"]))[2]
             t = Transition(obs_n, action, log_prob, value, reward, term, trunc, final_value)
             keep = {"done": info["done"], "episode": {k: info["episode"][k] for k in metric_names},
-                    "shield_active": info.get("shield_active", jnp.zeros_like(info["done"]))}
+                    "shield_active": info.get("shield_active", jnp.zeros_like(info["done"])),
+                    "filter_active": info.get("filter_active", jnp.zeros_like(info["done"]))}
             return (env_state, next_obs, rng), (t, keep, obs)
 
         (env_state, last_obs, rng), (traj, infos, raw_obs) = jax.lax.scan(
@@ -342,6 +343,7 @@ def make_train(config: PPOConfig, env, env_params):
                                env_steps, episodes, stats)
         metrics = dict(aux, finite=finite, env_steps=env_steps, episodes=episodes,
                        reward_mean=jnp.mean(traj.reward), shield_rate=jnp.mean(infos["shield_active"]),
+                       filter_rate=jnp.mean(infos["filter_active"]),
                        log_std=jnp.mean(params["params"]["log_std"]), **summarize_stats(stats))
         return new_state, metrics
 

@@ -54,6 +54,7 @@ MODES = ("normal", "warm-hold")
 OBSERVATIONS = ("full", "pyrometer", "estimated")
 SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
+SAFETY_FILTERS = ("on", "off")
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -94,14 +95,22 @@ class EnvConfig:
     """Ensemble size of the estimator ("estimated" observation)."""
     shield: str = "auto"
     """Safety shield (:class:`jaxforge.env.wrappers.Shield`): "auto" (on for bars longer than 10 m), "on", "off"."""
+    safety_filter: str = "off"
+    """Predictive safety filter (:class:`jaxforge.env.wrappers.SafetyFilter`): "on" or "off".  Off here so that
+    a bare ``EnvConfig()`` keeps the env's numerics; an experiment (``EnvSection.safety_filter``) turns it on."""
+    safety_iterations: int = 1
+    """Secant refinements of the filter's per-zone power scale after its two bracketing predictions (one
+    twin period each): 1 costs three predicted periods per control step."""
     plant: LineDescription = dataclasses.field(default_factory=_default_plant)
     """The line description (``jaxforge.twin.load_line``): zones, controlled zones, pyrometers, limits."""
 
     def __post_init__(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS),
-                              ("sensors", SENSORS)):
+                              ("sensors", SENSORS), ("safety_filter", SAFETY_FILTERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not isinstance(self.safety_iterations, int) or not 1 <= self.safety_iterations <= 8:
+            raise ValueError(f"EnvConfig.safety_iterations must be an integer in [1, 8], got {self.safety_iterations!r}")
         if self.line.n_bars != 1:
             raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode), got {self.line.n_bars}")
         layout = (self.plant.n_zones, self.plant.coils_per_zone)
@@ -163,6 +172,8 @@ class EnvParams:
     hold_power: jnp.ndarray  # (n_fixed,) W, the fixed zones during a warm hold
     max_steps: jnp.ndarray  # int32, time limit (truncation)
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
+    safety_margin: jnp.ndarray  # K below the maximum temperature the safety filter keeps every predicted element
+    safety_uncertainty: scn.Uncertainty  # the physics ranges the safety filter holds against (default: the scenario's)
     estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
     pyrometer_faults: PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)
     zone_bias: jnp.ndarray  # K: with faulty sensors, one pyrometer per zone (drawn per episode) is off by +-this
@@ -217,10 +228,13 @@ class HeatingEnv:
         faults.update(overrides.pop("pyrometer_faults", {}) or {})
         zone_bias = faults.pop("zone_bias", 0.0)
         estimator = overrides.pop("estimator", None) or estimator_params(model_p)
+        uncertainty = overrides.pop("safety_uncertainty", None)
         if isinstance(scenario, str) and scenario not in scn.SCENARIOS:
             raise ValueError(f"scenario must be one of {sorted(scn.SCENARIOS)}, got {scenario!r}")
         scenario_v = scn.SCENARIOS[scenario] if isinstance(scenario, str) else scenario
         scn.validate_scenario(scenario_v)
+        uncertainty = scn.Uncertainty.from_scenario(scenario_v) if uncertainty is None else uncertainty
+        scn.validate_uncertainty(uncertainty)
         reward_fields = {f for f in RewardWeights.__dataclass_fields__}
         reward = dict(even=1.0, heat=1.0, move=1.0, exit=1.0, heat_penalty=5.0, move_scale=3.0,
                       zone_weights=tuple(1.0 if z.controlled else 0.0 for z in plant.zones))
@@ -237,6 +251,7 @@ class HeatingEnv:
             hold_power=tuple(plant.hold_power[list(self.config.fixed)]),
             max_steps=steps,
             shield_margin=10.0,
+            safety_margin=3.0,
         )
         unknown = set(overrides) - set(values)
         if unknown:
@@ -254,6 +269,8 @@ class HeatingEnv:
             hold_power=f(values["hold_power"]),
             max_steps=jnp.asarray(values["max_steps"], jnp.int32),
             shield_margin=f(values["shield_margin"]),
+            safety_margin=f(values["safety_margin"]),
+            safety_uncertainty=uncertainty,
             estimator=estimator,
             pyrometer_faults=pyr.make_faults(plant.n_pyrometers, **faults),
             zone_bias=f(zone_bias),
@@ -278,8 +295,9 @@ class HeatingEnv:
             n_fixed = len(plant.fixed_zones)
             if v.shape != (n_fixed,) or not np.all(np.isfinite(v)) or np.any(v < 0):
                 bad(name, f"{n_fixed} finite powers >= 0 W (the fixed zones {plant.fixed_zones})", v)
-        if not 0 <= float(values["shield_margin"]) <= 200:
-            bad("shield_margin", "in [0, 200] K", values["shield_margin"])
+        for name in ("shield_margin", "safety_margin"):
+            if not 0 <= float(values[name]) <= 200:
+                bad(name, "in [0, 200] K", values[name])
 
     def nominal_profile(self, line_params: LineParams, n_points: int = PROFILE_POINTS) -> np.ndarray:
         """Target temperature along the line: the nominal recipe's trajectory, ending at 1070 C at the shear.

@@ -117,6 +117,47 @@ SENSOR_FAULTS = {
 SENSOR_FAULTS["wide"] = SENSOR_FAULTS["train"]
 
 
+@struct.dataclass
+class Uncertainty:
+    """Ranges ``(low, high)`` of the line's physics that the safety filter
+    (:class:`jaxforge.env.wrappers.SafetyFilter`) must hold against: the same fields and meanings as in
+    :class:`Scenario`.  In simulation the scenario's own ranges (:meth:`from_scenario`); on a real line the
+    calibration's or the estimator's (``Uncertainty.ranges(efficiency_scale=(0.97, 1.04), ...)``)."""
+
+    diameter_scale: jnp.ndarray  # x nominal bar diameter
+    cp_scale: jnp.ndarray  # x the specific-heat curve
+    efficiency_scale: jnp.ndarray  # x the zones' coil efficiency above the Curie point
+    emissivity: jnp.ndarray  # open-air emissivity
+    ambient_temperature: jnp.ndarray  # C
+    upstream_power_scale: jnp.ndarray  # x the power the fixed zones marked power_drift deliver
+
+    @staticmethod
+    def from_scenario(scenario: Scenario) -> "Uncertainty":
+        return Uncertainty(**{k: jnp.asarray(getattr(scenario, k), jnp.float32)
+                              for k in Uncertainty.__dataclass_fields__})
+
+    @staticmethod
+    def ranges(**ranges) -> "Uncertainty":
+        """The nominal line (no uncertainty) with the named ranges; ValueError for a bad range."""
+        u = Uncertainty.from_scenario(Scenario.fixed()).replace(
+            **{k: jnp.asarray(v, jnp.float32) for k, v in ranges.items()})
+        validate_uncertainty(u)
+        return u
+
+
+def validate_uncertainty(u: Uncertainty) -> None:
+    """ValueError naming the field if a range is not a finite ``low <= high`` pair inside the physics' domain."""
+    for name in Uncertainty.__dataclass_fields__:
+        v = np.asarray(getattr(u, name), dtype=np.float64)
+        if v.shape[-1:] != (2,) or not np.all(np.isfinite(v)) or np.any(v[..., 0] > v[..., 1]):
+            raise ValueError(f"Uncertainty.{name} must be a finite (low, high) pair with low <= high, got {v}")
+        if name.endswith("_scale") and np.any(v <= 0):
+            raise ValueError(f"Uncertainty.{name} must be > 0, got {v}")
+    e = np.asarray(u.emissivity)
+    if np.any((e < 0) | (e > 1)):
+        raise ValueError(f"Uncertainty.emissivity must be within [0, 1], got {e}")
+
+
 def sample(key, scenario: Scenario) -> dict:
     """One draw of every range: a dict of scalars with the field names."""
     names = list(Scenario.__dataclass_fields__)

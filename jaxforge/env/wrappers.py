@@ -7,6 +7,10 @@ Brax style): each is read, tested and reused on its own.
 * :class:`Shield` - the safety shield (paper 3.5): a controlled zone with an element within
   ``params.shield_margin`` of the limit gets no power.  One implementation (:func:`hot_zones`), used by
   training, the evaluation and the edge controller.
+* :class:`SafetyFilter` - the predictive safety filter: before an action is applied the twin predicts the
+  coming control period at the hottest corner of ``params.safety_uncertainty``; a controlled zone whose
+  elements would pass ``max_temperature - params.safety_margin`` gets the largest fraction of its power that
+  keeps them below (:func:`safe_zone_power`, the pure function the edge controller calls too).
 * :class:`TimeLimit` - truncation at ``params.max_steps`` (a truncation, not a termination: the trainer
   bootstraps it).
 * :class:`EpisodeMetrics` - the episode's return and length, and at its end the env's per-episode
@@ -26,6 +30,9 @@ import jax
 import jax.numpy as jnp
 
 from jaxforge.env import scenarios as scn
+from jaxforge.env.heating import EnvState
+from jaxforge.physics import enthalpy
+from jaxforge.twin import NORMAL, WARM_HOLD
 
 
 class Wrapper:
@@ -124,6 +131,191 @@ class Shield(Wrapper):
         return obs, state, reward, term, trunc, dict(info, shield_active=cut, power_fault=self.action_fault(action))
 
 
+# --------------------------------------------------------------------------------- safety filter
+def worst_case_line(lp, nominal, uncertainty: scn.Uncertainty):
+    """``lp`` (this episode's line: its movement, hold and layout) with the physics at the hottest corner of
+    ``uncertainty`` around ``nominal``: the thinnest bar (least mass per watt), the lowest specific heat,
+    the highest coil efficiency, the lowest emissivity and the warmest air.  While a coil heats an element
+    each of these makes it hotter, so the twin's prediction with them bounds the true temperatures from above
+    whenever the true physics lies inside the ranges."""
+    u = uncertainty
+    return lp.replace(
+        diameter=nominal.diameter * u.diameter_scale[..., 0],
+        cp_scale=nominal.cp_scale * u.cp_scale[..., 0],
+        efficiency_above_curie=nominal.efficiency_above_curie * u.efficiency_scale[..., 1],
+        emissivity=u.emissivity[..., 0],
+        ambient_temperature=u.ambient_temperature[..., 1],
+    )
+
+
+def predicted_peaks(line, lp, line_state, temperature, zone_power):
+    """Each element's highest temperature (C) over the coming control period, predicted by the twin ``line``
+    with the parameters ``lp`` from the temperatures ``temperature`` ((n_bars, n_segments), C: the measured or
+    estimated ones) at the zone powers ``zone_power`` (W); and the bars' tails at its end (m).  Only
+    ``line_state``'s positions, modes and clocks are used: the heat content is ``temperature`` under ``lp``."""
+    start = line_state.replace(enthalpy=enthalpy(temperature, lp.cp_scale), max_temperature=temperature)
+    end, _ = line.step(lp, start, zone_power)
+    return end.max_temperature, end.tail
+
+
+def zone_reach(line, lp, tail_start, tail_end, sheared, zone_lo, zone_hi):
+    """(n_controlled, n_bars, n_segments) True where a live element can be under a controlled zone's coils
+    ``[zone_lo, zone_hi]`` (m) during the period: its extent over the movement from ``tail_start`` to
+    ``tail_end``, padded by the largest travel of one period (a warm-hold stroke may turn inside it)."""
+    dx = line.segment_length(lp)
+    pad = jnp.maximum(lp.line_speed, lp.hold_speed) * lp.control_period
+    c0, c1 = line.segment_centres(lp, tail_start), line.segment_centres(lp, tail_end)
+    near = jnp.minimum(c0, c1) - 0.5 * dx - pad
+    far = jnp.maximum(c0, c1) + 0.5 * dx + pad
+    lo, hi = zone_lo[:, None, None], zone_hi[:, None, None]
+    return (far[None] >= lo) & (near[None] <= hi) & ~sheared[None]
+
+
+def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, controlled: tuple, zone_lo, zone_hi,
+                    limit, iterations: int = 1, aim: float = 0.1):
+    """The predictive safety filter as a pure function (jit- and vmap-able).
+
+    ``zone_power`` (n_zones,) W is what is about to be applied; ``controlled`` (static) the indices of the
+    zones that may be reduced, ``zone_lo``/``zone_hi`` (n_controlled,) m their coil spans.  The twin ``line``
+    with ``lp_worst`` (:func:`worst_case_line`) predicts the coming period from ``temperature``; an element
+    under a controlled zone whose predicted peak passes ``limit`` (C) flags the zone, and each flagged zone's
+    power is scaled by the largest factor found that keeps its elements at or below ``limit``.
+
+    Why one period and 0 W as the fallback: less power never heats an element, and with its zone at 0 W an
+    element only cools (no heat source; conduction cannot raise a maximum).  So an action is safe if its
+    period is predicted safe, because the filter can then hold every later period safe with 0 W: looking
+    further ahead under the fallback finds nothing new in the controlled zones, and an action whose period is
+    unsafe has no safe continuation.  The search: two predictions (the request, and 0 W in the flagged
+    zones) bracket every element's peak; ``iterations`` steps each try, per zone, the lowest crossing of
+    ``limit - aim`` among its elements on the lines through their bracketing peaks, and narrow the bracket.  A zone still too hot at the last step, or already too hot at 0 W, gets 0 W (the old shield's
+    cut): the result holds every element the prediction sees at or below ``limit`` whatever the search did.
+
+    Returns ``(zone_power_safe, scale, flagged)``: the powers to apply (W), each controlled zone's factor
+    on its request (1 where untouched) and the zones the filter reduced.  Costs ``2 + iterations`` predicted
+    periods (one twin step each).
+    """
+    idx = jnp.asarray(controlled)
+    requested = zone_power[idx]
+
+    def predict(scale):
+        """Each element's predicted peak (C), and where each controlled zone can reach during the period."""
+        peak, tail_end = predicted_peaks(line, lp_worst, line_state, temperature,
+                                         zone_power.at[idx].set(requested * scale))
+        reach = zone_reach(line, lp_worst, line_state.tail, tail_end, line_state.sheared, zone_lo, zone_hi)
+        return peak, reach
+
+    def excess(peak, reach):
+        """(n_controlled,) K: the hottest predicted element under each controlled zone, above ``limit``."""
+        return jnp.max(jnp.where(reach, peak[None] - limit, -jnp.inf), axis=(1, 2))
+
+    def per_zone(x):
+        return x[:, None, None]
+
+    ones = jnp.ones_like(requested)
+    peak_hi, reach_hi = predict(ones)
+    flagged = excess(peak_hi, reach_hi) > 0
+    off = jnp.where(flagged, 0.0, 1.0)
+    peak_lo, reach_lo = predict(off)
+    searchable = flagged & (excess(peak_lo, reach_lo) <= 0) & (requested > 0)
+    reach = reach_hi | reach_lo
+    lo, hi = jnp.zeros_like(requested), ones
+    scale = off
+    target = limit - aim
+    for k in range(iterations):
+        # Each element's crossing of ``target`` on the line through its peaks at its zone's lo and hi (the
+        # heat an element takes in over one period is nearly linear in its zone's power), and each zone's
+        # trial the lowest crossing among its elements.  Per element, not on the zone's hottest element: which
+        # element is hottest changes with the power (a cooling one at 0 W, a heated one at full power).
+        rise = peak_hi - peak_lo
+        frac = jnp.where(peak_hi > target, jnp.clip((target - peak_lo) / jnp.maximum(rise, 1e-6), 0.0, 1.0), 1.0)
+        cross = per_zone(lo) + per_zone(hi - lo) * frac[None]
+        s_try = jnp.min(jnp.where(reach, cross, per_zone(hi)), axis=(1, 2))
+        trial = jnp.where(searchable, s_try, off)
+        peak_t, reach_t = predict(trial)
+        ok = excess(peak_t, reach_t) <= 0
+        if k == iterations - 1:
+            scale = jnp.where(searchable & ok, trial, off)
+        else:
+            good = jnp.any(reach_t & per_zone(searchable & ok), axis=0)
+            bad = jnp.any(reach_t & per_zone(searchable & ~ok), axis=0)
+            peak_lo = jnp.where(good & ~bad, peak_t, peak_lo)
+            peak_hi = jnp.where(bad, peak_t, peak_hi)
+            lo = jnp.where(searchable & ok, trial, lo)
+            hi = jnp.where(searchable & ~ok, trial, hi)
+    # Unflagged zones keep their request exactly (no rounding through the scale).
+    safe = jnp.where(flagged, requested * scale, requested)
+    return zone_power.at[idx].set(safe), scale, flagged
+
+
+def _filter_zone_powers(env, params, state, controlled_power, uncertainty):
+    """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
+    requested powers (W): ``(safe controlled powers W, flagged)``."""
+    lp, ls = state.params, state.line
+    u = params.safety_uncertainty if uncertainty is None else uncertainty
+    lp_worst = worst_case_line(lp, params.line, u)
+    drift = jnp.asarray(env.config.plant.power_drift)
+    worst_drift = jnp.where(drift, u.upstream_power_scale[..., 1], 1.0).astype(jnp.float32)
+    zone_power = env.zone_powers(state.replace(upstream_scale=worst_drift), params, controlled_power)
+    lo, hi = controlled_zone_bounds(env, params.line)
+    limit = env.spec.max_temperature - params.safety_margin
+    safe_power, _, flagged = safe_zone_power(
+        env.line, lp_worst, ls, env.line.temperature(lp, ls), zone_power, env.config.controlled, lo, hi, limit,
+        env.config.safety_iterations)
+    return env.controlled_power(safe_power), flagged
+
+
+def safe_action(env, state, action, params, uncertainty=None):
+    """The env's filter on one action: ``(action_safe, flagged, power_cut_w)``.  The prediction starts from
+    the twin's own temperatures (the truth in simulation) at the hottest corner of ``uncertainty`` (default
+    ``params.safety_uncertainty``) around the nominal line ``params.line``, the fixed zones at their powers
+    with the largest converter drift of the ranges.  Unflagged zones keep the action as asked (clipped)."""
+    requested, _ = env.action_to_power(action, params)
+    safe_ctrl, flagged = _filter_zone_powers(env, params, state, requested, uncertainty)
+    a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
+    action_safe = jnp.where(flagged, env.power_to_action(safe_ctrl, params), a)
+    return action_safe, flagged, requested - safe_ctrl
+
+
+def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_hold, hold_time, uncertainty=None):
+    """The filter on what a real line gives the edge controller (pure, jit-able): the controlled zones'
+    powers ``power`` (W) about to be written, the segment temperatures ``temperature`` (C; the estimator's
+    mean, or mean + k std for a margin on the estimate) and whether each segment is on the line
+    (``present``), the bar's tail (m), the time since it entered (s), the warm-hold flag and the time into the
+    hold (s).  ``uncertainty``: the calibration's or the estimator's physics ranges
+    (:class:`~jaxforge.env.scenarios.Uncertainty`; default ``params.safety_uncertainty``, the training
+    scenario's).  The period is predicted with the line's own movement: line speed, or the warm-hold pattern
+    from ``hold_time`` (no automatic hold: the line reports it).  Returns ``(safe powers W, flagged zones)``."""
+    lp = params.line.replace(hold_start=jnp.asarray(jnp.inf, params.line.hold_start.dtype))
+    temperature = jnp.asarray(temperature, jnp.float32)
+    ls = env.line.initial_state(lp, temperature_c=temperature[None])
+    in_hold = jnp.asarray(in_hold, bool)
+    ls = ls.replace(tail=jnp.reshape(jnp.asarray(tail, ls.tail.dtype), ls.tail.shape),
+                    sheared=~jnp.asarray(present, bool)[None], time=jnp.asarray(time_s, ls.time.dtype),
+                    mode=jnp.where(in_hold, WARM_HOLD, NORMAL).astype(ls.mode.dtype),
+                    mode_time=jnp.where(in_hold, hold_time, 0.0).astype(ls.mode_time.dtype), hold_done=in_hold)
+    state = EnvState(line=ls, params=lp, upstream_scale=jnp.ones(len(env.config.fixed), jnp.float32),
+                     step=jnp.asarray(0, jnp.int32), extras={})
+    return _filter_zone_powers(env, params, state, jnp.asarray(power, jnp.float32), uncertainty)
+
+
+class SafetyFilter(Wrapper):
+    """The predictive safety filter (``EnvConfig.safety_filter``, :func:`safe_zone_power`) in front of the
+    env: reports ``info["filter_active"]`` (per controlled zone: the filter reduced it this period) and
+    ``info["filter_power_cut"]`` (W taken off each zone's request); ``info["power_fault"]`` still judges the
+    action asked for."""
+
+    def step(self, key, state, action, params):
+        n = self.num_actions
+        if self.config.safety_filter == "off":
+            obs, state, reward, term, trunc, info = self.env.step(key, state, action, params)
+            return obs, state, reward, term, trunc, dict(info, filter_active=jnp.zeros(n, bool),
+                                                         filter_power_cut=jnp.zeros(n, jnp.float32))
+        safe, flagged, cut = safe_action(self, state, action, params)
+        obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
+        return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
+                                                     power_fault=self.action_fault(action))
+
+
 # ------------------------------------------------------------------------------------- time limit
 class TimeLimit(Wrapper):
     """Truncates an episode after ``params.max_steps`` control periods; ``info["done"]`` is its end."""
@@ -191,9 +383,9 @@ class AutoReset(Wrapper):
 
 
 def wrap(core, randomise: bool = True, auto_reset: bool = True):
-    """The standard stack around an MDP core: domain randomisation, shield, time limit, episode metrics,
-    and (``auto_reset``) the automatic reset.  Training uses it whole; an evaluation may call
+    """The standard stack around an MDP core: domain randomisation, safety filter, shield, time limit,
+    episode metrics, and (``auto_reset``) the automatic reset.  Training uses it whole; an evaluation may call
     ``step_env`` for episodes without the reset."""
     env = DomainRandomization(core) if randomise else core
-    env = EpisodeMetrics(TimeLimit(Shield(env)))
+    env = EpisodeMetrics(TimeLimit(Shield(SafetyFilter(env))))
     return AutoReset(env) if auto_reset else env

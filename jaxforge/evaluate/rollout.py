@@ -62,6 +62,10 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
             record = dict(record, **{k_: jnp.where(first, v, record[k_]) for k_, v in new.items()})
             record["shield_steps"] = record["shield_steps"] + live * jnp.sum(info["shield_active"])
             record["power_faults"] = record["power_faults"] + live * jnp.sum(info["power_fault"])
+            if "filter_active" in info:  # the safety filter: zone-periods it reduced, and the energy it took off
+                record["filter_steps"] = record["filter_steps"] + live * jnp.sum(info["filter_active"])
+                record["filter_kwh"] = record["filter_kwh"] + live * jnp.sum(info["filter_power_cut"]) * \
+                    state.params.control_period / 3.6e6
             if estimated:  # the estimator's error against the truth (K^2 summed, and counted)
                 for name in ("exit", "upstream"):
                     e = info[f"estimate_error_{name}"]
@@ -83,7 +87,8 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
         record = dict(exit_temperature=jnp.full(n_seg, jnp.nan), episode_return=jnp.asarray(0.0),
                       peak_temperature=jnp.asarray(0.0), truncated=jnp.asarray(False),
                       kwh_per_tonne=jnp.asarray(0.0), length=jnp.asarray(0, jnp.int32),
-                      shield_steps=jnp.asarray(0, jnp.int32), power_faults=jnp.asarray(0, jnp.int32))
+                      shield_steps=jnp.asarray(0, jnp.int32), power_faults=jnp.asarray(0, jnp.int32),
+                      filter_steps=jnp.asarray(0, jnp.int32), filter_kwh=jnp.asarray(0.0))
         if estimated:
             record.update(estimate_sq_exit=jnp.asarray(0.0), estimate_n_exit=jnp.asarray(0, jnp.int32),
                           estimate_sq_upstream=jnp.asarray(0.0), estimate_n_upstream=jnp.asarray(0, jnp.int32),
@@ -154,8 +159,20 @@ def metrics(record: dict, spec=SPEC) -> dict:
         "mean_return": float(np.mean(record["episode_return"])),
         "episodes_truncated": int(np.sum(record["truncated"])),
         "shield_steps": int(np.sum(record["shield_steps"])),
+        **filter_metrics(record),
         **estimate_metrics(record),
     }
+
+
+def filter_metrics(record: dict) -> dict:
+    """How often and by how much the safety filter intervened: the episodes it touched, the zone-periods it
+    reduced (in all, and per episode) and the energy it took off the requests (kWh per episode)."""
+    if "filter_steps" not in record:
+        return {}
+    steps = np.asarray(record["filter_steps"])
+    return {"filter_episodes": int(np.sum(steps > 0)), "filter_steps": int(np.sum(steps)),
+            "filter_steps_per_episode": float(np.mean(steps)),
+            "filter_kwh_per_episode": float(np.mean(record["filter_kwh"]))}
 
 
 def estimate_metrics(record: dict) -> dict:

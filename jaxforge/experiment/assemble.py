@@ -102,7 +102,8 @@ def env_config(exp: Experiment, observation: str | None = None, plant: LineDescr
                                                    plant.bar_length, plant.control_period, plant.line_speed))
     observation = observation or exp.env.observation
     cfg = EnvConfig(line=line_config(physics or plant, **static), mode=exp.env.mode, observation=observation,
-                    shield=exp.env.shield, plant=plant,
+                    shield=exp.env.shield, safety_filter=exp.env.safety_filter,
+                    safety_iterations=exp.env.safety_iterations, plant=plant,
                     sensors=sensors_for(observation, sensors or exp.env.sensors))
     return cfg, line_overrides, overrides
 
@@ -131,7 +132,7 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
         overrides["model_line"] = lp
         lp = line_params(test_plant, cfg.line, **line_overrides)
     e = exp.env
-    overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit)
+    overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit, safety_margin=e.safety_margin)
     if exp.run.preset == "paper":
         overrides["zone_weights"] = (1.0,) * cfg.plant.n_zones
     if pyrometer_faults:

@@ -17,7 +17,7 @@ from pathlib import Path
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
-from jaxforge.env.heating import MODES, OBSERVATIONS, SENSORS, SHIELDS
+from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SENSORS, SHIELDS
 from jaxforge.evaluate.suite import EvalConfig
 from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
 
@@ -108,6 +108,12 @@ class EnvSection:
                               "'estimated')", choices=("auto",) + SENSORS)
     scenario: str = _f("train", "scenario distribution of the training episodes", choices=tuple(SCENARIOS))
     shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
+    safety_filter: str = _f("on", "predictive safety filter: before each action the twin predicts the period at the "
+                                  "hottest corner of the scenario's physics ranges and scales down a zone that "
+                                  "would pass the limit minus --safety-margin (docs/training.md)",
+                            choices=SAFETY_FILTERS)
+    safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
+    safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
     hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
                                        "jaxforge/data/warm_hold_pattern.json), 'paper' (the line file's pattern: the "
                                        "paper's 540 s), or a JSON file written by `python -m jaxforge.search`")
@@ -118,13 +124,20 @@ class EnvSection:
 
     def validate(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("scenario", tuple(SCENARIOS)),
-                              ("shield", SHIELDS), ("sensors", ("auto",) + SENSORS)):
+                              ("shield", SHIELDS), ("sensors", ("auto",) + SENSORS),
+                              ("safety_filter", SAFETY_FILTERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("w_even", "w_heat", "w_move", "w_exit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        m = self.safety_margin
+        if not (isinstance(m, (int, float)) and not isinstance(m, bool) and 0 <= m <= 200):
+            raise ValueError(f"safety_margin must be in [0, 200] K, got {m!r}")
+        k = self.safety_iterations
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 8:
+            raise ValueError(f"safety_iterations must be an integer in [1, 8], got {k!r}")
         if self.hold_pattern not in ("searched", "paper", "") and not Path(self.hold_pattern).is_file():
             raise ValueError(f"hold_pattern must be 'searched', 'paper' or an existing JSON file, "
                              f"got {self.hold_pattern!r}")

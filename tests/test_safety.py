@@ -1,0 +1,159 @@
+"""The predictive safety filter (jaxforge.env.wrappers: SafetyFilter, safe_zone_power, safe_setpoints)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge.env import EnvConfig, HeatingEnv, Scenario, wrap
+from jaxforge.env.scenarios import SCENARIOS, Uncertainty
+from jaxforge.env.wrappers import (controlled_zone_bounds, predicted_peaks, safe_action, safe_setpoints,
+                                   safe_zone_power, worst_case_line)
+from jaxforge.twin import LineConfig
+
+SEGMENTS = 20
+
+
+def make(safety_filter="on", **kw):
+    return wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=SEGMENTS), safety_filter=safety_filter, **kw)))
+
+
+_RUNS = {}
+
+
+def episodes(env, params, action, n_envs, seed=0):
+    """Whole episodes at a constant action (no auto-reset): the per-step info, axes (step, env).  Compiled once
+    per env and size (params and action are arguments)."""
+    n_steps = int(params.max_steps)
+    key = (id(env), n_envs, n_steps)
+    if key not in _RUNS:
+        def run(keys, params, action, k_run):
+            _, state = jax.vmap(env.reset, (0, None))(keys, params)
+
+            def body(s, k):
+                _, s, _, _, _, info = jax.vmap(env.step_env, (0, 0, None, None))(jax.random.split(k, n_envs), s,
+                                                                                 action, params)
+                return s, {k_: info[k_] for k_ in ("peak_temperature", "zone_power", "filter_active",
+                                                   "filter_power_cut", "power_fault", "pieces")}
+            return jax.lax.scan(body, state, jax.random.split(k_run, n_steps))[1]
+        _RUNS[key] = jax.jit(run)
+    out = _RUNS[key](jax.random.split(jax.random.PRNGKey(seed), n_envs), params, jnp.asarray(action, jnp.float32),
+                     jax.random.PRNGKey(seed + 1))
+    return jax.tree.map(np.asarray, out)
+
+
+# Plants at the hottest corner of the ranges the filter is told, with the stock at its warmest, and one at the
+# opposite corner: the truth anywhere inside what the filter was given.
+CORNER = ("diameter_scale", "cp_scale", "efficiency_scale", "emissivity", "ambient_temperature",
+          "upstream_power_scale", "bar_temperature")
+HOTTEST = (0, 0, 1, 0, 1, 1, 1)  # which end of each range heats the bar most
+
+
+def corner(scenario, hot=True):
+    return {k: float(getattr(SCENARIOS[scenario], k)[end if hot else 1 - end]) for k, end in zip(CORNER, HOTTEST)}
+
+
+def test_the_filter_holds_every_element_below_the_limit_under_all_zones_at_maximum():
+    env, off = make(), make("off")
+    full = jnp.ones(env.num_actions)
+    for scenario, hot in (("train", True), ("held-out", True), ("held-out", False)):
+        told = Uncertainty.from_scenario(SCENARIOS[scenario])
+        params = env.default_params(Scenario.fixed(**corner(scenario, hot)), safety_uncertainty=told)
+        limit = env.spec.max_temperature - float(params.safety_margin)
+        info = episodes(env, params, full, 2)
+        # What no action can prevent: the fixed zones alone (the controlled ones at 0 W, no filter).
+        unavoidable = episodes(off, params, -full, 2)["peak_temperature"].max()
+        peak = info["peak_temperature"].max()
+        assert peak <= max(limit, unavoidable) + 1e-3, (scenario, hot, peak, unavoidable)
+        if scenario == "train":  # the training corner is controllable: the limit holds outright
+            assert unavoidable < limit and peak <= limit + 1e-3
+        if hot:  # without the filter the same episode overheats; with it the zones are cut
+            assert episodes(off, params, full, 2)["peak_temperature"].max() > 1100.0
+            assert info["filter_active"].any() and (info["filter_power_cut"] >= 0).all()
+        assert not info["power_fault"].any()  # a filtered action is not the controller's fault
+        assert info["pieces"][-1].min() == SEGMENTS  # the bar still leaves the line
+    # Random plants drawn from the held-out ranges, the filter told the held-out ranges.
+    params = env.default_params("held-out")
+    info = episodes(env, params, full, 16, seed=5)
+    unavoidable = episodes(off, params, -full, 16, seed=5)["peak_temperature"].max(axis=0)
+    limit = env.spec.max_temperature - float(params.safety_margin)
+    assert np.all(info["peak_temperature"].max(axis=0) <= np.maximum(limit, unavoidable) + 1e-3)
+
+
+def test_the_filter_leaves_safe_actions_unchanged_bit_for_bit():
+    env, off = make(), make("off")
+    params = env.default_params("train")
+    recipe = env.power_to_action(env.controlled_power(jnp.asarray(env.config.plant.recipe_power)), params)
+    on_info, off_info = episodes(env, params, recipe, 4), episodes(off, params, recipe, 4)
+    assert not on_info["filter_active"].any() and not on_info["filter_power_cut"].any()
+    np.testing.assert_array_equal(on_info["zone_power"], off_info["zone_power"])
+    np.testing.assert_array_equal(on_info["peak_temperature"], off_info["peak_temperature"])
+
+
+def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
+    env = make()
+    params = env.default_params("nominal")
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(1), s, a, params))
+    full = jnp.ones(env.num_actions)
+    for _ in range(int(params.max_steps)):  # to the first period the filter reduces a zone at full power
+        if np.any(step(state, full)[-1]["filter_active"]):
+            break
+        state = step(state, full)[1]
+    lp, ls = state.params, state.line
+    lp_worst = worst_case_line(lp, params.line, params.safety_uncertainty)
+    lo, hi = controlled_zone_bounds(env, params.line)
+    limit = env.spec.max_temperature - float(params.safety_margin)
+    temperature = env.line.temperature(lp, ls)
+    request = env.zone_powers(state, params, env.controlled_power(params.line.zone_max_power))
+    ctrl = env.config.controlled
+    for iterations in (1, 3):
+        power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, request, ctrl, lo, hi, limit,
+                                                iterations)
+        power, scale, flagged = np.asarray(power), np.asarray(scale), np.asarray(flagged)
+        assert flagged.any() and np.all((scale >= 0) & (scale <= 1)) and np.all(scale[~flagged] == 1.0)
+        asked = np.asarray(request)
+        assert np.all(power <= asked) and np.all(power[list(ctrl)][flagged] < asked[list(ctrl)][flagged])
+        peak, _ = predicted_peaks(env.line, lp_worst, ls, temperature, jnp.asarray(power))
+        assert float(jnp.max(jnp.where(ls.sheared, -jnp.inf, peak))) <= limit + 1e-3
+        # Close to the largest safe fraction, found here by a dense scan of the reduced zone's power.
+        z = int(np.flatnonzero(flagged)[0])
+
+        def hottest(f):
+            p = jnp.asarray(power).at[ctrl[z]].set(f * request[ctrl[z]])
+            peak, _ = predicted_peaks(env.line, lp_worst, ls, temperature, p)
+            return jnp.max(jnp.where(ls.sheared, -jnp.inf, peak))
+
+        grid = np.linspace(0.0, 1.0, 101)
+        ok = np.asarray(jax.vmap(hottest)(jnp.asarray(grid))) <= limit
+        best = grid[ok].max()
+        assert scale[z] <= best + 0.01
+        assert scale[z] >= best - (0.12 if iterations == 1 else 0.03), (iterations, scale[z], best)
+    # What the edge controller calls, on the same bar as measured values, gives the env's filtered powers.
+    action_safe, flagged_env, _ = safe_action(env, state, full, params)
+    power_env, _ = env.action_to_power(action_safe, params)
+    power_edge, flagged_edge = safe_setpoints(env, params, env.controlled_power(params.line.zone_max_power),
+                                              temperature[0], ~ls.sheared[0], ls.tail[0], ls.time, False, 0.0)
+    np.testing.assert_array_equal(np.asarray(flagged_edge), np.asarray(flagged_env))
+    np.testing.assert_allclose(np.asarray(power_edge), np.asarray(power_env), rtol=1e-3, atol=50.0)
+    # A safe request comes back exactly.
+    safe = env.zone_powers(state, params, jnp.zeros(env.num_actions))
+    power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, safe, ctrl, lo, hi, limit)
+    assert not np.asarray(flagged).any()
+    np.testing.assert_array_equal(np.asarray(power), np.asarray(safe))
+
+
+def test_bad_filter_settings_are_rejected_with_the_field_named():
+    with pytest.raises(ValueError, match="safety_filter"):
+        EnvConfig(safety_filter="maybe")
+    with pytest.raises(ValueError, match="safety_iterations"):
+        EnvConfig(safety_iterations=0)
+    with pytest.raises(ValueError, match="Uncertainty.efficiency_scale"):
+        Uncertainty.ranges(efficiency_scale=(1.1, 0.9))
+    with pytest.raises(ValueError, match="safety_margin"):
+        make().default_params(safety_margin=-1.0)
+    from jaxforge.experiment import Experiment
+    with pytest.raises(ValueError, match="safety_margin"):
+        Experiment().replace(env=dict(safety_margin=500.0)).validate()
+    with pytest.raises(ValueError, match="safety_filter"):
+        Experiment().replace(env=dict(safety_filter="sometimes")).validate()
