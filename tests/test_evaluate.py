@@ -150,7 +150,7 @@ def test_readme_table_is_generated_from_eval_json(tmp_path):
     assert table.main([str(run / "eval.json"), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")
-    assert "| normal-0 | train | pid | 10 | 50.00 % | 100.00 % | 0 | 1 | 2.00 K | 9.0 K | 450.0 |" in text
+    assert "| normal-0 | train | pid | - | 10 | 50.00 % | 100.00 % | 0 | 1 | 2.00 K | 9.0 K | 450.0 |" in text
     assert "python train.py --num-envs 2048 --name normal-0" in text
     (tmp_path / "plain.md").write_text("no markers")
     assert table.main([str(run / "eval.json"), "--readme", str(tmp_path / "plain.md")]) == 2

@@ -18,6 +18,7 @@ LAYERS = {
     "jaxforge.devices": 4,
     "jaxforge.agents": 4,
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
+    "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM
     "jaxforge.experiment": 6,
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,

@@ -23,6 +23,7 @@ import numpy as np
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
+from jaxforge.evaluate.seeds import seed_summary
 from jaxforge.twin.spec import SPEC
 
 TABLE_METRICS = (("fraction_desired", "desired %", 100.0, "{:7.2f}"), ("fraction_required", "required %", 100.0,
@@ -72,6 +73,15 @@ def _table(controllers: dict, title: str) -> str:
             cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
         lines.append(f"{name:{width}s}" + "".join(cells))
     return "\n".join(lines)
+
+
+def _seed_line(kind: str, summary: dict) -> str:
+    """One policy kind over its seeds: mean [95 % CI] and IQM of the desired fraction and overheated episodes."""
+    d, o = summary["fraction_desired"], summary["episodes_overheated"]
+    return (f"{kind} over {summary['num_seeds']} seeds: desired {100 * d['mean']:.2f} % "
+            f"[{100 * d['ci_low']:.2f}, {100 * d['ci_high']:.2f}] (IQM {100 * d['iqm']:.2f}), overheated episodes "
+            f"{o['mean']:.1f} [{o['ci_low']:.1f}, {o['ci_high']:.1f}] per seed (each seed: "
+            f"{', '.join(str(int(v)) for v in o['seeds'])})")
 
 
 #: Scenarios on a plant that is not the controller's twin, with faulty pyrometers: a full-state policy is
@@ -140,7 +150,7 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
                          f"{per[name]['estimate_rms_upstream']:.2f} K at the end of the fixed zones, "
                          f"{per[name]['pyrometers_rejected']} readings rejected")
             log(f"{scenario}: {name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s){extra}")
-        entry = {"controllers": per}
+        entry = {"controllers": per, "seeds": seed_summary(per)}
         if cfg.optimum_episodes:
             n = cfg.optimum_episodes
             t0 = time.time()
@@ -163,6 +173,9 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         spec = env.spec
         log(_table(per, f"\n{scenario} scenario, {cfg.episodes} episodes"
                         + (f" (optimum: first {cfg.optimum_episodes})" if cfg.optimum_episodes else "")))
+        for kind, summary in entry["seeds"].items():
+            if summary["num_seeds"] > 1:
+                log(_seed_line(kind, summary))
     result["controllers"] = result["scenarios"][primary]["controllers"]
     result["wall_seconds"] = time.time() - t_start
 

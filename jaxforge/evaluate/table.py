@@ -1,6 +1,11 @@
 """``python -m jaxforge.evaluate.table EVAL_JSON... [--readme README.md]``: the results table from
 eval.json files, as markdown, written between the ``<!-- results:begin -->`` and ``<!-- results:end -->``
 markers of the README (or printed).  The README's numbers are never typed by hand.
+
+A trained policy has one row per kind (stochastic, deterministic, ...) over all the run's training seeds:
+the mean over seeds with its 95 % bootstrap interval in brackets and the number of seeds
+(:mod:`jaxforge.evaluate.seeds`), never one row per seed; the recipe, PID and optimum, which have no
+training seed, one row each.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+from jaxforge.evaluate.seeds import seed_groups, seed_summary
 from jaxforge.evaluate.suite import EvalConfig
 from jaxforge.experiment import Experiment, load_config
 from jaxforge.experiment.cli import flag_name
@@ -25,15 +31,47 @@ COLUMNS = (("fraction_desired", "1060-1080 C", lambda v: f"{100 * v:.2f} %"),
            ("kwh_per_tonne", "kWh/t", lambda v: f"{v:.1f}"))
 
 
+#: How a mean over seeds and its interval print (the counts become averages per seed).
+SEED_FORMATS = {"fraction_desired": lambda v: f"{100 * v:.2f}", "fraction_required": lambda v: f"{100 * v:.2f}",
+                "pieces_scrapped": lambda v: f"{v:.1f}", "episodes_overheated": lambda v: f"{v:.1f}",
+                "mean_abs_error": lambda v: f"{v:.2f}", "worst_abs_error": lambda v: f"{v:.1f}",
+                "kwh_per_tonne": lambda v: f"{v:.1f}"}
+UNITS = {"fraction_desired": " %", "fraction_required": " %", "mean_abs_error": " K", "worst_abs_error": " K"}
+
+
+def seed_cell(key: str, summary: dict) -> str:
+    """``mean [low, high] unit``: the mean over seeds and its 95 % bootstrap interval (one seed: its value as the
+    single-controller rows print it)."""
+    f = SEED_FORMATS[key]
+    if summary["n"] == 1:
+        v = summary["mean"]
+        fmt = next(fmt for k, _, fmt in COLUMNS if k == key)
+        return fmt(int(round(v)) if key in ("pieces_scrapped", "episodes_overheated") else v)
+    return f"{f(summary['mean'])} [{f(summary['ci_low'])}, {f(summary['ci_high'])}]" + UNITS.get(key, "")
+
+
 def table(evals: list[tuple[str, dict]]) -> str:
-    """Markdown table: one row per (run, scenario, controller)."""
-    head = "| Run | Scenario | Controller | Episodes | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
-    lines = [head, "|" + " --- |" * (4 + len(COLUMNS))]
+    """Markdown table: one row per (run, scenario, controller), a trained policy's over all its seeds."""
+    head = "| Run | Scenario | Controller | Seeds | Episodes | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
+    lines = [head, "|" + " --- |" * (5 + len(COLUMNS))]
     for label, ev in evals:
         for scenario, entry in ev["scenarios"].items():
-            for name, m in entry["controllers"].items():
+            controllers = entry["controllers"]
+            groups = seed_groups(controllers)
+            summaries = entry.get("seeds") or seed_summary(controllers)  # an eval.json from before the summary
+            in_group = {n: kind for kind, members in groups.items() for _, n in members}
+            for name, m in controllers.items():
+                if name in in_group:
+                    kind = in_group[name]
+                    if groups[kind][0][1] != name:
+                        continue  # the kind's row is written once, where its first seed stands
+                    sm = summaries[kind]
+                    cells = [seed_cell(key, sm[key]) for key, _, _ in COLUMNS]
+                    lines.append(f"| {label} | {scenario} | {kind} | {sm['num_seeds']} | {m['episodes']} | "
+                                 + " | ".join(cells) + " |")
+                    continue
                 cells = [fmt(m[key]) for key, _, fmt in COLUMNS]
-                lines.append(f"| {label} | {scenario} | {name} | {m['episodes']} | " + " | ".join(cells) + " |")
+                lines.append(f"| {label} | {scenario} | {name} | - | {m['episodes']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -42,7 +80,10 @@ def block(paths: list[Path]) -> str:
     cmds = "\n".join(_train_command(Path(p).parent) + f"\npython -m jaxforge.evaluate {Path(p).parent}"
                      + _eval_flags(ev) for p, (_, ev) in zip(paths, evals))
     files = " ".join(str(p) for p in paths)
-    return (f"{BEGIN}\n{table(evals)}\n\nReproduce:\n\n```bash\n{cmds}\n"
+    note = ("A policy's row covers all its training seeds (Seeds): with more than one, each figure is the mean over "
+            "the seeds with the 95 % bootstrap interval of that mean in brackets, counts per seed "
+            "(docs/evaluation.md).")
+    return (f"{BEGIN}\n{table(evals)}\n\n{note}\n\nReproduce:\n\n```bash\n{cmds}\n"
             f"python -m jaxforge.evaluate.table {files} --readme README.md\n```\n{END}")
 
 
