@@ -273,7 +273,7 @@ def safe_action(env, state, action, params, uncertainty=None):
     safe_ctrl, flagged = _filter_zone_powers(env, params, state, requested, uncertainty)
     a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
     action_safe = jnp.where(flagged, env.power_to_action(safe_ctrl, params), a)
-    return action_safe, flagged, requested - safe_ctrl
+    return action_safe, flagged, jnp.where(flagged, requested - safe_ctrl, 0.0)
 
 
 def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_hold, hold_time, uncertainty=None):
