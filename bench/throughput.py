@@ -249,6 +249,22 @@ def write_results(results: dict, path: Path) -> None:
         lines += [f"| {r['observation']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in e["env"]]
         lines += ["", f"Training on the estimate (32 members, faulty pyrometers) runs the env at "
                   f"{e['env_estimated_vs_full']:.3f} x the speed of the full observation.", ""]
+    safety = path.with_name("safety_filter.json")
+    if safety.is_file():
+        f = json.loads(safety.read_text())
+        lines += [f"## The safety filter (`python bench/safety_filter.py`, one run, {f['machine']['cpu']}, "
+                  f"{f['machine']['date']})", "",
+                  "One call of `safe_zone_power` for one bar under the controlled zones at full power (the filter "
+                  "intervenes), jitted on the host as the edge controller runs it:", "",
+                  "| search iterations | predicted periods | zones reduced | call median (ms) | p95 (ms) |",
+                  "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {c['iterations']} | {2 + c['iterations']} | {c['zones_flagged']} | {c['call_ms_median']:.2f} | "
+                  f"{c['call_ms_p95']:.2f} |" for c in f["call"]]
+        lines += ["", "| PPO training, filter | envs | env steps/s |", "| --- | --- | --- |"]
+        lines += [f"| {r['safety_filter']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |"
+                  for r in f["training"]]
+        lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the training time (medians of 3 calls "
+                  "of 2 updates; the machine shared with other jobs: a noisy figure).", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
