@@ -19,6 +19,7 @@ LAYERS = {
     "jaxforge.agents": 4,
     "jaxforge.control": 4,  # controllers that optimise through the twin (MPC): beside the agents, used by evaluate and deploy
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
+    "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM
     "jaxforge.experiment": 6,
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,

@@ -25,6 +25,7 @@ from jaxforge.control import MpcConfig
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
+from jaxforge.evaluate.seeds import seed_summary
 from jaxforge.twin.spec import SPEC
 
 TABLE_METRICS = (("fraction_desired", "desired %", 100.0, "{:7.2f}"), ("fraction_required", "required %", 100.0,
@@ -107,6 +108,16 @@ def _table(controllers: dict, title: str) -> str:
 #: the default horizon).
 MPC_BATCH = 250
 
+
+def _seed_line(kind: str, summary: dict) -> str:
+    """One policy kind over its seeds: mean [95 % CI] and IQM of the desired fraction and overheated episodes."""
+    d, o = summary["fraction_desired"], summary["episodes_overheated"]
+    return (f"{kind} over {summary['num_seeds']} seeds: desired {100 * d['mean']:.2f} % "
+            f"[{100 * d['ci_low']:.2f}, {100 * d['ci_high']:.2f}] (IQM {100 * d['iqm']:.2f}), overheated episodes "
+            f"{o['mean']:.1f} [{o['ci_low']:.1f}, {o['ci_high']:.1f}] per seed (each seed: "
+            f"{', '.join(str(int(v)) for v in o['seeds'])})")
+
+
 #: Scenarios on a plant that is not the controller's twin, with faulty pyrometers: a full-state policy is
 #: also run on the estimator's output there (``<name>_on_estimate``).
 ESTIMATE_SCENARIOS = ("mismatch",)
@@ -184,7 +195,7 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
             per[name] = dict(metrics(records[name], env.spec), seconds=time.time() - t0)
             log(f"{scenario}: {name} on the first {n} episodes (horizon {mpc_cfg.horizon} periods, "
                 f"{mpc_cfg.iterations} Adam steps per period, {mpc_cfg.members} member(s), {time.time() - t0:.0f} s)")
-        entry = {"controllers": per}
+        entry = {"controllers": per, "seeds": seed_summary(per)}
         if cfg.optimum_episodes:
             n = cfg.optimum_episodes
             t0 = time.time()
@@ -207,6 +218,9 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         spec = env.spec
         log(_table(per, f"\n{scenario} scenario, {cfg.episodes} episodes"
                         + (f" (optimum: first {cfg.optimum_episodes})" if cfg.optimum_episodes else "")))
+        for kind, summary in entry["seeds"].items():
+            if summary["num_seeds"] > 1:
+                log(_seed_line(kind, summary))
     result["controllers"] = result["scenarios"][primary]["controllers"]
     result["wall_seconds"] = time.time() - t_start
 
