@@ -47,7 +47,7 @@ def tiny_run(tmp_path_factory):
 
 
 def make_plc(cfg, endpoint, speedup=250.0):
-    env, params = build_env(cfg, "nominal")
+    env, params = build_env(cfg, "nominal", safety_filter="off")
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0)
 
 
@@ -265,7 +265,7 @@ def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path):
 def make_plant(cfg, endpoint, speedup=50.0, **faults):
     """The twin PLC as a real line: no soft-sensor nodes, the mismatched test plant, faulty pyrometers."""
     faults = dict(dict(noise=3.0, zone_bias=5.0, dropout=0.01), **faults)
-    env, params = build_env(cfg, "nominal", observation="full", sensors="faulty", plant="mismatched",
+    env, params = build_env(cfg, "nominal", observation="full", sensors="faulty", plant="mismatched", safety_filter="off",
                             pyrometer_faults=faults)
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=1)
 
@@ -276,7 +276,7 @@ def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run):
     values = plc.values()
     assert "SegmentTemperature" not in values and "SegmentOnLine" not in values
     assert len(values["PyrometerTemperature"]) == 20 and len(values["ZonePower"]) == 5
-    env, params = build_env(cfg, "nominal")
+    env, params = build_env(cfg, "nominal", safety_filter="off")
     assert "SegmentTemperature" in TwinPLC(env, params, endpoint=free_endpoint(), soft_sensor=True).values()
 
 

@@ -53,7 +53,7 @@ def pki(tmp_path_factory):
 def plc(pki):
     apps, users = pki
     cfg = Experiment().replace(line=dict(segments=10), env=dict(scenario="nominal"))
-    env, params = build_env(cfg, "nominal")
+    env, params = build_env(cfg, "nominal", safety_filter="off")
     return TwinPLC(env, params, endpoint=free_endpoint(), speedup=50.0, seed=0,
                    security=ServerSecurity(pki=apps["plc"], users=users))
 

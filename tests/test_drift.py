@@ -284,7 +284,7 @@ def test_the_edge_controller_raises_alarm_drift_over_opcua(tiny_run, tmp_path, c
 
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    env, params = build_env(cfg, "nominal", observation="full", sensors="faulty", pyrometer_faults=dict(noise=3.0))
+    env, params = build_env(cfg, "nominal", observation="full", sensors="faulty", pyrometer_faults=dict(noise=3.0), safety_filter="off")
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=200.0, seed=0, drift=EfficiencyDrift(2, -0.25, 880.0, 20.0))
     log = tmp_path / "drift.csv"
     # A short test: the gain test armed after one bar of reference (the shipped settings: 2 skipped + 5) and, as

@@ -81,7 +81,7 @@ def test_the_plc_serves_one_setpoint_per_controlled_zone():
     from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT
     from jaxforge.deploy.plc import TwinPLC
 
-    env, params = build_env(experiment(Path("/tmp")))
+    env, params = build_env(experiment(Path("/tmp")), safety_filter="off")
     endpoint = _free_endpoint()
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=200.0)
     assert plc.setpoint_names == ("ZonePowerSetpoint3", "ZonePowerSetpoint4")

@@ -244,7 +244,7 @@ def _serve(args) -> int:
         raise ValueError(f"--pyrometer-bias must be in [0, 500] K, got {args.pyrometer_bias}")
     faulty = any(v != 0 for v in faults.values())
     env, params = build_env(exp.validate(), observation="full", sensors="faulty" if faulty else "ideal",
-                            plant=args.plant, pyrometer_faults=faults if faulty else None)
+                            plant=args.plant, pyrometer_faults=faults if faulty else None, safety_filter="off")
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
                   recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift,
                   security=security)

@@ -157,6 +157,9 @@ class TwinPLC:
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
             raise ValueError(f"watchdog_periods must be > 0, got {watchdog_periods}")
+        if getattr(env.config, "safety_filter", "off") != "off":
+            raise ValueError("TwinPLC plays the line, which applies the setpoints it is sent: build its env with "
+                             "build_env(..., safety_filter='off') (the safety filter belongs to the controller)")
         self.env, self.params = env, env_params
         self.soft_sensor = bool(soft_sensor)
         self.endpoint, self.speedup = endpoint, float(speedup)

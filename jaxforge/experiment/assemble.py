@@ -109,7 +109,8 @@ def env_config(exp: Experiment, observation: str | None = None, plant: LineDescr
 
 
 def build_env(exp: Experiment, scenario: str | None = None, observation: str | None = None,
-              sensors: str | None = None, plant=None, pyrometer_faults: dict | None = None):
+              sensors: str | None = None, plant=None, pyrometer_faults: dict | None = None,
+              safety_filter: str | None = None):
     """The wrapped environment and its parameters for an experiment (validated, nothing compiled).
 
     A scenario of :data:`TEST_PLANT_SCENARIOS` runs on the test plant (``exp.line.test_plant``) while the
@@ -117,8 +118,12 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
     replace the experiment's (a full policy evaluated on the estimate: ``observation="estimated"``).
     ``plant``: the physics underneath (a line file or description with the experiment line's layout), for any
     scenario; ``pyrometer_faults``: keyword arguments of ``jaxforge.twin.pyrometers.make_faults`` and
-    ``zone_bias``, over the scenario's (``jaxforge.env.scenarios.SENSOR_FAULTS``)."""
+    ``zone_bias``, over the scenario's (``jaxforge.env.scenarios.SENSOR_FAULTS``).  ``safety_filter``
+    replaces the experiment's ("off" for the env a twin PLC plays: a line applies what it is sent; the filter
+    belongs to the controller)."""
     scenario = scenario or exp.env.scenario
+    if safety_filter is not None:
+        exp = exp.replace(env={"safety_filter": safety_filter}).validate()
     test_plant = resolve_test_plant(plant) if plant is not None else (
         test_plant_of(exp) if scenario in TEST_PLANT_SCENARIOS else None)
     if test_plant is not None:
