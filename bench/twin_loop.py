@@ -14,10 +14,10 @@ stock temperature, profile and positions on the plant's fixed physics), 3 K pyro
    (``--adapt-steps`` env steps, ``--adapt-seeds`` seeds, each from seed 0 of RUN), evaluated by train.py on
    the ``mismatch`` scenario (the test plant under the fitted twin).
 4. ``after``: the same plant, the same bars as in 1 (same seed), driven by the adapted policy.
-5. ``drift``: the same plant drifting during the run (``serve-twin --drift 2:-0.10:600:3600``: zone 2's
-   efficiency falling 10 % over an hour of line time from 600 s on) under the adapted controller: when the
-   drift alarm is raised, and the recalibration (``--from-time``: the bars that entered after the ramp)
-   from the fitted line: what it finds for zone 2.
+5. ``drift``: the same plant drifting during the run (``serve-twin --drift 2:-0.10:7000:3600``: zone 2's
+   efficiency falling 10 % over an hour of line time from 7000 s on, once the detector is armed) under the
+   adapted controller: when the drift alarm is raised, and the recalibration (``--from-time``: the bars that
+   entered after the ramp) from the fitted line: what it finds for zone 2.
 
 Stages whose outputs exist in ``--work`` are not run again (delete the folder to start over).  Writes
 ``--out`` (bench/twin_loop.json) and the figure docs/twin_loop.png.  About 40 minutes on the 2-core CPU.
@@ -116,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--bars", type=int, default=20)
     ap.add_argument("--val-bars", type=int, default=10)
     ap.add_argument("--drift-bars", type=int, default=24)
+    ap.add_argument("--drift-onset", type=float, default=7000.0, help="line time (s) at which the drift starts")
     ap.add_argument("--speedup", type=float, default=50.0)
     ap.add_argument("--fit", default="k_hot,emissivity_coil,diameter")
     # PPO from a trained policy moves slowly (5 M steps x 3 seeds: 82-86 % desired on the fitted twin, from
@@ -161,13 +162,15 @@ def main(argv=None) -> int:
     # 4. the same plant, the same bars, the adapted policy
     out["after"] = stage(w / "after.json", lambda: opcua_run(adapted, w / "after.csv", args.bars, 11, args.speedup, args.scenario))
     # 5. drift during a run, detected, recalibrated
-    drift = "2:-0.10:600:3600"
+    # The drift starts once the detector is armed: it compares the zone gains with this run's own reference,
+    # bars 3-7 (DriftConfig.reference_skip, reference_bars); a drift inside those bars becomes the reference.
+    drift = f"2:-0.10:{args.drift_onset:g}:3600"
     out["drift"] = stage(w / "drift.json", lambda: opcua_run(adapted, w / "drift.csv", args.drift_bars, 13, args.speedup,
                                                               args.scenario, extra_plant=["--drift", drift]))
     refit = w / "refitted.toml"
     if not refit.is_file():
         command(["-m", "jaxforge.calibrate", w / "drift.csv", "--line", fitted, "--fit", "k_hot",
-                 "--from-time", 4200, "--out", refit], "recalibrate after the drift")
+                 "--from-time", args.drift_onset + 3600, "--out", refit], "recalibrate after the drift")
     out["recalibration"] = json.loads(refit.with_suffix(".report.json").read_text())
 
     for name in ("before", "before_held_out", "after", "drift"):
