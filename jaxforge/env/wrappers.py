@@ -153,7 +153,12 @@ def predicted_peaks(line, lp, line_state, temperature, zone_power):
     with the parameters ``lp`` from the temperatures ``temperature`` ((n_bars, n_segments), C: the measured or
     estimated ones) at the zone powers ``zone_power`` (W); and the bars' tails at its end (m).  Only
     ``line_state``'s positions, modes and clocks are used: the heat content is ``temperature`` under ``lp``."""
-    start = line_state.replace(enthalpy=enthalpy(temperature, lp.cp_scale), max_temperature=temperature)
+    if line.config.n_radial > 1:
+        # Rings: one temperature per segment cannot give the core, so the state's own rings (the radial twin is
+        # simulation only: the estimator, and so deployment, is 1-D), the hottest ring as the start of the peak.
+        start = line_state.replace(max_temperature=jnp.max(line.ring_temperature(lp, line_state), axis=-1))
+    else:
+        start = line_state.replace(enthalpy=enthalpy(temperature, lp.cp_scale), max_temperature=temperature)
     end, _ = line.step(lp, start, zone_power)
     return end.max_temperature, end.tail
 
