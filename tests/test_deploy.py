@@ -270,6 +270,20 @@ def make_plant(cfg, endpoint, speedup=50.0, **faults):
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=1)
 
 
+def drive_one_bar(plc, ctl):
+    """The plant served and running, the controller driving it until one bar has finished; its summary."""
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            return await ctl.run(bars=1, timeout=150)
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    return asyncio.run(asyncio.wait_for(main(), 180))
+
+
 def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run):
     _, cfg = tiny_run
     plc = make_plant(cfg, free_endpoint())
@@ -291,16 +305,7 @@ def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_w
     ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
     assert ctl.observer is not None
 
-    async def main():
-        await plc.start_server()
-        line = asyncio.create_task(plc.run())
-        try:
-            return await ctl.run(bars=1, timeout=150)
-        finally:
-            line.cancel()
-            await plc.stop_server()
-
-    summary = asyncio.run(asyncio.wait_for(main(), 180))
+    summary = drive_one_bar(plc, ctl)
     assert summary["bars"] == 1 and summary["faults"] == 0, summary
     assert summary["fraction_required"] == 1.0, (summary, ctl.pieces)
     rows = list(csv.DictReader(open(log)))
@@ -321,16 +326,7 @@ def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_pa
                          max_backoff=0.2)
     assert ctl.observer is not None and model.name == "mpc(tiny)"
 
-    async def main():
-        await plc.start_server()
-        line = asyncio.create_task(plc.run())
-        try:
-            return await ctl.run(bars=1, timeout=150)
-        finally:
-            line.cancel()
-            await plc.stop_server()
-
-    summary = asyncio.run(asyncio.wait_for(main(), 180))
+    summary = drive_one_bar(plc, ctl)
     assert summary["bars"] == 1 and summary["faults"] == 0, summary
     assert summary["fraction_required"] == 1.0 and summary["fraction_desired"] >= 0.9, (summary, ctl.pieces)
     assert plc.setpoint_writes > 50
