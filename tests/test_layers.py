@@ -15,11 +15,13 @@ LAYERS = {
     "jaxforge.estimate": 2,  # the bar's state from the line's measurements, with the twin as the model
     "jaxforge.calibrate": 2,  # the twin fitted to the line's logs (replay, fit, synthetic logs, report figure)
     "jaxforge.env": 3,
+    "jaxforge.env.production": 3,  # continuous production: a shift of bars end to end, unannounced stops
     "jaxforge.devices": 4,
     "jaxforge.agents": 4,
     "jaxforge.control": 4,  # controllers that optimise through the twin (MPC): beside the agents, used by evaluate and deploy
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
     "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM
+    "jaxforge.evaluate.shifts": 5,  # shifts of continuous production: every controller on the same shifts, figures
     "jaxforge.experiment": 6,
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,

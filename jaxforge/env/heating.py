@@ -50,7 +50,7 @@ from jaxforge.twin import (WARM_HOLD, HeatingLine, LineConfig, LineDescription, 
                            constant_schedule, default_line, line_params)
 from jaxforge.twin import pyrometers as pyr
 
-MODES = ("normal", "warm-hold")
+MODES = ("normal", "warm-hold", "production")
 OBSERVATIONS = ("full", "pyrometer", "estimated")
 SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
@@ -69,6 +69,18 @@ def episode_objective(exit_sq_error, pieces_cut, overheat_sq, overheat_weight=10
     squared excess of every element's maximum over 1097 C (a margin the discrete shear and the sub-step
     sampling cannot eat)."""
     return exit_sq_error / jnp.maximum(pieces_cut, 1.0) + overheat_weight * overheat_sq
+
+
+def stock_profile(key, scenario: scn.Scenario, n_segments: int):
+    """(n_segments,) C, tail to head: a bar from the stock yard drawn from ``scenario`` with ``key`` (its mean
+    temperature, a linear head-to-tail gradient and a sine ripple of random period and phase)."""
+    k_draw, k_phase = jax.random.split(key)
+    d = scn.sample(k_draw, scenario)
+    u = (jnp.arange(n_segments) + 0.5) / n_segments  # 0 at the tail, 1 at the head
+    periods, phase = jax.random.uniform(k_phase, (2,), minval=jnp.array([0.5, 0.0]),
+                                        maxval=jnp.array([2.0, 2 * jnp.pi]))
+    return d["bar_temperature"] + d["profile_gradient"] * (u - 0.5) + d["profile_ripple"] * jnp.sin(
+        2 * jnp.pi * periods * u + phase)
 
 
 def _default_plant() -> LineDescription:
@@ -112,7 +124,16 @@ class EnvConfig:
         if not isinstance(self.safety_iterations, int) or not 1 <= self.safety_iterations <= 8:
             raise ValueError(f"EnvConfig.safety_iterations must be an integer in [1, 8], got {self.safety_iterations!r}")
         if self.line.n_bars != 1:
-            raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode), got {self.line.n_bars}")
+            raise ValueError(f"EnvConfig.line.n_bars must be 1 (one bar per episode; production sets its own bar "
+                             f"slots from the line file), got {self.line.n_bars}")
+        if self.mode == "production":
+            if self.observation == "estimated" or self.sensors == "faulty":
+                raise ValueError("EnvConfig.mode 'production' runs on ideal sensors with the 'full' or 'pyrometer' "
+                                 f"observation (the estimator follows one bar), got observation "
+                                 f"{self.observation!r}, sensors {self.sensors!r}")
+            if max(self.line.n_radial, self.plant.radial_rings) > 1:
+                raise ValueError("EnvConfig.mode 'production' needs a lumped twin (radial_rings = 1) for now, got "
+                                 f"{max(self.line.n_radial, self.plant.radial_rings)} rings")
         if self.observation == "estimated" and max(self.line.n_radial, self.plant.radial_rings) > 1:
             raise ValueError("EnvConfig.observation 'estimated' needs a lumped twin: the estimator has no radial "
                              f"model (LineConfig.n_radial = {self.line.n_radial}, the line's radial_rings = "
@@ -203,6 +224,7 @@ class EnvState:
     step: jnp.ndarray  # int32 control steps in this episode
     extras: dict  # what the wrappers keep per episode (episode return, ...), by wrapper
     sensing: Sensing | None = None  # pyrometers and estimator (EnvConfig.sensing), else None
+    production: object = None  # the shift's stops and running figures (jaxforge.env.production.Shift), else None
 
 
 def _zone_regions(line_params: LineParams, coils_per_zone: int):
@@ -390,15 +412,10 @@ class HeatingEnv:
         """A bar at the entry drawn from ``params.scenario`` (stock temperature, profile, head position),
         on the line ``params.line`` as it is (the physics is randomised by the DomainRandomization wrapper,
         from the same draw: ``scenarios.sample(split(key)[0], scenario)``)."""
-        k_draw, k_phase = jax.random.split(key)
+        k_draw, _ = jax.random.split(key)
         d = scn.sample(k_draw, params.scenario)
         lp = self.episode_line(params.line, d)
-        n = self.config.line.n_segments
-        u = (jnp.arange(n) + 0.5) / n  # 0 at the tail, 1 at the head
-        periods, phase = jax.random.uniform(k_phase, (2,), minval=jnp.array([0.5, 0.0]),
-                                            maxval=jnp.array([2.0, 2 * jnp.pi]))
-        profile = d["bar_temperature"] + d["profile_gradient"] * (u - 0.5) + d["profile_ripple"] * jnp.sin(
-            2 * jnp.pi * periods * u + phase)
+        profile = stock_profile(key, params.scenario, self.config.line.n_segments)
         line_state = self.line.initial_state(lp, temperature_c=profile[None, :], head_position=d["head_position"])
         upstream_scale = jnp.ones(len(self.config.fixed), jnp.float32)
         state = EnvState(line=line_state, params=lp, upstream_scale=upstream_scale, step=jnp.asarray(0, jnp.int32),

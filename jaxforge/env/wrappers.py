@@ -27,6 +27,7 @@ Brax style): each is read, tested and reused on its own.
 from __future__ import annotations
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 
 from jaxforge.env import scenarios as scn
@@ -252,21 +253,37 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     return zone_power.at[idx].set(safe), scale, flagged
 
 
-def _filter_zone_powers(env, params, state, controlled_power, uncertainty):
+def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False):
     """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
-    requested powers (W): ``(safe controlled powers W, flagged)``."""
+    requested powers (W): ``(safe controlled powers W, flagged)``.  ``with_fixed`` (static): the fixed zones are
+    filtered in the same predictions (the line's interlock in continuous production, where a warm-hold stroke
+    takes pieces that have passed a fixed zone back under it); then also ``(fixed zones' factors, their flags)``."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
     drift = jnp.asarray(env.config.plant.power_drift)
     worst_drift = jnp.where(drift, u.upstream_power_scale[..., 1], 1.0).astype(jnp.float32)
-    zone_power = env.zone_powers(state.replace(upstream_scale=worst_drift), params, controlled_power)
-    lo, hi = controlled_zone_bounds(env, params.line)
+    unscaled = state.replace(upstream_scale=worst_drift)
+    if with_fixed:
+        unscaled = unscaled.replace(production=state.production.replace(
+            fixed_scale=jnp.ones_like(state.production.fixed_scale)))
+    zone_power = env.zone_powers(unscaled, params, controlled_power)
     limit = env.spec.max_temperature - params.safety_margin
-    safe_power, _, flagged = safe_zone_power(
-        env.line, lp_worst, ls, env.line.temperature(lp, ls), zone_power, env.config.controlled, lo, hi, limit,
+    if with_fixed:
+        zones = tuple(range(env.config.plant.n_zones))
+        cpz = env.config.line.coils_per_zone
+        lo, hi = params.line.coil_start[::cpz], params.line.coil_end[cpz - 1::cpz]
+    else:
+        zones = env.config.controlled
+        lo, hi = controlled_zone_bounds(env, params.line)
+    safe_power, scale, flagged = safe_zone_power(
+        env.line, lp_worst, ls, env.line.temperature(lp, ls), zone_power, zones, lo, hi, limit,
         env.config.safety_iterations)
-    return env.controlled_power(safe_power), flagged
+    if not with_fixed:
+        return env.controlled_power(safe_power), flagged
+    fixed = np.asarray(env.config.fixed, int)
+    ctrl = np.asarray(env.config.controlled, int)
+    return env.controlled_power(safe_power), flagged[ctrl], scale[fixed], flagged[fixed]
 
 
 def safe_action(env, state, action, params, uncertainty=None):
@@ -315,6 +332,20 @@ class SafetyFilter(Wrapper):
             obs, state, reward, term, trunc, info = self.env.step(key, state, action, params)
             return obs, state, reward, term, trunc, dict(info, filter_active=jnp.zeros(n, bool),
                                                          filter_power_cut=jnp.zeros(n, jnp.float32))
+        if getattr(self.unwrapped, "interlocks_fixed_zones", False):
+            # Continuous production: the fixed zones in the same predictions, their factors for this period
+            # handed to the core in the state (it applies them to the fixed zones' powers).
+            requested, _ = self.action_to_power(action, params)
+            safe_ctrl, flagged, fixed_scale, fixed_flag = _filter_zone_powers(self, params, state, requested, None,
+                                                                              with_fixed=True)
+            a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
+            safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
+            cut = jnp.where(flagged, requested - safe_ctrl, 0.0)
+            state = state.replace(production=state.production.replace(fixed_scale=fixed_scale))
+            obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
+            return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
+                                                         interlock_active=fixed_flag,
+                                                         power_fault=self.action_fault(action))
         safe, flagged, cut = safe_action(self, state, action, params)
         obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
         return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,

@@ -54,19 +54,27 @@ def recipe(env, env_params, production_w, hold_w=0.0, name: str = "recipe") -> C
     return Controller(name, act, params)
 
 
-def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batch: int = 64):
-    """Cost of every grid point (a dict of stacked params) on the episodes of ``keys``; one compiled call."""
+def episode_scorer(env, env_params, controller: Controller):
+    """``score(params, keys)``: :func:`~.rollout.cost` of ``controller`` with ``params`` on the episodes of ``keys``."""
     episodes = run_episodes_jax(env, env_params, controller)
+    return lambda params, keys: cost(episodes(params, keys), env.spec)
+
+
+def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batch: int = 64, scorer=None):
+    """Cost of every grid point (a dict of stacked params) on the episodes of ``keys``; one compiled call.
+    ``scorer(env, env_params, controller) -> score(params, keys)``: how a point is scored (default
+    :func:`episode_scorer`; :func:`jaxforge.evaluate.shifts.shift_scorer` for production shifts)."""
+    run = (scorer or episode_scorer)(env, env_params, controller)
 
     def score(params):
-        return cost(episodes(params, keys), env.spec)
+        return run(params, keys)
 
     n = next(iter(jax.tree.leaves(grid))).shape[0]
     costs = jax.jit(lambda g: jax.lax.map(score, g, batch_size=min(batch, n)))(grid)
     return np.asarray(costs)
 
 
-def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements: int = 2):
+def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements: int = 2, scorer=None):
     """Best constant powers of the n controlled zones (W), scored by :func:`~.rollout.cost` on the episodes
     of ``keys``.
 
@@ -82,7 +90,7 @@ def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements:
     def run(points):
         grid = {"production": jnp.asarray(points, jnp.float32),
                 "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (len(points), n))}
-        return _grid_search(env, env_params, base, grid, keys)
+        return _grid_search(env, env_params, base, grid, keys, scorer=scorer)
 
     points = np.array(list(itertools.product(levels, repeat=n)))
     costs = run(points)
@@ -157,7 +165,7 @@ PID_GRID = {"kp": (0.0, 1e3, 2e3, 4e3, 8e3, 16e3), "ki": (0.0, 25.0, 50.0, 100.0
             "kd": (0.0, 1e4, 4e4, 1e5)}
 
 
-def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None = None):
+def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None = None, scorer=None):
     """Grid search of (kp, ki, kd) on the episodes of ``keys``; returns ``(gains dict, cost, n)``."""
     grid = grid or PID_GRID
     points = np.array(list(itertools.product(grid["kp"], grid["ki"], grid["kd"])), np.float64)
@@ -167,7 +175,7 @@ def tune_pid(env, env_params, keys, feedforward_w, hold_w=0.0, grid: dict | None
                "kd": jnp.asarray(points[:, 2], jnp.float32),
                "feedforward": jnp.broadcast_to(base.params["feedforward"], (n,) + base.params["feedforward"].shape),
                "hold": jnp.broadcast_to(base.params["hold"], (n,) + base.params["hold"].shape)}
-    costs = _grid_search(env, env_params, base, stacked, keys)
+    costs = _grid_search(env, env_params, base, stacked, keys, scorer=scorer)
     i = int(np.argmin(costs))
     return {"kp": float(points[i, 0]), "ki": float(points[i, 1]), "kd": float(points[i, 2])}, float(costs[i]), n
 

@@ -26,6 +26,8 @@ from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
 from jaxforge.evaluate.seeds import seed_summary
+from jaxforge.evaluate.shifts import evaluate_shifts
+from jaxforge.env.production import PRODUCTION_METRICS
 from jaxforge.twin.spec import SPEC
 
 TABLE_METRICS = (("fraction_desired", "desired %", 100.0, "{:7.2f}"), ("fraction_required", "required %", 100.0,
@@ -135,6 +137,10 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
     if cfg.episodes < 1 or cfg.seed < 0:
         raise ValueError(f"evaluate needs episodes >= 1 and a resolved seed >= 0, got {cfg.episodes}, {cfg.seed}")
     cfg = dataclasses.replace(cfg, optimum_episodes=min(cfg.optimum_episodes, cfg.episodes))
+    if getattr(make_env(cfg.scenarios[0])[0], "episode_metric_names", None) == PRODUCTION_METRICS:
+        if cfg.mpc_configs():
+            raise ValueError("evaluation mpc/mpc_robust: the MPC plans one bar; it has no production (shift) mode yet")
+        return evaluate_shifts(make_env, policies, cfg, out_dir, hold_w, training_csv, log)
     t_start = time.time()
     root = jax.random.PRNGKey(cfg.seed)
     eval_keys = episode_keys(jax.random.fold_in(root, 0), cfg.episodes)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from jaxforge.env import EnvConfig, HeatingEnv, wrap
+from jaxforge.env import EnvConfig, core_env, wrap
 from jaxforge.experiment.config import Experiment
 from jaxforge.twin import (MW, SEARCHED_PATTERN_FILE, LineDescription, line_config, line_params, resolve_line,
                            resolve_test_plant, substeps_for)
@@ -46,7 +46,7 @@ def load_hold_pattern(path: str | Path, plant: LineDescription) -> tuple[dict, d
 
 def hold_pattern_file(exp: Experiment) -> str | None:
     """The pattern file of a warm-hold run (None: the line file's own pattern, or normal mode)."""
-    if exp.env.mode != "warm-hold":
+    if exp.env.mode == "normal":
         return None  # normal production never holds
     return {"paper": None, "": None, "searched": str(SEARCHED_PATTERN_FILE)}.get(exp.env.hold_pattern,
                                                                                exp.env.hold_pattern)
@@ -55,7 +55,7 @@ def hold_pattern_file(exp: Experiment) -> str | None:
 def hold_recipe_power(exp: Experiment) -> float:
     """Controlled-zone power (W) of the warm-hold recipe: the pattern file's ``hold_power_mw`` (the searched
     pattern: 0.15 MW), else the line file's ``hold_power_mw`` of the first controlled zone; 0 in normal mode."""
-    if exp.env.mode != "warm-hold":
+    if exp.env.mode == "normal":
         return 0.0
     plant = resolve_line(exp.line.file)
     pattern_file = hold_pattern_file(exp)
@@ -131,7 +131,7 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
     if scenario in TEST_PLANT_SCENARIOS and sensors is None:
         sensors = "faulty"  # the scenario is a real line's: the recipe, PID and pyrometer policies read faulty sensors
     cfg, line_overrides, overrides = env_config(exp, observation, test_plant, sensors)
-    env = wrap(HeatingEnv(cfg))
+    env = wrap(core_env(cfg))
     lp = line_params(cfg.plant, cfg.line, **line_overrides)
     if test_plant is not None:
         overrides["model_line"] = lp
@@ -150,7 +150,7 @@ def describe(exp: Experiment) -> dict:
     """What the env looks like from outside (sizes and names), for the run directory and artifacts."""
     cfg, _, _ = env_config(exp)
     plant = cfg.plant
-    core = HeatingEnv(cfg)
+    core = core_env(cfg)
     return {"line": plant.name, "line_file": plant.source, "zones": list(plant.zone_names),
             "controlled_zones": [plant.zone_names[i] for i in plant.controlled_zones],
             "num_actions": core.num_actions, "observation_size": core.observation_size(),

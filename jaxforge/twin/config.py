@@ -56,6 +56,9 @@ class LineConfig:
     """Heat conduction along the bar between neighbouring segments (``LineParams.axial_conductivity``).  The
     paper's model has none; a test plant that is not the controller's twin turns it on (``line_config``
     does when the line file gives a conductivity > 0)."""
+    hold_repeat: bool = False
+    """The warm-hold stroke pattern starts again every ``LineParams.hold_cycle`` s for as long as the hold lasts
+    (continuous production: a stop of any length).  Off: the strokes run once and the bar rests (the paper)."""
     n_radial: int = 1
     """Rings per segment (radial finite volume: core on the axis to the surface, docs/physics.md "Surface and
     core").  1 is the paper's lumped segment, one temperature each; more gives each segment a surface, a core
@@ -66,7 +69,7 @@ class LineConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"LineConfig.{name} must be an integer >= 1, got {value!r}")
-        for name in ("materialise_enthalpy", "axial_conduction"):
+        for name in ("materialise_enthalpy", "axial_conduction", "hold_repeat"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"LineConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.n_radial > MAX_RADIAL:
@@ -118,6 +121,8 @@ class LineParams:
     hold_turns: jnp.ndarray  # (n_hold_turns,) s, duration of each stroke; the first goes backwards
     hold_start: jnp.ndarray  # s, time at which warm holding starts by itself (inf: never)
     hold_duration: jnp.ndarray  # s, length of the warm hold (>= the strokes; the bar rests after them)
+    hold_cycle: jnp.ndarray  # s, period of the stroke pattern when it repeats (LineConfig.hold_repeat): the line
+    #                          file's warm_hold.duration_s
     bar_gap: jnp.ndarray  # m, gap between consecutive bars in continuous production
     control_period: jnp.ndarray  # s, duration of one `step`
 
@@ -255,6 +260,10 @@ def validate_params(params: LineParams, config: LineConfig) -> None:
     if np.any(_values(params, "hold_turns").sum(-1) > _values(params, "hold_duration") * (1 + 1e-6)):
         fail("hold_turns", f"strokes adding up to <= hold_duration ({_values(params, 'hold_duration')} s)",
              _values(params, "hold_turns"))
+    cycle = _values(params, "hold_cycle")
+    if not np.all(np.isfinite(cycle)) or np.any(cycle <= 0) or \
+            np.any(cycle < _values(params, "hold_turns").sum(-1) * (1 - 1e-6)):
+        fail("hold_cycle", f"finite, > 0 s and >= the strokes' sum ({_values(params, 'hold_turns').sum(-1)} s)", cycle)
     hold_start = _values(params, "hold_start")
     if np.any(np.isnan(hold_start)) or np.any(hold_start < 0):
         fail("hold_start", ">= 0 s (inf for no warm hold)", hold_start)

@@ -95,6 +95,9 @@ class LineDescription:
     hold_duration: float  # s
     spec: ProcessSpec
     source: str = "<built-in>"
+    shift_duration: float = 3600.0  # s of line time in a production episode (a shift)
+    stop_duration: tuple = (30.0, 1800.0)  # s, range of an unannounced stop's length (log-uniform)
+    stop_interval: float = 1200.0  # s, mean production time between stops (exponential: a stop can come any time)
 
     # ------------------------------------------------------------------------------ derived layout
     @property
@@ -223,7 +226,7 @@ class LineDescription:
             curie_temperature=self.curie_temperature, curie_width=self.curie_width,
             axial_conductivity=self.axial_conductivity, frequency=tuple(z.frequency for z in self.zones),
             relative_permeability=self.relative_permeability, zone_max_power=tuple(self.zone_max_power), line_speed=self.line_speed, hold_speed=self.hold_speed,
-            hold_turns=self.hold_turns, hold_start=math.inf, hold_duration=self.hold_duration,
+            hold_turns=self.hold_turns, hold_start=math.inf, hold_duration=self.hold_duration, hold_cycle=self.hold_duration,
             bar_gap=self.bar_gap, control_period=self.control_period,
         )
 
@@ -284,6 +287,9 @@ _SCHEMA = {
     "warm_hold": {"speed_m_per_s": ("float", ">= 0", _nonneg), "strokes_s": ("floats", "a list of durations >= 0 s",
                                                                             _nonneg),
                   "duration_s": ("float", ">= 0", _nonneg)},
+    "production": {"shift_s": ("float", "in [60, 86400] s", lambda v: 60 <= v <= 86400),
+                   "stop_duration_s": ("pair", "[low, high] s with 5 <= low <= high <= 86400", None),
+                   "mean_time_between_stops_s": ("float", "in [60, 1e6] s", lambda v: 60 <= v <= 1e6)},
     "limits": {"target_c": ("float", "a temperature in C", None), "desired_c": ("pair", "[low, high] in C", None),
                "required_c": ("pair", "[low, high] in C", None), "max_temperature_c": ("float", "in C", None),
                "core_to_surface_c": ("float", "in (0, 500] K", lambda v: 0 < v <= 500)},
@@ -308,7 +314,8 @@ _DEFAULTS = {"bar": {"cp_scale": 1.0},
              "zones": {"coil_gap_m": 0.0, "gap_after_m": 0.0, "hold_power_mw": 0.0, "power_drift": False,
                        "frequency_hz": DEFAULT_FREQUENCY_HZ},
              "limits": {"core_to_surface_c": DEFAULT_CORE_TO_SURFACE_C},
-             "pyrometers": {"placement": "after_each_coil"}}
+             "pyrometers": {"placement": "after_each_coil"},
+             "production": {"shift_s": 3600.0, "stop_duration_s": [30.0, 1800.0], "mean_time_between_stops_s": 1200.0}}
 
 
 def _check_value(source, where, key, value, kind, allowed, predicate):
@@ -379,6 +386,7 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
     hold = _table(source, data["warm_hold"], "warm_hold")
     limits = _table(source, data["limits"], "limits")
     pyro = _table(source, data.get("pyrometers", {}), "pyrometers")
+    production = _table(source, data.get("production", {}), "production")
     if not isinstance(data["zones"], list) or not data["zones"]:
         raise LineFileError(f"{source}: [[zones]] must be a list of at least one zone table")
     zones = []
@@ -417,6 +425,9 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
     if sum(hold["strokes_s"]) > hold["duration_s"] * (1 + 1e-6):
         fail("warm_hold.strokes_s", f"strokes adding up to <= warm_hold.duration_s = {hold['duration_s']}",
              hold["strokes_s"])
+    stop_lo, stop_hi = production["stop_duration_s"]
+    if not 5 <= stop_lo <= stop_hi <= 86400:
+        fail("production.stop_duration_s", "[low, high] s with 5 <= low <= high <= 86400", [stop_lo, stop_hi])
     lo_d, hi_d = limits["desired_c"]
     lo_r, hi_r = limits["required_c"]
     if not (lo_r <= lo_d <= limits["target_c"] <= hi_d <= hi_r <= limits["max_temperature_c"]):
@@ -444,7 +455,8 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
         spec=ProcessSpec(desired_low=lo_d, desired_high=hi_d, required_low=lo_r, required_high=hi_r,
                          max_temperature=limits["max_temperature_c"], target=limits["target_c"],
                          core_to_surface=limits["core_to_surface_c"]),
-        source=str(source))
+        source=str(source), shift_duration=production["shift_s"], stop_duration=(stop_lo, stop_hi),
+        stop_interval=production["mean_time_between_stops_s"])
     start, _ = desc.coil_positions()
     if start[0] < 0:
         fail("line.length_m", f">= the coils' total length plus exit_gap_m ({line['length_m'] - start[0]:.4g} m): the "
@@ -536,6 +548,9 @@ def line_to_toml(line: LineDescription, comment: str = "") -> str:
                is not None else 'placement = "after_each_coil"')
     out += ["", "[warm_hold]", f"speed_m_per_s = {_toml_value(line.hold_speed)}",
             f"strokes_s = {_toml_value(list(line.hold_turns))}", f"duration_s = {_toml_value(line.hold_duration)}",
+            "", "[production]", f"shift_s = {_toml_value(line.shift_duration)}",
+            f"stop_duration_s = {_toml_value(list(line.stop_duration))}",
+            f"mean_time_between_stops_s = {_toml_value(line.stop_interval)}",
             "", "[limits]", f"target_c = {_toml_value(spec.target)}",
             f"desired_c = {_toml_value([spec.desired_low, spec.desired_high])}",
             f"required_c = {_toml_value([spec.required_low, spec.required_high])}",

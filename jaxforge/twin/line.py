@@ -121,18 +121,25 @@ def sanitize_zone_powers(zone_powers, zone_max_power):
     return applied, fault
 
 
-def warm_hold_travel(params: LineParams, mode_time):
+def warm_hold_travel(params: LineParams, mode_time, repeat: bool = False):
     """Displacement (m) of the bar after ``mode_time`` s of warm holding (exact, piecewise linear).
 
     Strokes alternate direction, the first one backwards (into the coils, away from the shear).
-    After the last stroke the bar stands still.
+    After the last stroke the bar stands still; with ``repeat`` (static: ``LineConfig.hold_repeat``) the
+    pattern starts again every ``params.hold_cycle`` s, so that a hold of any length runs it (a stop longer
+    than one pattern, in production), each cycle moving the bars by the pattern's net travel (0 for the
+    paper's pattern).
     """
     turns = params.hold_turns
     ends = jnp.cumsum(turns)
     starts = ends - turns
     direction = jnp.where(jnp.arange(turns.shape[-1]) % 2 == 0, -1.0, 1.0)
-    moved = jnp.clip(mode_time - starts, 0.0, turns)
-    return params.hold_speed * jnp.sum(direction * moved)
+    if not repeat:
+        moved = jnp.clip(mode_time - starts, 0.0, turns)
+        return params.hold_speed * jnp.sum(direction * moved)
+    cycles = jnp.floor(mode_time / params.hold_cycle)
+    moved = jnp.clip(mode_time - cycles * params.hold_cycle - starts, 0.0, turns)
+    return params.hold_speed * (cycles * jnp.sum(direction * turns) + jnp.sum(direction * moved))
 
 
 class HeatingLine:
@@ -217,6 +224,46 @@ class HeatingLine:
             power_faults=jnp.asarray(0, jnp.int32),
         )
 
+    def queue_pitch(self, params: LineParams):
+        """m from one bar's tail to the next one's: a bar length and the gap (``[bar] gap_m``)."""
+        return params.bar_length + params.bar_gap
+
+    def feed(self, params: LineParams, state: LineState, temperature_c) -> LineState:
+        """Continuous production: every bar slot whose bar has left the line (all its pieces sheared) takes a
+        new bar at ``temperature_c`` ((n_bars, n_segments) C, read where a slot is refilled), queued a pitch
+        (bar length + gap) behind the last bar on the line, in slot order.  The heat of the bar that left is
+        exchanged for the new one's in ``initial_heat``, so the energy balance still closes; exit records and
+        running maxima of a refilled slot start afresh.  Needs at least one bar slot still on the line (the
+        queue's end); with ``n_bars`` slots covering the line and one bar waiting, there always is one."""
+        cfg = self.config
+        dtype = state.tail.dtype
+        done = jnp.all(state.sheared, axis=-1)  # (n_bars,)
+        last = jnp.min(jnp.where(done, jnp.inf, state.tail))
+        rank = jnp.cumsum(done) - 1  # 0 for the first refilled slot
+        tail = jnp.where(done, last - self.queue_pitch(params) * (rank + 1).astype(dtype), state.tail)
+        t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), (cfg.n_bars, cfg.n_segments))
+        segment_mass = params.mass_per_metre * self.segment_length(params)
+        if cfg.n_radial == 1:
+            h_new = enthalpy(t0, params.cp_scale)
+            per_bar = lambda h: jnp.sum(h, axis=-1)  # noqa: E731
+            refill = done[:, None]
+        else:
+            h_new = enthalpy(jnp.broadcast_to(t0, (cfg.n_radial,) + t0.shape), params.cp_scale)
+            per_bar = lambda h: jnp.sum(h * self._ring_area_fraction(dtype), axis=(0, 2))  # noqa: E731
+            refill = done[None, :, None]
+        h = jnp.where(refill, h_new, state.enthalpy)
+        exchanged = jnp.sum(jnp.where(done, per_bar(h_new) - per_bar(state.enthalpy), 0.0)) * segment_mass
+        nan = jnp.full_like(t0, jnp.nan)
+        return state.replace(
+            tail=tail, enthalpy=h,
+            max_temperature=jnp.where(done[:, None], t0, state.max_temperature),
+            exit_temperature=jnp.where(done[:, None], nan, state.exit_temperature),
+            exit_core=jnp.where(done[:, None], nan, state.exit_core),
+            exit_mean=jnp.where(done[:, None], nan, state.exit_mean),
+            sheared=state.sheared & ~done[:, None],
+            initial_heat=state.initial_heat + exchanged,
+        )
+
     # ------------------------------------------------------------------------------------- dynamics
     def temperature(self, params: LineParams, state: LineState):
         """(n_bars, n_segments) segment temperatures, C: the surface (outer ring) with ``n_radial > 1``, what
@@ -256,7 +303,8 @@ class HeatingLine:
         return zone_power[self._coil_zone] * length / zone_length[self._coil_zone]
 
     def _displacement(self, params, mode, mode_time, dt):
-        hold = warm_hold_travel(params, mode_time + dt) - warm_hold_travel(params, mode_time)
+        repeat = self.config.hold_repeat
+        hold = warm_hold_travel(params, mode_time + dt, repeat) - warm_hold_travel(params, mode_time, repeat)
         return jnp.select([mode == NORMAL, mode == WARM_HOLD], [params.line_speed * dt, hold], 0.0)
 
     def _move(self, params: LineParams, state: LineState, dt) -> Movement:
