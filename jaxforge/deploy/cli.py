@@ -1,6 +1,6 @@
-"""``python -m jaxforge.deploy {serve-twin, control, plot, certs, user}``: the twin as an OPC-UA PLC, the edge
-controller that drives a line (or the twin) with trained policies, plots of its log, and the endpoint's
-certificates and users."""
+"""``python -m jaxforge.deploy {serve-twin, control, hmi, plot, certs, user}``: the twin as an OPC-UA PLC, the edge
+controller that drives a line (or the twin) with trained policies, the operator screen, plots of its log, and the
+endpoint's certificates and users."""
 
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, SetupError
 from jaxforge.deploy.record import RecordLocked
 
 
-PKI_DEFAULT = {"plc": Path("pki/plc"), "controller": Path("pki/controller"), "client": Path("pki/client")}
+PKI_DEFAULT = {"plc": Path("pki/plc"), "controller": Path("pki/controller"), "hmi": Path("pki/hmi"),
+               "client": Path("pki/client")}
 USERS_DEFAULT = Path("pki/users.txt")
 PASSWORD_ENV = "JAXFORGE_OPCUA_PASSWORD"
 INSECURE_WARNING = ("WARNING: --insecure: SecurityPolicy None, no certificates, anonymous clients. Anyone who can "
@@ -126,6 +127,26 @@ def build_parser():
     c.add_argument("--drift-thresholds", type=Path, default=None, metavar="JSON",
                    help="the drift detector's thresholds (bench/drift.py's output, or its 'thresholds' entry alone; "
                         "default: the shipped ones of the default line)")
+    h = sub.add_parser("hmi", help="the operator screen: a web page of the line (read only)")
+    h.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                   help=f"the PLC's OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    g = _security_args(h, "hmi")
+    g.add_argument("--user", default="hmi", help="user name on the PLC (role operator; default hmi)")
+    g.add_argument("--password-file", type=Path, default=None, metavar="FILE",
+                   help=f"file holding the password (default: the environment variable {PASSWORD_ENV})")
+    g.add_argument("--policy", choices=("Basic256Sha256", "Aes256Sha256RsaPss"), default="Basic256Sha256",
+                   help="security policy, SignAndEncrypt (default Basic256Sha256)")
+    h.add_argument("--http", default=None, metavar="HOST:PORT",
+                   help="where the page is served (default 127.0.0.1:8480: this box only; another address "
+                        "shows the line to anyone who reaches it)")
+    h.add_argument("--record", type=Path, default=None, metavar="DB",
+                   help="the controller's record (control --record), read only: the model in charge, the "
+                        "shield's interventions, events, the pieces of the last bars (default: none)")
+    h.add_argument("--line", default="default", metavar="FILE",
+                   help="line description file of the line the PLC runs: what is drawn (default: the shipped line)")
+    h.add_argument("--refresh", type=float, default=0.5, metavar="S", help="seconds between reads (default 0.5)")
+    h.add_argument("--bars", type=int, default=3, metavar="N",
+                   help="finished bars whose pieces are shown (default 3)")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
     g.add_argument("log", type=Path, help="the record of `control` (.sqlite) or a line log (CSV, and its .pieces.csv)")
     g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
@@ -138,7 +159,8 @@ def build_parser():
                    help="the cycle log; FILE.pieces.csv and FILE.events.csv beside it")
     k = sub.add_parser("certs", help="make an application's certificate (if it has none) and trust peers")
     k.add_argument("--app", choices=sorted(PKI_DEFAULT), default="plc",
-                   help="whose certificate: the PLC (serve-twin), the controller, or another client (default plc)")
+                   help="whose certificate: the PLC (serve-twin), the controller, the operator screen (hmi), or "
+                        "another client (default plc)")
     k.add_argument("--pki", type=Path, default=None, metavar="DIR", help="certificate folder (default pki/<app>)")
     k.add_argument("--host", action="append", default=[], metavar="NAME", help="host name or address (repeatable)")
     k.add_argument("--trust", type=Path, action="append", default=[], metavar="CERT",
@@ -187,9 +209,9 @@ def _client_security(args):
 
 
 def _certs(args) -> int:
-    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, SERVER_URI, Pki, fingerprint
+    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, HMI_URI, SERVER_URI, Pki, fingerprint
 
-    uri = {"plc": SERVER_URI, "controller": CONTROLLER_URI, "client": CLIENT_URI}[args.app]
+    uri = {"plc": SERVER_URI, "controller": CONTROLLER_URI, "hmi": HMI_URI, "client": CLIENT_URI}[args.app]
     pki = Pki(args.pki or PKI_DEFAULT[args.app])
     made = pki.ensure(f"jaxforge {args.app}", uri, tuple(args.host))
     print(f"{'made' if made else 'kept'} {pki.cert} ({uri}, sha256 {fingerprint(pki.cert.read_bytes())}...)")
@@ -222,6 +244,49 @@ def _user(args) -> int:
             raise ValueError("the two passwords differ")
     users.add(args.name, args.role, password)
     print(f"{args.name} ({args.role}) in {args.users}")
+    return 0
+
+
+def _hmi(args) -> int:
+    from jaxforge.deploy.hmi import DEFAULT_HTTP, Hmi, PlcReader, RecordReader, parse_http, serve
+    from jaxforge.deploy.security import HMI_URI, ClientSecurity, Pki
+    from jaxforge.twin import resolve_line
+
+    host, port = parse_http(args.http or DEFAULT_HTTP)
+    if not (np.isfinite(args.refresh) and 0.05 <= args.refresh <= 60):
+        raise ValueError(f"--refresh must be in [0.05, 60] s, got {args.refresh}")
+    if not 1 <= args.bars <= 100:
+        raise ValueError(f"--bars must be in 1..100, got {args.bars}")
+    if not str(args.endpoint).startswith("opc.tcp://"):
+        raise ValueError(f"--endpoint must be an OPC-UA endpoint opc.tcp://HOST:PORT/..., got {args.endpoint!r}")
+    from jaxforge.twin.description import LineFileError
+
+    try:
+        plant = resolve_line(args.line)
+    except LineFileError as err:
+        raise ValueError(f"--line: {err}") from None
+    record = None
+    if args.record is not None:
+        record = RecordReader(args.record, bars=args.bars)
+        record.check()  # a file that is no record: an error now; a record not made yet is waited for
+    if args.insecure:
+        print(INSECURE_WARNING, file=sys.stderr)
+        security = ClientSecurity(insecure=True, uri=HMI_URI)
+    else:
+        password = _password(args)
+        if password is None:
+            raise ValueError(f"no password for user {args.user!r}: --password-file FILE or {PASSWORD_ENV} (or "
+                             f"--insecure against a demo PLC)")
+        security = ClientSecurity(pki=Pki(args.pki), user=args.user, password=password, policy=args.policy,
+                                  uri=HMI_URI)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"note: --http {host}: the page (read only, no login) is open to anyone who reaches {host}:{port}",
+              file=sys.stderr)
+    hmi = Hmi(plant, PlcReader(plant, args.endpoint, security, refresh=args.refresh), record)
+    try:
+        asyncio.run(serve(hmi, host, port))
+    except KeyboardInterrupt:
+        pass
     return 0
 
 
@@ -372,6 +437,8 @@ def main(argv=None) -> int:
             return _serve(args)
         if args.command == "control":
             return _control(args)
+        if args.command == "hmi":
+            return _hmi(args)
         if args.command == "export":
             from jaxforge.deploy.record import export
 

@@ -41,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import dataclasses
+import json
 import logging
 import os
 import socket
@@ -451,6 +452,9 @@ class EdgeController:
         self.record_path = Path(record) if record is not None else None
         self.log = (Record(self.record_path, self.plant, self.log_fields) if record is not None
                     else ControllerLog(self.log_csv, self.plant, self.log_fields) if self.log_csv else None)
+        if isinstance(self.log, Record):  # which run is which, for the operator screen (deploy/hmi.py)
+            self.log.set_meta("controller", json.dumps({"normal": normal.name, "hold": hold.name if hold else None,
+                                                        "id": self.controller_id, "shadow": self.shadow}))
         if self.log is not None and self.log.last_bar >= 0:
             self._last_bar = self.log.last_bar  # a restart: a bar that finished meanwhile is still recorded
 

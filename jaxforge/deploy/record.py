@@ -13,7 +13,8 @@ nothing is lost on a crash (docs/deployment.md, "The record").
 
 Tables: ``cycles`` (the line log's columns, then the controller's, as text cells exactly as the CSV has
 them; ``time_s`` a number and unique), ``pieces (bar, piece, exit_temperature_c)`` in cutting order,
-``events (id, wall_time, cycle, event)``, ``meta (key, value)`` (the columns, the line).
+``events (id, wall_time, cycle, event)``, ``meta (key, value)`` (the columns, the line, and ``controller``: the
+runs that drive it, as JSON, for the operator screen).
 """
 
 from __future__ import annotations
@@ -122,6 +123,15 @@ class Record:
         self.bars = {int(b) for (b,) in self.db.execute('SELECT DISTINCT "bar" FROM cycles')}
         self.pieces_logged = {int(b) for (b,) in self.db.execute("SELECT DISTINCT bar FROM pieces")}
         # self._staged: a finished bar's piece rows, committed with the cycle's row
+
+    def set_meta(self, key: str, value: str) -> None:
+        """A ``meta`` entry other than the columns (``controller``: which run is DRL_n, which DRL_wh, for the
+        operator screen), committed at once."""
+        if key == "fields":
+            raise ValueError("meta 'fields' is the record's columns, set when it is made")
+        with self.db:
+            self.db.execute("BEGIN")
+            self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, str(value)))
 
     def close(self):
         if getattr(self, "db", None) is not None:

@@ -39,6 +39,7 @@ ROLES = {"operator": frozenset(),
 SERVER_URI = "urn:jaxforge:twin-plc"
 CONTROLLER_URI = "urn:jaxforge:edge-controller"
 CLIENT_URI = "urn:jaxforge:client"
+HMI_URI = "urn:jaxforge:hmi"  # the operator screen (python -m jaxforge.deploy hmi)
 SCRYPT = dict(n=2 ** 14, r=8, p=1)  # about 40 ms a check: cheap for a login, slow for a guesser
 POLICIES = ("Basic256Sha256", "Aes256Sha256RsaPss")  # SignAndEncrypt only
 
@@ -350,7 +351,8 @@ class ClientSecurity:
         from asyncua import ua
         from asyncua.crypto import security_policies
 
-        self.pki.ensure("jaxforge edge controller" if self.uri == CONTROLLER_URI else "jaxforge client", self.uri)
+        names = {CONTROLLER_URI: "jaxforge edge controller", HMI_URI: "jaxforge hmi"}
+        self.pki.ensure(names.get(self.uri, "jaxforge client"), self.uri)
         client.application_uri = self.uri
         client.certificate_validator = PinnedValidator(self.pki, on_refused)
         await client.set_security(getattr(security_policies, f"SecurityPolicy{self.policy}"), str(self.pki.cert),
