@@ -54,9 +54,9 @@ def measurements(plant, t, bar, head):
             "Cycle": int(t / 5)}
 
 
-def write_cycle(record, plant, t, bar, model="normal-0", status="ok", shielded=0):
+def write_cycle(record, plant, t, bar, model="normal-0", status="ok", shielded=0, filtered=0):
     extra = {"wall_time": f"{time.time():.3f}", "cycle": int(t / 5), "model": model, "status": status,
-             "shielded": shielded, "latency_ms": "3.0"}
+             "shielded": shielded, "filtered": filtered, "latency_ms": "3.0"}
     assert record.row(measurements(plant, t, bar, head=2.0 + (0.04 * t) % plant.line_length), **extra)
 
 
@@ -73,7 +73,7 @@ def a_record(path, plant, bars=2, pieces=None):
             record.pieces(bar - 1, np.linspace(1050.0, 1085.0, n) + bar)
         for k in range(6):
             t += 5.0
-            write_cycle(record, plant, t, bar, shielded=int(k % 3 == 0))
+            write_cycle(record, plant, t, bar, shielded=int(k % 3 == 0), filtered=int(k == 4))
     return record, t
 
 
@@ -117,12 +117,13 @@ def test_the_page_in_a_headless_browser_draws_the_line_file_and_follows_the_plc(
                         obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
                         nodes = [await obj.get_child(f"{idx}:{n}") for n in
                                  ("ControllerId", "ControllerHeartbeat", *setpoint_names(plant.controlled_zones))]
-                        while not stop_writer.is_set():
+                        while not stop_writer.is_set():  # heartbeats well inside the PLC's 3 periods (0.3 s)
                             heartbeat += 1
                             await client.write_values(nodes, ["edge:1", heartbeat, *written])
-                            t += 5.0
-                            write_cycle(record, plant, t, 2, model="normal-0", shielded=0)
-                            await asyncio.sleep(0.2)
+                            if heartbeat % 5 == 0:  # a row every 0.5 s: the record stays fresh
+                                t += 5.0
+                                write_cycle(record, plant, t, 2, model="normal-0", shielded=0)
+                            await asyncio.sleep(0.1)
                 except Exception:  # noqa: BLE001 - not up yet, gone, or refused: the same here
                     await asyncio.sleep(0.5)  # the PLC is not up yet (or has gone): try again
         finally:
@@ -187,6 +188,7 @@ def test_the_page_in_a_headless_browser_draws_the_line_file_and_follows_the_plc(
         assert "cycles" in driver.find_element(By.ID, "record-state").text
         assert count("#pieces circle.piece") == 2 * 12
         assert "shield in" in driver.find_element(By.ID, "interventions").text
+        assert "safety filter in 3" in driver.find_element(By.ID, "interventions").text
         # The screenshot: the line's drawing is there (many colours inside its box, not a blank rectangle).
         png = driver.get_screenshot_as_png()
         (tmp_path / "hmi.png").write_bytes(png)
@@ -299,6 +301,7 @@ def test_the_record_reader_and_who_is_in_charge(tmp_path):
     out = reader.read()  # read-only while the writer holds the record
     assert out["state"] == "ok" and out["counts"]["cycles"] == 24 and [b["bar"] for b in out["pieces"]] == [1, 2]
     assert out["interventions"]["shield_cycles"] == 8 and out["interventions"]["window"] == 24
+    assert out["interventions"]["filter_cycles"] == 4  # the safety filter's column (edge.log_fields "filtered")
     assert out["controller"]["hold"] == "warm-hold-0"
     plc = {"state": "connected", "values": {"ControlPeriod": 5.0, "Speedup": 50.0, "ControllerId": "edge:1",
                                             "AlarmWatchdog": False}}

@@ -94,6 +94,9 @@ def build_parser():
                    help="the MPC's projected Adam steps per period (default: MpcConfig's, 5)")
     c.add_argument("--mpc-members", type=int, default=None, metavar="N",
                    help="parameter draws of the robust MPC (default 1: the nominal twin)")
+    c.add_argument("--safety-filter", choices=("on", "off"), default="on",
+                   help="the env's predictive safety filter on every cycle's setpoints, after the shield (default "
+                        "on; a pyrometer policy has no segment temperatures to predict from and runs without)")
     c.add_argument("--endpoint", default=DEFAULT_ENDPOINT, help=f"OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
     g = _security_args(c, "controller")
     g.add_argument("--user", default="controller", help="user name on the PLC (role controller; default controller)")
@@ -339,12 +342,13 @@ def _control(args) -> int:
                                       ("members", args.mpc_members)) if v is not None}
         config = MpcConfig(**settings)
         config.validate()  # bad settings fail here, before anything loads or compiles
-        normal, hold = PolicyModel.mpc(args.run_dir, config), None
+        normal, hold = PolicyModel.mpc(args.run_dir, config, safety_filter=args.safety_filter == "on"), None
     else:
         if any(v is not None for v in (args.mpc_horizon, args.mpc_iterations, args.mpc_members)):
             raise ValueError("--mpc-horizon/--mpc-iterations/--mpc-members need --controller mpc")
-        normal = PolicyModel.load(args.run_dir)
-        hold = PolicyModel.load(args.hold_run) if args.hold_run else None
+        on = args.safety_filter == "on"
+        normal = PolicyModel.load(args.run_dir, safety_filter=on)
+        hold = PolicyModel.load(args.hold_run, safety_filter=on) if args.hold_run else None
     if args.line is not None:
         from jaxforge.twin import load_line
 

@@ -57,7 +57,7 @@ from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, LEASE, M
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
-from jaxforge.env.wrappers import controlled_zone_bounds
+from jaxforge.env.wrappers import controlled_zone_bounds, safe_setpoints
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.estimate import drift as drift_detector
 from jaxforge.experiment import load_policy
@@ -74,13 +74,14 @@ def log_fields(plant, shadow: bool = False) -> tuple:
     """The controller's own columns of the per-cycle log, after the line log's
     (:func:`jaxforge.twin.linelog.cycle_fields`): what it wrote to each controlled zone (1-based numbers;
     empty: nothing written), in shadow mode the line's own setpoints beside it, the estimate's largest
-    spread, the rejected pyrometers, the shielded zones, latency, status, and the drift detector's
+    spread, the rejected pyrometers, the shielded zones, the zones the safety filter reduced, latency (read to
+    write, the filter included), status, and the drift detector's
     statistic per zone (signed: negative, the zone heats less than the twin; +-1 is the alarm level) with
     the alarmed zones ("2:less")."""
     zones = [z + 1 for z in plant.controlled_zones]
     return (("wall_time", "cycle", "model") + tuple(f"setpoint_{k}_w" for k in zones)
             + (tuple(f"line_setpoint_{k}_w" for k in zones) if shadow else ())
-            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "latency_ms", "status")
+            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "filtered", "latency_ms", "status")
             + tuple(f"drift_{k + 1}" for k in range(plant.n_zones)) + ("drift_alarm",))
 
 
@@ -183,27 +184,48 @@ def _shield(env, lp, limit: float, segments: bool):
     return shield
 
 
+def _safety_filter(env, params, enabled: bool):
+    """The env's predictive safety filter (:func:`jaxforge.env.wrappers.safe_setpoints`) on the powers about to
+    be written, from the segment temperatures the controller has (the estimator's mean, or the soft sensor):
+    ``(power, temperature, present, tail, time_s, in_hold, hold_time) -> (safe power W, filtered zones)``.
+    Off (``enabled`` False, or a pyrometer policy, which has no segment temperatures to predict from): the
+    powers as they are, no zone filtered.  Traceable (used inside jit)."""
+    n = len(env.config.plant.controlled_zones)
+
+    def check(power, temperature, present, tail, time_s, in_hold, hold_time):
+        if not enabled:
+            return power, jnp.zeros(n, bool)
+        return safe_setpoints(env, params, power, temperature, present, tail, time_s, in_hold, hold_time)
+
+    return check
+
+
 @dataclasses.dataclass
 class PolicyModel:
     """A trained policy with what it needs to turn measurements into setpoints."""
 
     name: str
-    decide: callable  # _args(...) -> (powers W, shielded)
+    decide: callable  # _args(...) -> (powers W, shielded zones, zones the safety filter reduced)
     observation: str
     p_max: np.ndarray
     plant: object  # the line description the policy was trained for
     n_segments: int
     env: object = None  # the policy's env (its estimator and twin)
     env_params: object = None
+    safety_filter: bool = False  # the predictive safety filter runs on every cycle's setpoints
 
     @staticmethod
-    def load(run_dir: Path, shield_margin: float = 10.0) -> "PolicyModel":
+    def load(run_dir: Path, shield_margin: float = 10.0, safety_filter: bool = True) -> "PolicyModel":
+        """``safety_filter``: the env's predictive safety filter after the shield (not for a pyrometer
+        policy: it predicts from segment temperatures)."""
         art = load_policy(run_dir)  # seed 0 of a multi-seed run drives the line
         env, params = art.env, art.env_params
         lp = params.line
         plant = env.config.plant
         limit = plant.spec.max_temperature - shield_margin
-        shield = _shield(env, lp, limit, segments=env.config.observation != "pyrometer")
+        segments = env.config.observation != "pyrometer"
+        shield = _shield(env, lp, limit, segments=segments)
+        check = _safety_filter(env, params, safety_filter and segments)
 
         @jax.jit
         def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -211,16 +233,18 @@ class PolicyModel:
                                                     hold_time)
             action = art.act(obs[None])[0]
             power, _ = env.action_to_power(action, params)
-            return shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
+            power, shielded = shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
+            power, filtered = check(power, temperature, present, tail, time_s, in_hold, hold_time)
+            return power, shielded, filtered
 
         model = PolicyModel(run_dir.name, decide, env.config.observation,
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), plant,
-                            env.config.line.n_segments, env, params)
+                            env.config.line.n_segments, env, params, safety_filter and segments)
         model.warm_up()
         return model
 
     @staticmethod
-    def mpc(run_dir: Path, config=None, shield_margin: float = 10.0) -> "PolicyModel":
+    def mpc(run_dir: Path, config=None, shield_margin: float = 10.0, safety_filter: bool = True) -> "PolicyModel":
         """The receding-horizon controller (:class:`jaxforge.control.Planner`) in place of the run's policy: the
         same line, twin and estimator (the run's env), the plan carried from cycle to cycle as the next warm
         start and begun again from the recipe when a new bar enters; the same shield after it.  It drives the
@@ -237,6 +261,7 @@ class PolicyModel:
         next_powers = planner.compiled()
         lp = params.line
         shield = jax.jit(_shield(env, lp, env.config.plant.spec.max_temperature - shield_margin, segments=True))
+        check = jax.jit(_safety_filter(env, params, safety_filter))
         carried = {"plan": planner.initial_plan(), "time": np.inf}
 
         def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -245,11 +270,13 @@ class PolicyModel:
             carried["time"] = float(time_s)
             bar = Planner.measured(temperature, present, tail, time_s, bool(in_hold), hold_time)
             power, carried["plan"], _ = next_powers(bar, carried["plan"])
-            return shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
+            power, shielded = shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
+            power, filtered = check(power, temperature, present, tail, time_s, in_hold, hold_time)
+            return power, shielded, filtered
 
         model = PolicyModel(f"mpc({run_dir.name})", decide, "full",
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
-                            env.config.line.n_segments, env, params)
+                            env.config.line.n_segments, env, params, safety_filter)
         model.warm_up()
         carried.update(plan=planner.initial_plan(), time=np.inf)  # the warm-up's call is not a bar
         return model
@@ -264,6 +291,11 @@ class PolicyModel:
     def setpoints(self, m: dict, estimate=None):
         """Powers (W) and shielded zones for the measurements ``m``; ``estimate``: (segment temperatures,
         on line, pyrometers accepted) from the :class:`LineObserver`, or None (soft sensor / pyrometers)."""
+        power, shielded, _ = self.decide_measured(m, estimate)
+        return power, shielded
+
+    def decide_measured(self, m: dict, estimate=None):
+        """:meth:`setpoints` with the zones the safety filter reduced: ``(powers W, shielded, filtered)``."""
         pyro = np.asarray(m["PyrometerTemperature"], np.float32)
         if estimate is not None:
             temperature, present, pyro_ok = estimate
@@ -273,10 +305,10 @@ class PolicyModel:
         else:
             temperature, present = m["SegmentTemperature"], m["SegmentOnLine"]
             pyro_ok = np.asarray(m["PyrometerBarPresent"], bool) & np.isfinite(pyro)
-        power, shielded = self.decide(*_args(temperature, present, m["TailPosition"], m["BarTime"],
-                                             m["Mode"] == "warm hold", m["HoldTime"], np.nan_to_num(pyro),
-                                             pyro_ok))
-        return np.asarray(power, np.float64), np.asarray(shielded)
+        power, shielded, filtered = self.decide(*_args(temperature, present, m["TailPosition"], m["BarTime"],
+                                                       m["Mode"] == "warm hold", m["HoldTime"], np.nan_to_num(pyro),
+                                                       pyro_ok))
+        return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
 
 
 class LineObserver:
@@ -439,6 +471,7 @@ class EdgeController:
         self.pieces = {}  # bar -> exit temperatures
         self.connections = 0
         self.rejected_readings = 0  # pyrometer readings the estimator rejected
+        self.filter_interventions = 0  # cycles in which the safety filter reduced a zone
         self.drift_alarms = []  # (cycle, text) of every zone's first drift alarm
         self._drift_seen = np.zeros(self.plant.n_zones, bool)
         self._held_bar = None
@@ -468,13 +501,15 @@ class EdgeController:
         if self.log:
             self.log.event(cycle, text)
 
-    def _row(self, m, model, powers, shielded, latency_ms, status, std_max=None, rejected="", line_powers=None):
+    def _row(self, m, model, powers, shielded, latency_ms, status, std_max=None, rejected="", line_powers=None,
+             filtered=None):
         """The cycle's row of the line log; ``powers`` None: nothing was written (or would be, in shadow mode)."""
         if not self.log:
             return
         extra = {"wall_time": f"{time.time():.3f}", "cycle": m.get("Cycle", ""), "model": model,
                  "estimate_std_max_k": "" if std_max is None else f"{std_max:.2f}", "pyrometers_rejected": rejected,
-                 "shielded": "" if shielded is None else int(np.sum(shielded)), "latency_ms": f"{latency_ms:.2f}",
+                 "shielded": "" if shielded is None else int(np.sum(shielded)),
+                 "filtered": "" if filtered is None else int(np.sum(filtered)), "latency_ms": f"{latency_ms:.2f}",
                  "status": status}
         for name, p in zip(self.setpoint_names, powers if powers is not None else [None] * len(self.setpoint_names)):
             extra[f"setpoint_{name[len('ZonePowerSetpoint'):]}_w"] = "" if p is None else f"{p:.1f}"
@@ -670,7 +705,9 @@ class EdgeController:
                     if rejected:
                         log.warning("cycle %s: pyrometer readings rejected: %s", m["Cycle"], rejected)
                     self._check_drift(m)
-                powers, shielded = self.models[which].setpoints(m, estimate)
+                powers, shielded, filtered = self.models[which].decide_measured(m, estimate)
+                if filtered.any():
+                    self.filter_interventions += 1
                 powers = self.safe(powers)
                 if self.shadow:
                     line_powers = [m[n] for n in self.setpoint_names]
@@ -684,7 +721,8 @@ class EdgeController:
                                                               {status_nodes[n]: v for n, v in names.items()})
                     except Exception as err:  # the measurements are the line's all the same: logged, then the fault
                         self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
-                                  f"write failed ({type(err).__name__}): nothing written", std_max, rejected)
+                                  f"write failed ({type(err).__name__}): nothing written", std_max, rejected,
+                                  filtered=filtered)
                         self._last_cycle = m["Cycle"]
                         raise
                     status = refused or "ok"
@@ -693,7 +731,7 @@ class EdgeController:
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
-                          line_powers)
+                          line_powers, filtered)
                 self._last_cycle = m["Cycle"]
         finally:
             try:
@@ -741,6 +779,7 @@ class EdgeController:
                 "rejected_readings": self.rejected_readings, "shadow": self.shadow,
                 "drift_alarms": [text for _, text in self.drift_alarms],
                 "fraction_desired": frac["desired"], "fraction_required": frac["required"],
-                "lease_refusals": self.lease_refusals}
+                "lease_refusals": self.lease_refusals, "filter_interventions": self.filter_interventions,
+                "safety_filter": bool(any(m is not None and m.safety_filter for m in self.models.values()))}
         # Strict JSON: no NaN or inf (null: not measured, e.g. no cycle or no finished bar yet).
         return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
