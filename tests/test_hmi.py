@@ -252,7 +252,7 @@ def test_the_reader_is_an_operator_on_the_secured_plc_and_reconnects_after_a_res
     async def until(check, timeout=20.0):
         deadline = time.monotonic() + timeout
         while not check():
-            assert time.monotonic() < deadline, reader.snapshot()
+            assert time.monotonic() < deadline, (reader.snapshot(), wrong.snapshot(), plc.intrusions[-5:])
             await asyncio.sleep(0.05)
 
     async def body():
@@ -269,8 +269,9 @@ def test_the_reader_is_an_operator_on_the_secured_plc_and_reconnects_after_a_res
                 plant.n_pyrometers
             assert snap["in_charge"]["who"] in ("none", "recipe fallback")  # no controller on this line
             json.dumps(snap, allow_nan=False)  # strict JSON (the exit temperatures are NaN before a bar)
-            await until(lambda: wrong.state == "disconnected" and wrong.connections == 0)
-            assert plc.intrusion_count >= 1 and any("login refused for user 'hmi'" in t for _, t in plc.intrusions)
+            # The wrong password: refused by the PLC (counted as an intrusion), never connected.
+            await until(lambda: any("login refused for user 'hmi'" in t for _, t in plc.intrusions))
+            assert wrong.state == "disconnected" and wrong.connections == 0, wrong.snapshot()
             await plc.stop_server()
             await until(lambda: reader.state == "disconnected")
             assert reader.snapshot()["values"] == {} and in_charge(reader.snapshot(), None)["who"] == "unknown"
@@ -281,7 +282,7 @@ def test_the_reader_is_an_operator_on_the_secured_plc_and_reconnects_after_a_res
             stop.set()
             await asyncio.gather(*polls)
             # The operator wrote and asked for nothing it may not: no intrusion but the wrong password's logins.
-            assert not [text for _, text in plc.intrusions if "login refused" not in text]
+            assert not [text for _, text in plc.intrusions if "login refused" not in text], plc.intrusions
             assert plc.setpoint_writes == 0
         finally:
             stop.set()

@@ -358,8 +358,10 @@ def parse_http(text: str) -> tuple[str, int]:
     return host.strip("[]"), number
 
 
-def make_app(hmi: Hmi):
-    """The aiohttp application: the page, its scripts, the layout, the state, the stream.  GET only."""
+def make_app(hmi: Hmi, stop: asyncio.Event | None = None):
+    """The aiohttp application: the page, its scripts, the layout, the state, the stream (which ends when
+    ``stop`` is set: a server shutting down does not wait on its browsers).  GET only."""
+    stop = stop or asyncio.Event()
     try:
         from aiohttp import web
     except ImportError as err:  # pragma: no cover - depends on the install
@@ -379,10 +381,10 @@ def make_app(hmi: Hmi):
                                            "X-Accel-Buffering": "no"})
         await resp.prepare(request)
         try:
-            while True:
+            while not stop.is_set():
                 await resp.write(f"data: {_dumps(hmi.snapshot())}\n\n".encode())
-                await asyncio.sleep(hmi.plc.refresh)
-        except (ConnectionResetError, asyncio.CancelledError):
+                await _wait(stop, hmi.plc.refresh)
+        except ConnectionResetError:  # the browser went away
             pass
         return resp
 
@@ -408,7 +410,7 @@ async def serve(hmi: Hmi, host: str, port: int, stop: asyncio.Event | None = Non
     from aiohttp import web
 
     stop = stop or asyncio.Event()
-    runner = web.AppRunner(make_app(hmi), access_log=None)
+    runner = web.AppRunner(make_app(hmi, stop), access_log=None, shutdown_timeout=2.0)
     await runner.setup()
     site = web.TCPSite(runner, host, port)
     try:
