@@ -6,7 +6,10 @@ updates its estimate of the bar's segment temperatures (:mod:`jaxforge.estimate`
 driven by the measured powers and movement, corrected by the pyrometers), builds the policy's
 observation from it (the same function the env uses), runs the trained policy deterministically (jitted
 on the host), applies the safety shield (the env's :func:`jaxforge.env.hot_zones`, on the estimate and on
-the pyrometers the estimator accepted), clips to ``[0, P_max]`` and writes one setpoint per controlled
+the pyrometers the estimator accepted), then the env's predictive safety filter
+(:func:`jaxforge.env.wrappers.safe_setpoints`, on the estimate: the coming period predicted at the worst corner
+of the run's physics ranges; ``control --safety-filter off`` to leave it out; the zones it reduced go to the
+record's ``filtered`` column), clips to ``[0, P_max]`` and writes one setpoint per controlled
 zone of the line file, with its status (``ControllerStatus``, ``PyrometerFlags``), in one call.
 
 * Observations: a ``full`` or ``estimated`` policy runs on the estimate; ``soft_sensor=True`` reads the
