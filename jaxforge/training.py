@@ -7,10 +7,16 @@ finite, appends the CSV (and TensorBoard), reports progress and writes an atomic
 non-finite loss stops the run and keeps the last good checkpoint; Ctrl-C saves one; ``--resume``
 continues from it.  ``--init-from RUN_DIR`` starts a new run from another run's trained policy
 (:func:`check_init_from`, :meth:`Trainer.initial_state`).
+
+``--sweep NAME=V1,V2,...`` stacks sweep configurations x seeds as the runs of one compiled program
+(:mod:`jaxforge.experiment.sweep`: the swept values are traced inputs of the chunk); ``--distributed``
+spreads the runs (``--shard runs``) or the environments (``--shard envs``) over the devices of several
+processes (:func:`initialize_distributed`): every process computes, process 0 writes the run directory.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,6 +29,7 @@ from jaxforge.agents.finetune import make_finetune
 from jaxforge.agents.ppo import initial_params, make_train, normalizer
 from jaxforge.devices import batch_mesh, mesh_size
 from jaxforge.experiment import Experiment, build_env, describe, experiment_from_args
+from jaxforge.experiment import sweep as sweeps
 from jaxforge.experiment.artifact import load_policy_state, policy_templates
 from jaxforge.experiment.evaluation import evaluate_run
 from jaxforge.experiment.rundir import (CHECKPOINT, CONFIG, CsvLog, load_checkpoint, load_config, load_description,
@@ -32,14 +39,30 @@ from jaxforge.twin import resolve_line
 FINETUNE_CSV = "finetune.csv"
 #: Columns of progress.csv: the episode figures of the env (``<name>_100``) come after these.
 PPO_FIELDS = ("seed", "update", "env_steps", "episodes")
+SWEEP_FIELD = "config"  # progress.csv's and finetune.csv's column of the sweep configuration (with --sweep only)
 PPO_TAIL = ("reward_mean", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "grad_norm",
             "log_std", "shield_rate", "filter_rate", "steps_per_second", "wall_seconds")
 FINETUNE_FIELDS = ("seed", "step", "loss", "desired", "overheated", "grad_norm", "lr", "wall_seconds")
 
 
+def to_host(tree):
+    """``tree`` as numpy on this host.  In a multi-process run an array sharded over other processes' devices
+    is gathered (a collective: every process calls this at the same point)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
+def is_writer() -> bool:
+    """Whether this process writes the run directory and prints progress (process 0 of a multi-process run)."""
+    return jax.process_index() == 0
+
+
 class Trainer:
-    """The compiled functions of one experiment (vmapped over seeds, the environments sharded over
-    ``run.devices`` local devices)."""
+    """The compiled functions of one experiment, vmapped over its runs (sweep configurations x seeds: run
+    ``c * num_seeds + s``), sharded over ``run.devices`` devices by environments or by runs (``run.shard``)."""
 
     def __init__(self, exp: Experiment):
         exp.validate()
@@ -50,9 +73,16 @@ class Trainer:
         self.init_meta = None
         self.env, self.env_params = build_env(exp)
         self.ppo = exp.ppo
-        init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params)
+        # The sweep's configurations ([{}] without one) and the traced values of every run (run axis first).
+        self.configs = exp.sweep_configs()
+        self.sweeping = bool(exp.run.sweep)
+        self.num_runs = len(self.configs) * exp.run.num_seeds
+        init, chunk, policy, self.network = make_train(self.ppo, self.env, self.env_params,
+                                                       env_values=sweeps.env_values)
         self.policy = policy
-        self.mesh = environment_mesh(exp.run.devices, exp.ppo.num_envs)
+        self.mesh = run_mesh(exp.run.devices, exp.run.shard, exp.ppo.num_envs, self.num_runs)
+        hp = sweeps.hyperparameters(self.configs, exp.run.num_seeds) if self.sweeping else {}
+        self.hp = self.replicate(hp)  # placed as the parameters are: a run's values beside its state
         obs_size = self.env.observation_size()
         params_one = jax.jit(lambda k: initial_params(self.network, obs_size, k))
         init_fn = jax.jit(jax.vmap(init))
@@ -60,11 +90,16 @@ class Trainer:
         def params_fn(keys):
             # Seed by seed, then stacked: the orthogonal initialisation is a QR decomposition, and jaxlib's
             # batched QR kernel (vmapped over seeds) deadlocks intermittently on the CPU (bench/NOTES.md).
-            return jax.tree.map(lambda *leaves: jnp.stack(leaves), *[params_one(k) for k in keys])
+            # Every configuration of a sweep starts from its seed's parameters: computed once per seed.
+            per_seed = [params_one(k) for k in keys[:exp.run.num_seeds]]
+            return jax.tree.map(lambda *leaves: jnp.stack(leaves), *(per_seed * len(self.configs)))
 
-        self.init = lambda keys: init_fn(keys, params_fn(keys))
-        self.init_with = init_fn  # init_with(keys, stacked params): a fresh state around given parameters
-        self.chunk = jax.jit(jax.vmap(chunk))
+        self.init = lambda keys: init_fn(keys, params_fn(keys), hp)
+        # init_with(keys, stacked params): a fresh state around given parameters
+        self.init_with = lambda keys, params: init_fn(keys, params, hp)
+        compiled = jax.jit(jax.vmap(chunk))
+        # chunk(state): one chunk of every run, the sweep's traced values (self.hp, run axis first) beside the state.
+        self.chunk = lambda state: compiled(state, self.hp)
         self.finetune_cfg = exp.finetune_resolved()
         ft_init, ft_chunk = make_finetune(self.finetune_cfg, self.env, self.env_params, self.network,
                                           normalizer(self.ppo.normalize_obs))
@@ -74,26 +109,48 @@ class Trainer:
 
     @property
     def csv_fields(self) -> tuple:
-        return PPO_FIELDS + self.metric_names + PPO_TAIL
+        head = PPO_FIELDS[:1] + ((SWEEP_FIELD,) if self.sweeping else ()) + PPO_FIELDS[1:]
+        return head + self.metric_names + PPO_TAIL
+
+    def run_ids(self, run: int) -> dict:
+        """The CSV's identification of run ``run``: its seed, and its sweep configuration with a sweep."""
+        seeds = self.exp.run.num_seeds
+        return {"seed": run % seeds, SWEEP_FIELD: run // seeds} if self.sweeping else {"seed": run}
 
     def initial_finetune(self, state):
-        """A fresh fine-tuning state that starts from the PPO policy of every seed."""
+        """A fresh fine-tuning state that starts from the PPO policy of every run."""
         keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(self.seed_keys())
-        return self.finetune_init(jax.device_get(state.params), keys)
+        return self.place_runs(self.finetune_init(to_host(state.params), keys))
 
     def seed_keys(self):
-        return jax.random.split(jax.random.PRNGKey(self.exp.run.seed), self.exp.run.num_seeds)
+        """The key of every run: configuration ``c`` of a sweep trains on the seeds' keys (common random numbers
+        across configurations: run ``c * num_seeds + s`` is seed ``s`` of ``--num-seeds``)."""
+        keys = jax.random.split(jax.random.PRNGKey(self.exp.run.seed), self.exp.run.num_seeds)
+        return jnp.tile(keys, (len(self.configs), 1)) if self.sweeping else keys
 
-    def place(self, state):
-        """Shard the environment axis of the in-flight environments over the mesh, replicate the rest.
-        The jitted chunk then runs SPMD: each device steps its share of the environments."""
-        if self.mesh is None:
-            return state
+    def place_runs(self, tree):
+        """``tree`` (run axis first) with its runs split over the mesh (``--shard runs``); unchanged otherwise.
+        In a multi-process run every process holds the whole tree (:func:`_global`)."""
+        if self.mesh is None or self.exp.run.shard != "runs":
+            return tree
         from jax.sharding import NamedSharding, PartitionSpec
 
-        by_env = NamedSharding(self.mesh, PartitionSpec(None, "envs"))  # (seeds, envs, ...)
+        return _global(tree, lambda x: NamedSharding(self.mesh, PartitionSpec("runs")))
+
+    def place(self, state):
+        """``--shard envs``: the environment axis of the in-flight environments over the mesh, the rest
+        replicated (each device steps its share of every run's environments; XLA inserts the reductions of
+        the update).  ``--shard runs``: every leaf's run axis over the mesh (each device trains whole runs)."""
+        if self.mesh is None:
+            return state
+        if self.exp.run.shard == "runs":
+            return self.place_runs(state)
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        by_env = NamedSharding(self.mesh, PartitionSpec(None, "envs"))  # (runs, envs, ...)
         state = self.replicate(state)
-        return state.replace(env_state=jax.device_put(state.env_state, by_env), obs=jax.device_put(state.obs, by_env))
+        return state.replace(env_state=_global(state.env_state, lambda x: by_env),
+                             obs=_global(state.obs, lambda x: by_env))
 
     def initial_state(self):
         """The state before the first update.  With ``--init-from``: every seed starts from the source run's
@@ -104,7 +161,7 @@ class Trainer:
         if self.init_from is None:
             return self.place(self.init(keys))
         params, obs_norm, self.init_meta = self.source_policy()
-        n = self.exp.run.num_seeds
+        n = self.num_runs
         stack = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)  # noqa: E731
         return self.place(self.init_with(keys, stack(params)).replace(obs_norm=stack(obs_norm)))
 
@@ -117,32 +174,63 @@ class Trainer:
                                  against="this run's network and observation (init_from, --init-from)")
 
     def replicate(self, tree):
-        """``tree`` replicated over the mesh (unchanged with one device): parameters, statistics."""
+        """``tree`` placed as the state's parameters are (unchanged with one device): replicated over the mesh
+        with ``--shard envs``, split by runs with ``--shard runs``."""
         if self.mesh is None:
             return tree
+        if self.exp.run.shard == "runs":
+            return self.place_runs(tree)
         from jax.sharding import NamedSharding, PartitionSpec
 
-        return jax.device_put(tree, jax.tree.map(lambda _: NamedSharding(self.mesh, PartitionSpec()), tree))
+        return _global(tree, lambda x: NamedSharding(self.mesh, PartitionSpec()))
 
 
-def environment_mesh(devices: int, num_envs: int):
-    """A 1-D mesh ("envs") over the first ``devices`` devices (0: all); None for one device.
+def _global(tree, sharding_of):
+    """Every leaf of ``tree`` as an array with ``sharding_of(leaf)``.  In a multi-process run each process holds
+    the whole tree (built from the same seeds, or read from the checkpoint) and keeps its devices' shards."""
+    if jax.process_count() == 1:
+        return jax.tree.map(lambda x: jax.device_put(x, sharding_of(x)), tree)
 
-    In a multi-host run (``--distributed``) ``jax.devices()`` spans every host, and every process builds
-    the same initial state from the same seed, so the global mesh sees consistent shards."""
-    mesh = batch_mesh(devices, "envs")
-    if num_envs % mesh_size(mesh):
-        raise ValueError(f"num_envs ({num_envs}) must be divisible by the {mesh_size(mesh)} devices")
+    def put(x):
+        host = np.asarray(to_host(x) if isinstance(x, jax.Array) and not x.is_fully_addressable else x)
+        return jax.make_array_from_callback(host.shape, sharding_of(x), lambda idx: host[idx])
+
+    return jax.tree.map(put, tree)
+
+
+def run_mesh(devices: int, shard: str, num_envs: int, num_runs: int):
+    """A 1-D mesh over the first ``devices`` devices (0: all), named by what it splits: "envs" (each run's
+    environments) or "runs" (sweep configurations x seeds); None for one device.
+
+    In a multi-process run (``--distributed``) ``jax.devices()`` spans every process's devices, and every
+    process builds the same initial state from the same seed, so the global mesh sees consistent shards."""
+    mesh = batch_mesh(devices, shard)
+    n = mesh_size(mesh)
+    if shard == "envs" and num_envs % n:
+        raise ValueError(f"num_envs ({num_envs}) must be divisible by the {n} devices")
+    if shard == "runs" and num_runs % n:
+        raise ValueError(f"shard 'runs': the {num_runs} runs (sweep configurations x num_seeds) must be divisible by "
+                         f"the {n} devices")
     return mesh
 
 
-def tensorboard_writers(run_dir: Path, num_seeds: int) -> list:
-    """One tensorboardX SummaryWriter per seed (the optional 'tensorboard' extra)."""
+def environment_mesh(devices: int, num_envs: int):
+    """The mesh of ``--shard envs`` (:func:`run_mesh`)."""
+    return run_mesh(devices, "envs", num_envs, 1)
+
+
+def tensorboard_writers(run_dir: Path, trainer: "Trainer") -> list:
+    """One tensorboardX SummaryWriter per run (the optional 'tensorboard' extra): ``seed<N>``, with a sweep
+    ``config<C>_seed<N>``."""
     try:
         from tensorboardX import SummaryWriter
     except ImportError as err:
         raise ValueError("--tensorboard needs tensorboardX: pip install 'jaxforge[tensorboard]'") from err
-    return [SummaryWriter(str(run_dir / "tensorboard" / f"seed{s}")) for s in range(num_seeds)]
+    names = []
+    for r in range(trainer.num_runs):
+        ids = trainer.run_ids(r)
+        names.append((f"config{ids[SWEEP_FIELD]}_" if SWEEP_FIELD in ids else "") + f"seed{ids['seed']}")
+    return [SummaryWriter(str(run_dir / "tensorboard" / n)) for n in names]
 
 
 # ------------------------------------------------------------------------------------------ driver
@@ -169,7 +257,7 @@ def run_phase(phase: Phase, state, writers, out):
         t0 = time.time()
         try:
             new, m = phase.chunk(state)
-            m = jax.device_get(m)
+            m = to_host(m)
         except KeyboardInterrupt:
             raise Interrupted(state) from None
         if not np.all(m["finite"]):
@@ -178,14 +266,16 @@ def run_phase(phase: Phase, state, writers, out):
                            "run stopped, the last good checkpoint is kept")
         state = new
         rows = phase.rows(m, time.time() - t0, time.time() - start)
-        phase.csv.append(rows)
+        if phase.csv is not None:  # process 0 of a multi-process run writes; every process computes
+            phase.csv.append(rows)
         for row in rows:
             for k, v in row.items():
                 if writers and k not in ("seed", "update", "env_steps", "step") and isinstance(v, float):
-                    writers[int(row["seed"])].add_scalar(f"{phase.name}/{k}", v, int(row.get("env_steps", row.get("step"))))
+                    writers[int(row["run"])].add_scalar(f"{phase.name}/{k}", v, int(row.get("env_steps", row.get("step"))))
         for w in writers:
             w.flush()
-        print(phase.progress(state, m, time.time() - t0, time.time() - start), end="", file=out, flush=True)
+        if is_writer():
+            print(phase.progress(state, m, time.time() - t0, time.time() - start), end="", file=out, flush=True)
         phase.checkpoint(state)
     return state, None
 
@@ -208,10 +298,10 @@ class PPOPhase(Phase):
 
     def __init__(self, trainer: Trainer, run_dir: Path, append: bool):
         self.t, self.run_dir = trainer, run_dir
-        self.csv = CsvLog(run_dir / "progress.csv", trainer.csv_fields, append=append)
+        self.csv = CsvLog(run_dir / "progress.csv", trainer.csv_fields, append=append) if is_writer() else None
 
     def done(self, state):
-        return int(state.update[0])
+        return int(to_host(state.update)[0])
 
     def total(self):
         return self.t.ppo.num_updates
@@ -220,15 +310,15 @@ class PPOPhase(Phase):
         return self.t.chunk(state)
 
     def rows(self, m, seconds, wall):
-        ppo, seeds = self.t.ppo, self.t.exp.run.num_seeds
-        sps = ppo.updates_per_chunk * ppo.batch_size * seeds / seconds
+        ppo, runs = self.t.ppo, self.t.num_runs
+        sps = ppo.updates_per_chunk * ppo.batch_size * runs / seconds
         out = []
-        for s in range(seeds):
+        for s in range(runs):
             for u in range(ppo.updates_per_chunk):
-                row = {k: float(np.asarray(m[k])[s, u]) for k in self.csv.fields if k in m}
+                row = {k: float(np.asarray(m[k])[s, u]) for k in self.t.csv_fields if k in m}
                 steps = int(m["env_steps"][s, u])
-                row.update(seed=s, update=steps // ppo.batch_size, env_steps=steps, episodes=int(m["episodes"][s, u]),
-                           steps_per_second=sps, wall_seconds=wall)
+                row.update(update=steps // ppo.batch_size, env_steps=steps, episodes=int(m["episodes"][s, u]),
+                           steps_per_second=sps, wall_seconds=wall, run=s, **self.t.run_ids(s))
                 out.append(row)
         self.sps = sps
         return out
@@ -236,7 +326,7 @@ class PPOPhase(Phase):
     def progress(self, state, m, seconds, wall):
         ppo = self.t.ppo
         total = ppo.num_updates * ppo.batch_size
-        done = int(state.env_steps[0])
+        done = int(m["env_steps"][0, -1])
         eta = (total - done) / self.sps if self.sps > 0 else float("nan")
         with np.errstate(all="ignore"):  # NaN until the first episode has ended
             last = {k: float(np.mean(np.asarray(m[k])[:, -1])) for k in self.t.metric_names if k in m}
@@ -246,7 +336,9 @@ class PPOPhase(Phase):
                 f"{self.sps / 1e3:6.1f}k steps/s  {figures}  {wall:5.0f}s  ETA {eta:5.0f}s")
 
     def checkpoint(self, state):
-        save_checkpoint(self.run_dir, state, self.t.exp, {"env_steps": int(state.env_steps[0])})
+        state = to_host(state)
+        if is_writer():
+            save_checkpoint(self.run_dir, state, self.t.exp, {"env_steps": int(state.env_steps[0])})
 
 
 class FinetunePhase(Phase):
@@ -254,11 +346,12 @@ class FinetunePhase(Phase):
 
     def __init__(self, trainer: Trainer, run_dir: Path, train_state, append: bool):
         self.t, self.run_dir, self.train_state = trainer, run_dir, train_state
-        self.csv = CsvLog(run_dir / FINETUNE_CSV, FINETUNE_FIELDS, append=append)
-        self.obs_norm = jax.device_get(train_state.obs_norm)
+        fields = FINETUNE_FIELDS[:1] + ((SWEEP_FIELD,) if trainer.sweeping else ()) + FINETUNE_FIELDS[1:]
+        self.csv = CsvLog(run_dir / FINETUNE_CSV, fields, append=append) if is_writer() else None
+        self.obs_norm = trainer.place_runs(to_host(train_state.obs_norm))
 
     def done(self, state):
-        return int(state.step[0])
+        return int(to_host(state.step)[0])
 
     def total(self):
         return self.t.finetune_cfg.steps
@@ -268,15 +361,15 @@ class FinetunePhase(Phase):
 
     def rows(self, m, seconds, wall):
         out = []
-        for s in range(self.t.exp.run.num_seeds):
+        for s in range(self.t.num_runs):
             for u in np.flatnonzero(m["active"][s]):
                 row = {k: float(m[k][s, u]) for k in FINETUNE_FIELDS[2:-1]}
-                out.append(dict(row, seed=s, step=int(m["step"][s, u]), wall_seconds=wall))
+                out.append(dict(row, step=int(m["step"][s, u]), wall_seconds=wall, run=s, **self.t.run_ids(s)))
         return out
 
     def progress(self, state, m, seconds, wall):
-        done, total = int(state.step[0]), self.total()
         last = int(np.flatnonzero(m["active"][0])[-1])
+        done, total = int(m["step"][0, last]), self.total()
         return (f"\rfine-tuning through the twin [{_bar(done / total)}] {done}/{total} steps  "
                 f"loss {np.mean(m['loss'][:, last]):7.3f}  desired {100 * np.mean(m['desired'][:, last]):5.1f}% "
                 f"(batch of {self.t.finetune_cfg.episodes})  {wall:5.0f}s")
@@ -286,9 +379,10 @@ class FinetunePhase(Phase):
         return self.train_state.replace(params=self.t.replicate(ft_state.params))
 
     def checkpoint(self, state):
-        ts = self.with_policy(state)
-        save_checkpoint(self.run_dir, ts, self.t.exp, {"env_steps": int(ts.env_steps[0]),
-                                                       "finetune_steps": int(state.step[0])}, finetune=state)
+        ts, state = to_host((self.with_policy(state), state))
+        if is_writer():
+            save_checkpoint(self.run_dir, ts, self.t.exp, {"env_steps": int(ts.env_steps[0]),
+                                                           "finetune_steps": int(state.step[0])}, finetune=state)
 
 
 # ------------------------------------------------------------------------------------ --init-from
@@ -375,20 +469,25 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
     elif (run_dir / CHECKPOINT).exists():
         raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --name for a new one")
     trainer = Trainer(exp)
+    writer = is_writer()
+    if not writer:  # another process of a multi-process run: it computes, process 0 writes and prints
+        out = open(os.devnull, "w")
     run_dir.mkdir(parents=True, exist_ok=True)
 
     state = trainer.initial_state()
     ft_state = None
     if exp.run.resume:
-        state, _, _ = load_checkpoint(run_dir, state)
+        state, _, _ = load_checkpoint(run_dir, to_host(state))
         state = trainer.place(state)
-        ft_state = load_finetune(run_dir, trainer.initial_finetune(state))
+        ft_state = load_finetune(run_dir, to_host(trainer.initial_finetune(state)))
+        if ft_state is not None:
+            ft_state = trainer.place_runs(ft_state)
         if ft_state is not None and int(state.update[0]) < trainer.ppo.num_updates:
             raise ValueError(f"--resume: {run_dir} has been fine-tuned through the twin; PPO cannot go on after that "
                              f"(--total-timesteps {exp.ppo.total_timesteps:,} > the {int(state.env_steps[0]):,} done): "
                              "start a new run")
-        print(f"resumed {run_dir} at {int(state.env_steps[0]):,} env steps"
-              + (f", {int(ft_state.step[0])} fine-tuning steps" if ft_state is not None else ""), file=out)
+        print(f"resumed {run_dir} at {int(to_host(state.env_steps)[0]):,} env steps"
+              + (f", {int(to_host(ft_state.step)[0])} fine-tuning steps" if ft_state is not None else ""), file=out)
     elif trainer.init_from is not None:
         meta = trainer.init_meta or {}
         done = f"{meta['env_steps']:,} env steps" if "env_steps" in meta else "its checkpoint"
@@ -396,9 +495,17 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
             done += f" and {meta['finetune_steps']} fine-tuning steps"
         print(f"every seed starts from the policy of {trainer.init_from} (its seed 0, after {done}); "
               f"optimiser and env steps fresh, on {describe(exp)['line_file']}", file=out)
-    save_config(run_dir, exp, describe(exp))
+    if trainer.sweeping:
+        print(f"sweep: {len(trainer.configs)} configurations x {exp.run.num_seeds} seed(s) = {trainer.num_runs} runs "
+              f"in one compiled program: " + "; ".join(f"{c}: {sweeps.label(v)}" for c, v in enumerate(trainer.configs)),
+              file=out)
+    if jax.process_count() > 1:
+        print(f"{jax.process_count()} processes, {len(jax.devices())} devices, sharded by {exp.run.shard}"
+              f" ({len(jax.local_devices())} on this process)", file=out)
+    if writer:
+        save_config(run_dir, exp, describe(exp))
 
-    writers = tensorboard_writers(run_dir, exp.run.num_seeds) if exp.run.tensorboard else []
+    writers = tensorboard_writers(run_dir, trainer) if exp.run.tensorboard and writer else []
     start = time.time()
     stopped = None
     try:
@@ -420,34 +527,89 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
         state = err.state
         for wr in writers:
             wr.close()
+        # Ctrl-C reaches every process of a multi-process run (srun forwards it); each one gathers, process 0 saves.
+        state, ft_state = to_host((state, ft_state))
         meta = {"env_steps": int(state.env_steps[0]), "interrupted": True}
         if ft_state is not None:
             meta["finetune_steps"] = int(ft_state.step[0])
-        save_checkpoint(run_dir, state, exp, meta, finetune=ft_state)
+        if writer:
+            save_checkpoint(run_dir, state, exp, meta, finetune=ft_state)
         print(f"\ninterrupted: checkpoint saved in {run_dir} at {int(state.env_steps[0]):,} steps "
               f"(continue with --resume --name {exp.run_name})", file=out)
         return run_dir
     print("", file=out)
     for wr in writers:
         wr.close()
+    # The final state on this host (gathered from every process's devices in a multi-process run).
+    state, ft_state = to_host((state, ft_state))
+    if not writer:
+        return run_dir
     try:
-        from jaxforge.evaluate.figures import plot_finetune_curve, plot_training_curve
-
-        plot_training_curve(run_dir / "progress.csv", run_dir / "training_curve.png")
-        if (run_dir / FINETUNE_CSV).is_file():
-            plot_finetune_curve(run_dir / FINETUNE_CSV, run_dir / "finetune_curve.png")
+        plot_curves(run_dir, trainer)
     except ImportError:  # matplotlib is the optional "plot" extra
         pass
     if stopped:
         print(f"{stopped} ({run_dir})", file=out)
         raise FloatingPointError(stopped)
-    print(f"trained {int(state.env_steps[0]):,} env steps x {exp.run.num_seeds} seed(s)"
+    runs = f"{exp.run.num_seeds} seed(s)" + (f" x {len(trainer.configs)} configurations" if trainer.sweeping else "")
+    print(f"trained {int(state.env_steps[0]):,} env steps x {runs}"
           + (f" and {int(ft_state.step[0])} fine-tuning steps" if ft_state is not None else "")
           + f" in {time.time() - start:.0f} s", file=out)
     if exp.eval.episodes:
-        evaluate_run(exp, trainer.policy, state.params, state.obs_norm, run_dir,
-                     log=lambda msg: print(msg, file=out, flush=True))
+        log = lambda msg: print(msg, file=out, flush=True)  # noqa: E731
+        result = evaluate_run(exp, trainer.policy, state.params, state.obs_norm, run_dir, log=log,
+                              configs=len(trainer.configs) if trainer.sweeping else None)
+        if trainer.sweeping:
+            sweeps.write_report(run_dir, exp, trainer.configs, result, log=log)
     return run_dir
+
+
+def plot_curves(run_dir: Path, trainer: Trainer) -> None:
+    """training_curve.png (and finetune_curve.png); with a sweep one of each per configuration
+    (``training_curve_config<C>.png``, its seeds as the lines)."""
+    import csv
+
+    from jaxforge.evaluate.figures import plot_finetune_curve, plot_training_curve
+
+    for name, plot in (("progress.csv", plot_training_curve), (FINETUNE_CSV, plot_finetune_curve)):
+        path = run_dir / name
+        stem = "training_curve" if name == "progress.csv" else "finetune_curve"
+        if not path.is_file():
+            continue
+        if not trainer.sweeping:
+            plot(path, run_dir / f"{stem}.png")
+            continue
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        for c in range(len(trainer.configs)):
+            part = run_dir / f".{stem}_config{c}.csv"
+            with open(part, "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["seed"])
+                w.writeheader()
+                w.writerows(r for r in rows if int(r[SWEEP_FIELD]) == c)
+            plot(part, run_dir / f"{stem}_config{c}.png")
+            part.unlink()
+
+
+def initialize_distributed(**overrides) -> None:
+    """``jax.distributed.initialize`` before anything else touches a device (``--distributed``).
+
+    On SLURM (and the other clusters JAX detects: Open MPI, Kubernetes, Cloud TPU) the coordinator, the process
+    count and the process id come from the cluster's environment.  Elsewhere set ``JAX_COORDINATOR_ADDRESS``
+    (host:port of process 0), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` in every process's environment (JAX
+    itself reads only the first; this reads the other two).  CPU devices talk over gloo
+    (``jax_cpu_collectives_implementation``, set here before the backend starts; GPUs use NCCL).  The
+    shutdown waits up to a day: process 0 evaluates the run after training while the others wait for it."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    kwargs = {}
+    for env, key in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
+        if os.environ.get(env, "") != "":
+            try:
+                kwargs[key] = int(os.environ[env])
+            except ValueError:
+                raise ValueError(f"--distributed: {env} must be an integer, got {os.environ[env]!r}") from None
+    kwargs.update(overrides)
+    jax.distributed.initialize(shutdown_timeout_seconds=24 * 3600, **kwargs)
 
 
 def main(argv=None) -> int:
@@ -455,7 +617,7 @@ def main(argv=None) -> int:
         exp = experiment_from_args(argv, description="Train a PPO controller of the controlled zones on the twin.")
         exp.validate()
         if exp.run.distributed:
-            jax.distributed.initialize()  # coordinator, process count and id from the cluster environment
+            initialize_distributed()
         train(exp)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -21,6 +21,7 @@ LAYERS = {
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
     "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM
     "jaxforge.experiment": 6,
+    "jaxforge.experiment.sweep": 6,  # sweeps in one jit: the --sweep grid, its traced values, the report
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,
     "jaxforge.training": 7, "jaxforge.search": 7, "jaxforge.gym": 7, "jaxforge.deploy": 7,

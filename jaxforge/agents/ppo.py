@@ -27,6 +27,11 @@ from jaxforge.agents.networks import ActorCritic, ObsNormalizer, all_finite, gau
 
 HISTORY = 100  # episodes in the running statistics ("mean of the last 100 episode returns")
 
+#: PPO settings that are values, not shapes: ``train_chunk(state, hp)`` takes any of them as a traced scalar
+#: (``hp[name]``, vmappable over runs: a sweep in one compiled program); a setting not in ``hp`` is the
+#: config's Python number, compiled in as before.
+SWEEPABLE = ("lr", "ent_coef", "clip_eps", "gae_lambda", "gamma", "vf_coef", "max_grad_norm")
+
 
 def _f(default, help, **kw):
     """A config field with its documentation (the CLI's help text) in the metadata."""
@@ -240,8 +245,15 @@ def make_policy(network, normalize_obs: bool):
     return policy
 
 
-def make_train(config: PPOConfig, env, env_params):
-    """Pure ``init`` and ``train_chunk`` for one seed (vmap them for several)."""
+def make_train(config: PPOConfig, env, env_params, env_values=None):
+    """Pure ``init(key, params=None, hp=None)`` and ``train_chunk(state, hp=None)`` for one seed (vmap them
+    for several).
+
+    ``hp``: a dict of traced hyperparameters, vmappable with the state (a sweep): names of
+    :data:`SWEEPABLE` replace the config's values; any other name is the env's, and
+    ``env_values(env_params, hp) -> env_params`` (given by the caller, who knows the env's parameters) puts
+    it into the env parameters the rollout uses.  ``hp=None`` or ``{}``: the config's values, the program
+    compiled as without sweeps."""
     config.validate()
     if config.reset_pool and not getattr(env, "supports_reset_to", False):
         raise ValueError("PPOConfig.reset_pool needs an env that declares supports_reset_to (its step takes "
@@ -249,19 +261,36 @@ def make_train(config: PPOConfig, env, env_params):
     metric_names = tuple(getattr(env, "metric_names", ("return",)))
     network = make_network(config, env.num_actions)
     n_opt_steps = config.num_updates * config.update_epochs * config.num_minibatches
-    lr = optax.linear_schedule(config.lr, 0.0, n_opt_steps) if config.anneal_lr else config.lr
-    optimizer = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+    def make_optimizer(lr, max_grad_norm):
+        # The learning rate and the clip norm may be traced (a sweep): the schedule is jnp arithmetic on them,
+        # and the optimizer state (Adam's moments, the schedule's count) does not depend on their values.
+        schedule = optax.linear_schedule(lr, 0.0, n_opt_steps) if config.anneal_lr else lr
+        return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(schedule, eps=1e-5))
+
+    optimizer = make_optimizer(config.lr, config.max_grad_norm)
     obs_size = env.observation_size()
     v_reset = jax.vmap(env.reset, in_axes=(0, None))
     v_step = jax.vmap(env.step, in_axes=(0, 0, 0, None, 0) if config.reset_pool else (0, 0, 0, None))
 
     norm = normalizer(config.normalize_obs)
 
-    def init(key, params=None) -> TrainState:
+    def values(hp):
+        """``hv(name)`` (the traced hyperparameter, else the config's) and the env parameters of ``hp``."""
+        hp = dict(hp or {})
+        env_keys = sorted(set(hp) - set(SWEEPABLE))
+        if env_keys and env_values is None:
+            raise ValueError(f"hyperparameters {env_keys} are not PPO's ({SWEEPABLE}) and make_train was given "
+                             "no env_values to put them into the env parameters")
+        params = env_values(env_params, hp) if env_keys else env_params
+        return (lambda name: hp[name] if name in hp else getattr(config, name)), params
+
+    def init(key, params=None, hp=None) -> TrainState:
         _, k_env, k_run = jax.random.split(key, 3)
         if params is None:
             params = initial_params(network, obs_size, key)
-        obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), env_params)
+        _, run_params = values(hp)
+        obs, env_state = v_reset(jax.random.split(k_env, config.num_envs), run_params)
         obs_norm = ObsNormalizer.create(obs_size).update(obs) if config.normalize_obs else ObsNormalizer.create(obs_size)
         zero = jnp.asarray(0, jnp.int32)
         return TrainState(params, optimizer.init(params), obs_norm, env_state, obs, k_run, zero, zero, zero,
@@ -269,7 +298,9 @@ def make_train(config: PPOConfig, env, env_params):
 
     policy = make_policy(network, config.normalize_obs)
 
-    def _update(state: TrainState, _):
+    def _update(state: TrainState, hp):
+        hv, env_params = values(hp)
+        optimizer = make_optimizer(hv("lr"), hv("max_grad_norm"))
         # ------------------------------------------------------------------ rollout
         rng, k_pool = jax.random.split(state.rng)
         # Each environment's next episode, drawn once for the rollout (see PPOConfig.reset_pool).
@@ -294,9 +325,11 @@ def make_train(config: PPOConfig, env, env_params):
         (env_state, last_obs, rng), (traj, infos, raw_obs) = jax.lax.scan(
             _env_step, (state.env_state, state.obs, rng), None, config.num_steps)
         last_value = network.apply(state.params, norm(state.obs_norm, last_obs))[2]
-        advantages, targets = compute_gae(traj, last_value, config.gamma, config.gae_lambda)
+        advantages, targets = compute_gae(traj, last_value, hv("gamma"), hv("gae_lambda"))
 
         # ------------------------------------------------------------------ PPO epochs
+        clip_eps = hv("clip_eps")
+
         def _loss(params, batch):
             t, adv, target = batch
             mean, log_std, value = network.apply(params, t.obs)
@@ -304,13 +337,13 @@ def make_train(config: PPOConfig, env, env_params):
             ratio = jnp.exp(log_prob - t.log_prob)
             if config.normalize_advantages:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv))
+            pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * adv))
             v_loss = 0.5 * jnp.mean((value - target) ** 2)
             entropy = jnp.mean(gaussian_entropy(log_std))
-            total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
+            total = pg + hv("vf_coef") * v_loss - hv("ent_coef") * entropy
             aux = {"policy_loss": pg, "value_loss": v_loss, "entropy": entropy,
                    "approx_kl": jnp.mean((ratio - 1) - jnp.log(ratio)),
-                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > config.clip_eps)}
+                   "clip_fraction": jnp.mean(jnp.abs(ratio - 1) > clip_eps)}
             return total, aux
 
         def _epoch(carry, _):
@@ -347,7 +380,7 @@ def make_train(config: PPOConfig, env, env_params):
                        log_std=jnp.mean(params["params"]["log_std"]), **summarize_stats(stats))
         return new_state, metrics
 
-    def train_chunk(state: TrainState):
-        return jax.lax.scan(_update, state, None, config.updates_per_chunk)
+    def train_chunk(state: TrainState, hp=None):
+        return jax.lax.scan(lambda st, _: _update(st, hp), state, None, config.updates_per_chunk)
 
     return init, train_chunk, policy, network

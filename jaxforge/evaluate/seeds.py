@@ -61,18 +61,19 @@ def summarise(values, confidence: float = CONFIDENCE) -> dict:
             "iqm": interquartile_mean(x), "min": min(x), "max": max(x), "confidence": confidence}
 
 
-_SEED_NAME = re.compile(r"^drl(?:_seed(\d+))?((?:_deterministic)?(?:_on_estimate)?)$")
+_SEED_NAME = re.compile(r"^drl((?:_config\d+)?)(?:_seed(\d+))?((?:_deterministic)?(?:_on_estimate)?)$")
 
 
 def seed_groups(names) -> dict:
     """``{kind: [(seed, name), ...]}`` of the per-seed policy controllers among ``names``: ``drl`` is seed 0
-    of kind ``drl``, ``drl_seed3_deterministic`` seed 3 of ``drl_deterministic``; other names are left out."""
+    of kind ``drl``, ``drl_seed3_deterministic`` seed 3 of ``drl_deterministic``; a sweep's configuration is
+    part of the kind (``drl_config2_seed1`` is seed 1 of ``drl_config2``); other names are left out."""
     groups: dict = {}
     for name in names:
         m = _SEED_NAME.match(name)
         if m:
-            seed = int(m.group(1) or 0)
-            groups.setdefault("drl" + m.group(2), []).append((seed, name))
+            seed = int(m.group(2) or 0)
+            groups.setdefault("drl" + m.group(1) + m.group(3), []).append((seed, name))
     return {k: sorted(v) for k, v in groups.items()}
 
 

@@ -75,8 +75,10 @@ def load_policy(run_dir: str | Path, seed: int = 0, scenario: str | None = None)
     """The policy of seed ``seed`` of a run directory written by train.py (ValueError naming what is wrong)."""
     run_dir = Path(run_dir)
     exp = load_config(run_dir)
-    if not 0 <= seed < exp.run.num_seeds:
-        raise ValueError(f"seed must be in [0, {exp.run.num_seeds - 1}] (the run's seeds), got {seed}")
+    if not 0 <= seed < exp.num_runs:
+        raise ValueError(f"seed must be in [0, {exp.num_runs - 1}] (the run's seeds"
+                         + (", configuration x seed of its sweep: c * num_seeds + s" if exp.run.sweep else "")
+                         + f"), got {seed}")
     payload = read_checkpoint(run_dir)
     env, env_params = build_env(exp, scenario)
     t_params, t_norm = policy_templates(exp, env)

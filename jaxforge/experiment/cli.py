@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+from pathlib import Path
 
 from jaxforge.experiment.config import SECTIONS, Experiment
 
@@ -50,8 +52,11 @@ def add_flags(parser: argparse.ArgumentParser, sections=SECTIONS, skip=(), prefi
     return dests
 
 
-def experiment_from_namespace(given: dict, dests: dict, base: Experiment | None = None) -> Experiment:
-    """The experiment: ``base`` (defaults), its preset (the one given, if any), then the given flags."""
+def experiment_from_namespace(given: dict, dests: dict, base: Experiment | None = None,
+                              base_has_preset: bool = False) -> Experiment:
+    """The experiment: ``base`` (defaults), its preset (the one given, if any), then the given flags.
+    ``base_has_preset``: ``base`` is a saved experiment whose values already hold its preset's (a config file),
+    so the preset is applied only when one is given."""
     base = base or Experiment()
     per = {s: {} for s in SECTIONS}
     for dest, value in given.items():
@@ -60,14 +65,49 @@ def experiment_from_namespace(given: dict, dests: dict, base: Experiment | None 
             per[section][field] = tuple(value) if isinstance(value, list) else value
     if "preset" in per["run"]:
         base = base.replace(run={"preset": per["run"]["preset"]})
+    elif base_has_preset:
+        return base.replace(**{s: v for s, v in per.items() if v})
     return base.with_preset().replace(**{s: v for s, v in per.items() if v})
+
+
+def load_experiment_file(path) -> Experiment:
+    """The experiment of a config file (``--config``): a run's config.json or a sweep's best_config.json
+    (sections as config.json has them; an ``env_description`` is ignored).  ValueError naming ``--config``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--config {path}: no such file (a run's config.json or a sweep's best_config.json)")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"--config {path}: not JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: expected a JSON object of sections (run, line, env, ppo, ...)")
+    data.pop("env_description", None)
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ValueError(f"--config {path}: unknown section(s) {unknown}; a config file has the sections {SECTIONS} "
+                         "(as a run's config.json)")
+    data.setdefault("run", {})  # sections, not the flat table of an older config.json
+    try:
+        exp = Experiment.from_json(data)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"--config {path}: {err}") from None
+    # A run directory's own state (resume, its name) is not part of a configuration to start from.
+    return exp.replace(run={"resume": False})
 
 
 def build_parser(prog: str = "train.py", description: str = "") -> tuple[argparse.ArgumentParser, dict]:
     ap = argparse.ArgumentParser(prog=prog, description=description)
+    ap.add_argument("--config", metavar="FILE", default=argparse.SUPPRESS,
+                    help="start from this config file instead of the defaults: a run's config.json or a sweep's "
+                         "best_config.json; the flags given replace its values")
     return ap, add_flags(ap)
 
 
 def experiment_from_args(argv=None, prog: str = "train.py", description: str = "") -> Experiment:
     ap, dests = build_parser(prog, description)
-    return experiment_from_namespace(vars(ap.parse_args(argv)), dests)
+    given = vars(ap.parse_args(argv))
+    if "config" in given:
+        base = load_experiment_file(given.pop("config"))
+        return experiment_from_namespace(given, dests, base, base_has_preset=True)
+    return experiment_from_namespace(given, dests)

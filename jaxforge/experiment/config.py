@@ -19,10 +19,12 @@ from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
 from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SENSORS, SHIELDS
 from jaxforge.evaluate.suite import EvalConfig
+from jaxforge.experiment.sweep import grid as sweep_grid
 from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes come from seed + this: never the training stream
 PRESETS = ("default", "paper")
+SHARDS = ("envs", "runs")
 
 
 def _f(default, help, **kw):
@@ -44,7 +46,15 @@ class RunConfig:
                             "The lines must have the same layout (zones, coils, pyrometers, controlled zones), "
                             "the runs the same observation and network; not with --resume (docs/training.md)",
                        metavar="RUN_DIR")
-    devices: int = _f(0, "local devices to shard the environments over (0: all; num_envs must divide evenly)")
+    sweep: tuple = _f((), "NAME=V1,V2,...: train every combination of these values (repeat the flag for a grid) x "
+                          "--num-seeds seeds in one compiled program; NAME is a value, not a shape: lr, ent-coef, "
+                          "clip-eps, gae-lambda, gamma, vf-coef, max-grad-norm, w-even, w-heat, w-move, w-exit "
+                          "(docs/training.md)", action="append", metavar="NAME=V1,V2,...")
+    devices: int = _f(0, "devices to shard over (0: all, every process's in a --distributed run; the sharded "
+                         "axis must divide evenly)")
+    shard: str = _f("envs", "what the devices split: 'envs' (each run's environments; the update's reductions "
+                            "cross devices) or 'runs' (the seeds x sweep configurations: each device trains whole "
+                            "runs, no traffic between devices during training)", choices=SHARDS)
     tensorboard: bool = _f(False, "also write TensorBoard event files to RUN_DIR/tensorboard/seed<N> "
                                   "(the CSV's scalars; needs the 'tensorboard' extra: tensorboardX)")
     distributed: bool = _f(False, "multi-host run: call jax.distributed.initialize() first (docs/training.md)")
@@ -61,6 +71,10 @@ class RunConfig:
             raise ValueError(f"init_from must be a run directory (a path), got {self.init_from!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.shard not in SHARDS:
+            raise ValueError(f"shard must be one of {SHARDS}, got {self.shard!r}")
+        if not isinstance(self.sweep, tuple) or not all(isinstance(e, str) for e in self.sweep):
+            raise ValueError(f"sweep must be a list of NAME=V1,V2,... entries, got {self.sweep!r}")
         if self.tensorboard:
             import importlib.util
 
@@ -175,6 +189,15 @@ class Experiment:
     def run_dir(self) -> Path:
         return Path(self.run.runs_dir) / self.run_name
 
+    def sweep_configs(self) -> list[dict]:
+        """The configurations of ``--sweep`` (``[{}]`` without one), checked (:mod:`jaxforge.experiment.sweep`)."""
+        return sweep_grid(self)
+
+    @property
+    def num_runs(self) -> int:
+        """Runs stacked in the compiled program: sweep configurations x seeds."""
+        return len(self.sweep_configs()) * self.run.num_seeds
+
     def finetune_resolved(self) -> FinetuneConfig:
         """The fine-tuning settings with ``steps = -1`` resolved by the mode, a chunk no longer than the run."""
         steps = self.finetune.steps
@@ -201,8 +224,13 @@ class Experiment:
         for name in self.eval.scenarios:
             if name not in SCENARIOS:
                 raise ValueError(f"eval_scenarios must be names from {sorted(SCENARIOS)}, got {name!r}")
-        if self.run.devices and self.ppo.num_envs % self.run.devices:
+        configs = self.sweep_configs()  # --sweep: names, values, each value's range
+        if self.run.devices and self.run.shard == "envs" and self.ppo.num_envs % self.run.devices:
             raise ValueError(f"num_envs ({self.ppo.num_envs}) must be divisible by devices ({self.run.devices})")
+        runs = len(configs) * self.run.num_seeds
+        if self.run.devices and self.run.shard == "runs" and runs % self.run.devices:
+            raise ValueError(f"shard 'runs': the {runs} runs (sweep configurations x num_seeds) must be divisible by "
+                             f"devices ({self.run.devices})")
         return self
 
     def replace(self, **sections) -> "Experiment":
