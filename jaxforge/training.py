@@ -11,7 +11,7 @@ continues from it.  ``--init-from RUN_DIR`` starts a new run from another run's 
 ``--sweep NAME=V1,V2,...`` stacks sweep configurations x seeds as the runs of one compiled program
 (:mod:`jaxforge.experiment.sweep`: the swept values are traced inputs of the chunk); ``--distributed``
 spreads the runs (``--shard runs``) or the environments (``--shard envs``) over the devices of several
-processes (:func:`initialize_distributed`): every process computes, process 0 writes the run directory.
+processes (:mod:`jaxforge.agents.distributed`): every process computes, process 0 writes the run directory.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.agents.distributed import initialize as initialize_distributed
 from jaxforge.agents.finetune import make_finetune
 from jaxforge.agents.ppo import initial_params, make_train, normalizer
 from jaxforge.devices import batch_mesh, mesh_size
@@ -591,33 +592,12 @@ def plot_curves(run_dir: Path, trainer: Trainer) -> None:
             part.unlink()
 
 
-def initialize_distributed(**overrides) -> None:
-    """``jax.distributed.initialize`` before anything else touches a device (``--distributed``).
-
-    On SLURM (and the other clusters JAX detects: Open MPI, Kubernetes, Cloud TPU) the coordinator, the process
-    count and the process id come from the cluster's environment.  Elsewhere set ``JAX_COORDINATOR_ADDRESS``
-    (host:port of process 0), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` in every process's environment (JAX
-    itself reads only the first; this reads the other two).  CPU devices talk over gloo
-    (``jax_cpu_collectives_implementation``, set here before the backend starts; GPUs use NCCL).  The
-    shutdown waits up to a day: process 0 evaluates the run after training while the others wait for it."""
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    kwargs = {}
-    for env, key in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
-        if os.environ.get(env, "") != "":
-            try:
-                kwargs[key] = int(os.environ[env])
-            except ValueError:
-                raise ValueError(f"--distributed: {env} must be an integer, got {os.environ[env]!r}") from None
-    kwargs.update(overrides)
-    jax.distributed.initialize(shutdown_timeout_seconds=24 * 3600, **kwargs)
-
-
 def main(argv=None) -> int:
     try:
         exp = experiment_from_args(argv, description="Train a PPO controller of the controlled zones on the twin.")
         exp.validate()
         if exp.run.distributed:
-            initialize_distributed()
+            initialize_distributed()  # train.py --distributed has done it before importing this module
         train(exp)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

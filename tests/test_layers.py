@@ -17,6 +17,7 @@ LAYERS = {
     "jaxforge.env": 3,
     "jaxforge.devices": 4,
     "jaxforge.agents": 4,
+    "jaxforge.agents.distributed": 4,  # jax.distributed for the trainers, importing nothing of jaxforge
     "jaxforge.control": 4,  # controllers that optimise through the twin (MPC): beside the agents, used by evaluate and deploy
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
     "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM

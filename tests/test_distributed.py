@@ -1,0 +1,76 @@
+"""Past one machine: ``train.py --distributed`` as two processes on the loopback address (jax.distributed,
+gloo collectives on the CPU), one CPU device each, trains the same parameters as one process with two
+devices; by runs (each process trains its share of the seeds x sweep configurations) and by environments
+(the update's reductions cross the processes)."""
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxforge.experiment.rundir import read_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--segments", "10", "--num-envs", "16", "--num-steps", "8", "--num-minibatches", "2", "--update-epochs", "1",
+        "--updates-per-chunk", "2", "--total-timesteps", str(16 * 8 * 4), "--hidden", "16", "--eval-episodes", "0",
+        "--safety-filter", "off"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(**extra):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID",
+                                                              "JAX_COORDINATOR_ADDRESS")}
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **extra)
+    return env
+
+
+def _params(run_dir: Path):
+    return [np.asarray(x) for x in jax.tree.leaves(read_checkpoint(run_dir)["state"]["params"])]
+
+
+@pytest.mark.parametrize("shard, flags", [("runs", ["--sweep", "lr=3e-4,1e-3"]), ("envs", ["--num-seeds", "2"])])
+def test_two_processes_train_what_one_process_with_two_devices_trains(tmp_path, shard, flags):
+    args = [sys.executable, str(ROOT / "train.py"), *TINY, *flags, "--shard", shard, "--runs-dir", str(tmp_path)]
+    # One process, two (forced host) devices.
+    one = subprocess.Popen(args + ["--name", "one"], env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    # Two processes of one CPU device each, meeting at a coordinator on the loopback address.
+    port = _free_port()
+    procs = [subprocess.Popen(args + ["--name", "two", "--distributed"],
+                              env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                                       JAX_PROCESS_ID=str(i)),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+             for i in range(2)]
+    outs = []
+    for p in [one] + procs:
+        try:
+            outs.append(p.communicate(timeout=400))
+        except subprocess.TimeoutExpired:
+            for q in [one] + procs:
+                q.kill()
+            raise
+    for p, (_, err) in zip([one] + procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    log0, log1 = outs[1][1], outs[2][1]
+    assert f"2 processes, 2 devices, sharded by {shard} (1 on this process)" in log0
+    assert "trained 512 env steps" in log0 and "trained" not in log1  # process 0 reports and writes, 1 computes
+    a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
+    assert len(a) == len(b) == 9 and a[0].shape[0] == 2  # two runs stacked: two seeds, or two sweep configurations
+    assert not all(np.allclose(x[0], x[1]) for x in a)  # the two runs differ: the comparison has teeth
+    for x, y in zip(a, b):
+        if shard == "runs":  # each device trains whole runs, no reduction crosses a device: the same numbers
+            np.testing.assert_array_equal(y, x)
+        else:  # the update's sums over the environments are split over the processes (gloo) in another order
+            np.testing.assert_allclose(y, x, rtol=2e-4, atol=2e-5)
+    rows = lambda d: (d / "progress.csv").read_text().splitlines()  # noqa: E731
+    assert len(rows(tmp_path / "two")) == len(rows(tmp_path / "one")) == 1 + 2 * 4  # header + 2 runs x 4 updates
