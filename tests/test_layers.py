@@ -18,11 +18,13 @@ LAYERS = {
     "jaxforge.env.production": 3,  # continuous production: a shift of bars end to end, unannounced stops
     "jaxforge.devices": 4,
     "jaxforge.agents": 4,
+    "jaxforge.agents.distributed": 4,  # jax.distributed for the trainers, importing nothing of jaxforge
     "jaxforge.control": 4,  # controllers that optimise through the twin (MPC): beside the agents, used by evaluate and deploy
     "jaxforge.evaluate": 5,  # the evaluation library: controllers, rollouts, the suite, figures
     "jaxforge.evaluate.seeds": 5,  # results over training seeds: bootstrap interval, IQM
     "jaxforge.evaluate.shifts": 5,  # shifts of continuous production: every controller on the same shifts, figures
     "jaxforge.experiment": 6,
+    "jaxforge.experiment.sweep": 6,  # sweeps in one jit: the --sweep grid, its traced values, the report
     # applications
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,
     "jaxforge.training": 7, "jaxforge.search": 7, "jaxforge.gym": 7, "jaxforge.deploy": 7,
