@@ -29,7 +29,8 @@ _, FLAGS = build_parser()
 def tiny(tmp_path, **kw):
     """A tiny experiment; keywords are flag names (num_envs, segments, finetune_steps, eval_episodes, ...)."""
     base = dict(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8, num_minibatches=2,
-                update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0)
+                update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0,
+                finetune_steps_per_chunk=2)
     base.update(kw)
     per = {}
     for name, value in base.items():
@@ -156,7 +157,9 @@ def _failing_trainer(kind):
 @pytest.mark.parametrize("kind", ["nan", "ctrl-c"])
 def test_failures_keep_the_last_good_checkpoint(tmp_path, monkeypatch, kind):
     monkeypatch.setattr(training, "Trainer", _failing_trainer(kind))
-    cfg = tiny(tmp_path, total_timesteps=16 * 8 * 6)
+    # The budget of the resumed run of test_checkpoint_round_trip...: the same compiled chunk (the budget sets
+    # the learning-rate schedule); it fails in the second of four chunks.
+    cfg = tiny(tmp_path, total_timesteps=16 * 8 * 8)
     if kind == "nan":
         with pytest.raises(FloatingPointError, match="non-finite"):
             train(cfg)
@@ -188,9 +191,9 @@ def test_eight_seeds_initialise_again_and_again_without_a_deadlock():
     assert proc.returncode == 0 and "initialised" in proc.stdout, proc.stderr[-2000:]
 
 
-def test_seeds_are_vmapped_in_one_call(tmp_path):
-    cfg = tiny(tmp_path, num_seeds=3)
-    run_dir = train(cfg)
+def test_seeds_are_vmapped_in_one_call(source_run):
+    cfg = tiny(source_run.parent, name="source", num_seeds=3)  # the three seeds trained by source_run
+    run_dir = source_run
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
     assert {r["seed"] for r in rows} == {"0", "1", "2"}
     trainer = Trainer(cfg)
@@ -309,13 +312,15 @@ def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
             self.finetune_chunk = finetune_chunk
 
     monkeypatch.setattr(training, "Trainer", Interrupted)
-    cfg = tiny(tmp_path, finetune_steps=20, finetune_episodes=2)
+    # The fine-tuning of test_finetuning_through_the_twin... (the same compiled chunks), interrupted in the
+    # second of its two chunks of two steps.
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
     run_dir = train(cfg)
     trainer = Trainer(cfg)
     template = trainer.initial_state()
     state, _, meta = load_checkpoint(run_dir, template)
     ft_state = load_finetune(run_dir, trainer.initial_finetune(template))
-    assert meta["interrupted"] and meta["finetune_steps"] == 10 == int(ft_state.step[0])
+    assert meta["interrupted"] and meta["finetune_steps"] == 2 == int(ft_state.step[0])
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
         np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
 
@@ -332,8 +337,8 @@ def test_finetuning_config_errors_name_the_field(tmp_path):
 # ----------------------------------------------------------------------------------- --init-from
 @pytest.fixture(scope="module")
 def source_run(tmp_path_factory):
-    """A tiny trained run of three seeds on the default line: the policy that --init-from carries over (the
-    configuration of test_seeds_are_vmapped_in_one_call, whose compilation the suite's cache then shares)."""
+    """A tiny trained run of three seeds on the default line: the policy that --init-from carries over, and the
+    run test_seeds_are_vmapped_in_one_call reads."""
     return train(tiny(tmp_path_factory.mktemp("source"), name="source", num_seeds=3))
 
 
