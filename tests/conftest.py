@@ -55,3 +55,39 @@ def count_compiles():
     """``with count_compiles() as seen: ...``, then ``seen.traced`` / ``seen.compiled`` list what JAX traced
     and compiled in the block.  Work already in JAX's in-memory caches is neither traced nor compiled again."""
     return _count_compiles
+
+
+def _free_endpoint():
+    """An OPC-UA endpoint on a loopback port that is free now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
+
+
+@pytest.fixture(scope="session")
+def free_endpoint():
+    """``free_endpoint()``: a fresh loopback endpoint per call (the deployment tests' PLCs)."""
+    return _free_endpoint
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """``(run_dir, cfg)``: a run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW
+    per zone, which on the nominal line is the calibrated recipe.  For the deployment tests, which test the
+    plumbing, not learning; made once per test process and only read (each test writes into its own tmp_path)."""
+    from jaxforge.experiment import Experiment, describe
+    from jaxforge.experiment.rundir import save_checkpoint, save_config
+    from jaxforge.training import Trainer
+
+    root = tmp_path_factory.mktemp("runs")
+    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
+                               env=dict(scenario="nominal"))
+    run_dir = root / "tiny"
+    run_dir.mkdir()
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    return run_dir, cfg

@@ -5,7 +5,6 @@ import asyncio
 import csv
 import json
 import math
-import socket
 
 import numpy as np
 import pytest
@@ -17,33 +16,8 @@ from asyncua import Client, ua  # noqa: E402
 from jaxforge.deploy.edge import EdgeController, PolicyModel, events_path  # noqa: E402
 from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SETPOINTS  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
-from jaxforge.experiment import Experiment, build_env, describe  # noqa: E402
-from jaxforge.experiment.rundir import save_checkpoint, save_config  # noqa: E402
-from jaxforge.training import Trainer  # noqa: E402
+from jaxforge.experiment import build_env  # noqa: E402
 from jaxforge.twin.linelog import cycle_fields, pieces_path, read_log  # noqa: E402
-
-
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW per zone,
-    which on the nominal line is the calibrated recipe.  The test is of the plumbing, not of learning."""
-    root = tmp_path_factory.mktemp("runs")
-    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    trainer = Trainer(cfg)
-    run_dir = root / "tiny"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, trainer.initial_state(), cfg, {"env_steps": 0})
-    return run_dir, cfg
 
 
 def make_plc(cfg, endpoint, speedup=250.0):
@@ -61,7 +35,7 @@ def codes(results):
     return [r.name for r in results]
 
 
-def test_every_write_is_checked_item_by_item_and_the_valid_items_are_applied(tiny_run):
+def test_every_write_is_checked_item_by_item_and_the_valid_items_are_applied(tiny_run, free_endpoint):
     """One request with good and bad items: each bad one answered with its own code (type, range, array to a
     scalar, a Bad or Uncertain status, another attribute, a read-only node, an unknown node), the good ones
     applied, and what is applied is what the nodes show.  No one may add or delete nodes."""
@@ -135,7 +109,7 @@ def test_every_write_is_checked_item_by_item_and_the_valid_items_are_applied(tin
     assert any("DeleteNodes" in text for _, text in plc.intrusions)
 
 
-def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path):
+def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_run, tmp_path, free_endpoint):
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plc(cfg, endpoint, speedup=50.0)  # 100 ms per 5 s cycle: about 18 s per bar (room for a loaded CPU)
@@ -189,7 +163,7 @@ def test_controller_finishes_a_bar_in_the_window_through_a_server_restart(tiny_r
           f"p95 {summary['latency_ms_p95']:.1f} ms over {summary['cycles']} cycles")
 
 
-def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_path):
+def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_path, free_endpoint):
     """A short run: the per-cycle file is the line's log (jaxforge.twin.linelog), the required columns from
     the measurements, the controller's own after them; one piece row per piece of every finished bar."""
     run_dir, cfg = tiny_run
@@ -229,7 +203,7 @@ def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_pa
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["deploy_cycles.png", "deploy_exit_per_piece.png"]
 
 
-def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path):
+def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path, free_endpoint):
     """Two controllers one after the other on the same record (SQLite): the second continues the first's,
     the bar the first left unfinished is recorded once, and the export is one valid line log of both."""
     from jaxforge.deploy.record import export
@@ -284,7 +258,7 @@ def drive_one_bar(plc, ctl):
     return asyncio.run(asyncio.wait_for(main(), 180))
 
 
-def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run):
+def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run, free_endpoint):
     _, cfg = tiny_run
     plc = make_plant(cfg, free_endpoint())
     values = plc.values()
@@ -294,7 +268,8 @@ def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run):
     assert "SegmentTemperature" in TwinPLC(env, params, endpoint=free_endpoint(), soft_sensor=True).values()
 
 
-def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_window(tiny_run, tmp_path):
+def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_window(tiny_run, tmp_path,
+                                                                                     free_endpoint):
     """The full-observation policy runs on the estimator: the plant differs from the twin (efficiency,
     in-coil emissivity, diameter, conduction) and its pyrometers are noisy, biased and drop readings."""
     run_dir, cfg = tiny_run
@@ -313,7 +288,7 @@ def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_w
     assert plc.setpoint_writes > 50 and plc.controller_status.startswith(("ok", "rejected"))
 
 
-def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_path):
+def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_path, free_endpoint):
     """control --controller mpc: the receding-horizon controller on the run's twin and estimator (its policy
     unused), the plan carried between cycles, on the mismatched plant with faulty pyrometers."""
     from jaxforge.control import MpcConfig
@@ -347,7 +322,7 @@ def test_control_refuses_bad_mpc_settings_before_loading(tiny_run, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_shadow_mode_writes_nothing(tiny_run, tmp_path):
+def test_shadow_mode_writes_nothing(tiny_run, tmp_path, free_endpoint):
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
     plc = make_plant(cfg, endpoint, speedup=100.0)
@@ -377,7 +352,7 @@ def test_shadow_mode_writes_nothing(tiny_run, tmp_path):
     assert plc.alarm_drift is False and plc.drift_text == ""  # the drift alarm is a write too
 
 
-def test_soft_sensor_missing_is_a_setup_error_not_a_lost_connection(tiny_run):
+def test_soft_sensor_missing_is_a_setup_error_not_a_lost_connection(tiny_run, free_endpoint):
     from jaxforge.deploy.nodes import SetupError
 
     run_dir, cfg = tiny_run
@@ -433,7 +408,7 @@ def test_serve_twin_refuses_bad_sensor_settings_naming_them(capsys):
     assert "must have the layout of the line" in capsys.readouterr().err
 
 
-def test_the_address_space_follows_the_opcua_conventions(tiny_run):
+def test_the_address_space_follows_the_opcua_conventions(tiny_run, free_endpoint):
     """Measurements and setpoints are AnalogItemType with EURange and UNECE EngineeringUnits, arrays have
     ArrayDimensions, values carry source and server timestamps, the server has the project's application URI
     and build info, and the alarms come as AlarmConditionType events an ordinary client subscribes to."""

@@ -119,23 +119,12 @@ def test_kill_9_loses_at_most_the_cycle_in_flight(tmp_path):
 
 # ------------------------------------------------------------------ the controller: bars, summary, record
 @pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    """An untrained policy (about the recipe), as in tests/test_deploy.py: the test is of the plumbing."""
+def model(tiny_run):
+    """The untrained policy of tests/conftest.py (about the recipe): the test is of the plumbing."""
     pytest.importorskip("asyncua")
     from jaxforge.deploy.edge import PolicyModel
-    from jaxforge.experiment import Experiment, describe
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
 
-    root = tmp_path_factory.mktemp("runs")
-    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    run_dir = root / "tiny"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
-    return PolicyModel.load(run_dir)
+    return PolicyModel.load(tiny_run[0])
 
 
 def test_a_bar_is_recorded_once_and_only_when_it_finished(model, tmp_path):

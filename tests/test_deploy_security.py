@@ -5,7 +5,6 @@ Certificates are made once for the module (RSA-2048, about 0.2 s each).  Needs t
 
 import asyncio
 import dataclasses
-import socket
 
 import numpy as np
 import pytest
@@ -18,16 +17,9 @@ from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SETPOINTS  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
 from jaxforge.deploy.security import (CONTROLLER_URI, SERVER_URI, ClientSecurity, PasswordFile, Pki,  # noqa: E402
                                       ServerSecurity, check_password, hash_password)
-from jaxforge.experiment import Experiment, build_env, describe  # noqa: E402
+from jaxforge.experiment import Experiment, build_env  # noqa: E402
 
 PASSWORDS = {"controller": "ctl-secret-1", "standby": "stb-secret-1", "op": "op-secret-1", "eng": "eng-secret-1"}
-
-
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +42,7 @@ def pki(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def plc(pki):
+def plc(pki, free_endpoint):
     apps, users = pki
     cfg = Experiment().replace(line=dict(segments=10), env=dict(scenario="nominal"))
     env, params = build_env(cfg, "nominal", safety_filter="off")
@@ -284,23 +276,6 @@ def test_an_engineer_resets_the_intruder_alarm_an_operator_cannot(plc, pki):
     assert serve(plc, body) is False and not plc.alarm_intruder
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """An untrained policy (about the recipe), as in tests/test_deploy.py: the test is of the plumbing."""
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
-
-    root = tmp_path_factory.mktemp("runs")
-    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    run_dir = root / "tiny"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
-    return run_dir
-
-
 def test_secure_controllers_one_drives_the_line_the_second_is_refused_until_the_first_stops(plc, pki, tiny_run,
                                                                                             tmp_path):
     """Two edge controllers over Basic256Sha256 / Aes256Sha256RsaPss: the first takes the lease and drives the
@@ -309,7 +284,7 @@ def test_secure_controllers_one_drives_the_line_the_second_is_refused_until_the_
     from jaxforge.deploy.edge import EdgeController, PolicyModel, events_path
 
     apps, _ = pki
-    model = PolicyModel.load(tiny_run)
+    model = PolicyModel.load(tiny_run[0])
     first = EdgeController(model, endpoint=plc.endpoint, log_csv=tmp_path / "first.csv", request_timeout=2.0,
                            max_backoff=0.2, security=client_for(plc, apps), controller_id="line-1")
     second = EdgeController(model, endpoint=plc.endpoint, log_csv=tmp_path / "second.csv", request_timeout=2.0,

@@ -3,7 +3,6 @@ from a no-drift record, the plant's drift (serve-twin --drift) and the edge cont
 
 import asyncio
 import csv
-import socket
 import sys
 from pathlib import Path
 
@@ -247,32 +246,8 @@ def test_drift_flag_is_validated_naming_the_field(capsys):
 
 
 # -------------------------------------------------------------------------------------- over OPC-UA
-def free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """An untrained policy (about the recipe), as in tests/test_deploy.py: the test is of the plumbing."""
-    from jaxforge.experiment import Experiment, describe
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
-
-    root = tmp_path_factory.mktemp("runs")
-    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    run_dir = root / "tiny"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
-    return run_dir, cfg
-
-
-def test_the_edge_controller_raises_alarm_drift_over_opcua(tiny_run, tmp_path, count_compiles):
+def test_the_edge_controller_raises_alarm_drift_over_opcua(tiny_run, tmp_path, count_compiles,
+                                                           free_endpoint):
     """serve-twin with zone 2's efficiency 25 % down from 880 s of line time on, over 20 s (early in the second
     bar): the PLC drifts its plant's physics without a recompile; the controller's detector flags zone 2 at
     that bar's end, writes AlarmDrift and DriftText, the PLC's AlarmText names the zone and the advice; the

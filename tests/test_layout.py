@@ -4,7 +4,6 @@ controllers evaluate, and the OPC-UA PLC serves one setpoint per controlled zone
 
 import asyncio
 import json
-import socket
 from pathlib import Path
 
 import jax
@@ -67,14 +66,7 @@ def test_a_tiny_ppo_trains_on_the_line_and_its_policy_loads_with_two_actions(tmp
     assert art.act(obs[None]).shape == (1, 2)
 
 
-def _free_endpoint():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
-
-
-def test_the_plc_serves_one_setpoint_per_controlled_zone():
+def test_the_plc_serves_one_setpoint_per_controlled_zone(free_endpoint):
     pytest.importorskip("asyncua")
     from asyncua import Client
 
@@ -82,7 +74,7 @@ def test_the_plc_serves_one_setpoint_per_controlled_zone():
     from jaxforge.deploy.plc import TwinPLC
 
     env, params = build_env(experiment(Path("/tmp")), safety_filter="off")
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=200.0)
     assert plc.setpoint_names == ("ZonePowerSetpoint3", "ZonePowerSetpoint4")
     np.testing.assert_allclose(plc.recipe_w, [0.25e6, 0.25e6])
