@@ -19,6 +19,25 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+# The files that take longest, longest first (measured one at a time on the 2-core machine).  The suite runs on
+# 2 workers with --dist loadfile: each file whole on one worker, handed out in collection order as workers come
+# free (xdist >= 3.8 would otherwise order the files by their number of tests: pytest_configure turns that off).
+# Long files first and the short ones filling in at the end keep a long file from starting last on one worker
+# while the other has nothing left.  A file not listed keeps its place after these.
+SLOW_FILES = ("test_train.py", "test_docs.py", "test_evaluate.py", "test_calibrate.py", "test_mpc.py",
+              "test_radial.py", "test_deploy.py", "test_devices.py", "test_env.py", "test_estimate.py",
+              "test_twin.py", "test_deploy_security.py", "test_drift.py", "test_safety.py", "test_search.py")
+
+
+def pytest_configure(config):
+    config.option.loadscopereorder = False  # --no-loadscope-reorder (pytest-xdist >= 3.8; ignored before)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's tests in their order
+
+
 # The duration events JAX records for each function it traces to a jaxpr and each XLA compilation (the
 # latter also when the executable comes from the persistent cache above); jax/_src/dispatch.py.
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
