@@ -19,6 +19,25 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+# The files that take longest, longest first (measured one at a time on the 2-core machine).  The suite runs on
+# 2 workers with --dist loadfile: each file whole on one worker, handed out in collection order as workers come
+# free (xdist >= 3.8 would otherwise order the files by their number of tests: pytest_configure turns that off).
+# Long files first and the short ones filling in at the end keep a long file from starting last on one worker
+# while the other has nothing left.  A file not listed keeps its place after these.
+SLOW_FILES = ("test_train.py", "test_docs.py", "test_evaluate.py", "test_calibrate.py", "test_mpc.py",
+              "test_radial.py", "test_deploy.py", "test_devices.py", "test_env.py", "test_estimate.py",
+              "test_twin.py", "test_deploy_security.py", "test_drift.py", "test_safety.py", "test_search.py")
+
+
+def pytest_configure(config):
+    config.option.loadscopereorder = False  # --no-loadscope-reorder (pytest-xdist >= 3.8; ignored before)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's tests in their order
+
+
 # The duration events JAX records for each function it traces to a jaxpr and each XLA compilation (the
 # latter also when the executable comes from the persistent cache above); jax/_src/dispatch.py.
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
@@ -55,3 +74,39 @@ def count_compiles():
     """``with count_compiles() as seen: ...``, then ``seen.traced`` / ``seen.compiled`` list what JAX traced
     and compiled in the block.  Work already in JAX's in-memory caches is neither traced nor compiled again."""
     return _count_compiles
+
+
+def _free_endpoint():
+    """An OPC-UA endpoint on a loopback port that is free now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
+
+
+@pytest.fixture(scope="session")
+def free_endpoint():
+    """``free_endpoint()``: a fresh loopback endpoint per call (the deployment tests' PLCs)."""
+    return _free_endpoint
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """``(run_dir, cfg)``: a run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW
+    per zone, which on the nominal line is the calibrated recipe.  For the deployment tests, which test the
+    plumbing, not learning; made once per test process and only read (each test writes into its own tmp_path)."""
+    from jaxforge.experiment import Experiment, describe
+    from jaxforge.experiment.rundir import save_checkpoint, save_config
+    from jaxforge.training import Trainer
+
+    root = tmp_path_factory.mktemp("runs")
+    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
+                               env=dict(scenario="nominal"))
+    run_dir = root / "tiny"
+    run_dir.mkdir()
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    return run_dir, cfg
