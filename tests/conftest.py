@@ -24,7 +24,8 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # free (xdist >= 3.8 would otherwise order the files by their number of tests: pytest_configure turns that off).
 # Long files first and the short ones filling in at the end keep a long file from starting last on one worker
 # while the other has nothing left.  A file not listed keeps its place after these.
-SLOW_FILES = ("test_train.py", "test_docs.py", "test_evaluate.py", "test_calibrate.py", "test_mpc.py",
+SLOW_FILES = ("test_train.py", "test_docs.py", "test_evaluate.py", "test_production.py", "test_distributed.py",
+              "test_sweep.py", "test_calibrate.py", "test_mpc.py", "test_hmi.py",
               "test_radial.py", "test_deploy.py", "test_devices.py", "test_env.py", "test_estimate.py",
               "test_twin.py", "test_deploy_security.py", "test_drift.py", "test_safety.py", "test_search.py")
 

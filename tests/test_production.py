@@ -12,7 +12,7 @@ import pytest
 
 from jaxforge.env import EnvConfig, core_env, wrap
 from jaxforge.evaluate import controllers as ctl
-from jaxforge.evaluate.shifts import run_shifts, shift_metrics, shift_pieces
+from jaxforge.evaluate.shifts import plot_shift, run_shifts, shift_metrics, shift_pieces
 from jaxforge.twin import NORMAL, WARM_HOLD, HeatingLine, LineConfig, default_line, line_config, line_params
 from jaxforge.twin.description import LineFileError, line_from_dict, line_to_toml
 from jaxforge.twin.line import constant_schedule, warm_hold_travel
@@ -119,7 +119,7 @@ def test_the_stop_duration_is_not_in_the_observation():
     assert same_until is not None and same_until >= 10 and bool(info2["stopped"]) and differs_after
 
 
-def test_a_shift_figures_add_up_to_its_pieces():
+def test_a_shift_figures_add_up_to_its_pieces(tmp_path):
     env, params = _production(max_steps=240)
     core = env.unwrapped
     c = ctl.recipe(env, params, jnp.asarray([0.3e6, 0.35e6, 0.05e6]), 0.1e6)
@@ -148,6 +148,8 @@ def test_a_shift_figures_add_up_to_its_pieces():
     assert both == pytest.approx(m["fraction_desired"] * m["pieces"], abs=1e-6)
     assert m["kwh_per_tonne"] == pytest.approx(np.sum(rec["energy_j"]) / 3.6e6 / np.sum(rec["tonnes"]), rel=1e-6)
     assert core.n_slots == 9  # 30 m line, 4 m bars 0.5 m apart: 8 on the line at most, one waiting
+    path = tmp_path / "shift.png"
+    assert plot_shift(jax.tree.map(lambda x: x[0], traj), env, params, path, "one shift") and path.stat().st_size > 10_000
 
 
 def test_production_observation_sees_every_bar_and_the_stop_but_not_its_length():
@@ -174,3 +176,16 @@ def test_bad_production_settings_are_refused_with_the_key():
         EnvConfig(line=line_config(default_line(), n_segments=SEGMENTS), mode="production", observation="estimated")
     assert line_from_dict(tomllib.loads(text), "x.toml").stop_duration == (30.0, 1800.0)
     assert LineConfig().hold_repeat is False  # the paper's hold runs its strokes once
+
+
+def test_the_evaluation_suite_hands_a_production_env_to_the_shift_evaluation(monkeypatch):
+    import jaxforge.evaluate.suite as suite
+    from jaxforge.evaluate import EvalConfig
+
+    calls = []
+    monkeypatch.setattr(suite, "evaluate_shifts", lambda *a, **k: calls.append(a) or {"mode": "production"})
+    env, params = _production(max_steps=20)
+    make_env = lambda scenario, observation=None: (env, params)  # noqa: E731
+    assert suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1))["mode"] == "production" and len(calls) == 1
+    with pytest.raises(ValueError, match="MPC"):
+        suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1, mpc=True))

@@ -159,11 +159,12 @@ def shift_table(rows: dict, title: str) -> str:
 
 
 def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float = 0.0, training_csv=None,
-                    log=print) -> dict:
+                    log=print, recipe_levels_w=None, recipe_refinements: int = 2, pid_grid: dict | None = None) -> dict:
     """:func:`jaxforge.evaluate.suite.evaluate` for a production run: ``cfg.episodes`` shifts per scenario, every
     controller on the same ones; the recipe and the PID tuned on ``min(cfg.tune_episodes, 8)`` training shifts;
     the gradient optimum on the first ``cfg.optimum_episodes`` shifts (every controller's figures on those too,
-    for the energy comparison).  Writes eval.json and the figures to ``out_dir``."""
+    for the energy comparison).  Writes eval.json and the figures to ``out_dir``.  ``recipe_levels_w``,
+    ``recipe_refinements``, ``pid_grid``: the tuning grids (default: those of the single-bar evaluation)."""
     cfg.validate()
     t_start = time.time()
     root = jax.random.PRNGKey(cfg.seed)
@@ -173,12 +174,14 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
     primary = cfg.scenarios[0]
     tune_env, tune_params = make_env("train")
     t0 = time.time()
-    recipe_w, recipe_cost, n_recipe = ctl.search_recipe(tune_env, tune_params, tune_keys, hold_w=hold_w,
+    recipe_w, recipe_cost, n_recipe = ctl.search_recipe(tune_env, tune_params, tune_keys, levels_w=recipe_levels_w,
+                                                        hold_w=hold_w, refinements=recipe_refinements,
                                                         scorer=shift_scorer)
     log(f"recipe: best constant powers {np.round(recipe_w / 1e6, 4).tolist()} MW ({n_recipe} constants x {n_tune} "
         f"training shifts, {time.time() - t0:.0f} s)")
     t0 = time.time()
-    gains, pid_cost, n_pid = ctl.tune_pid(tune_env, tune_params, tune_keys, recipe_w, hold_w, scorer=shift_scorer)
+    gains, pid_cost, n_pid = ctl.tune_pid(tune_env, tune_params, tune_keys, recipe_w, hold_w, grid=pid_grid,
+                                          scorer=shift_scorer)
     log(f"pid: gains kp {gains['kp']:g} W/K, ki {gains['ki']:g} W/(K s), kd {gains['kd']:g} W s/K ({n_pid} gain "
         f"sets, {time.time() - t0:.0f} s)")
     result = {"mode": "production", "shifts": cfg.episodes, "seed": cfg.seed, "primary_scenario": primary,
