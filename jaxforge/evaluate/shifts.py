@@ -222,7 +222,9 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
                         + (f" (optimum: first {n})" if n else "")))
         if n:
             log(shift_table(entry["optimum_shifts"], f"the same controllers on the optimum's {n} shifts"))
-        first_shift[scenario] = (env, env_params)
+        # The shift the figures show: among the first 50, the one with the most stops (at most 3).
+        stops = np.minimum(records["recipe"]["stops_started"][:50], 3)
+        first_shift[scenario] = (env, env_params, int(np.argmax(stops)))
     result["controllers"] = result["scenarios"][primary]["controllers"]
     result["wall_seconds"] = time.time() - t_start
     if out_dir is not None:
@@ -230,12 +232,13 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
         out_dir.mkdir(parents=True, exist_ok=True)
         if cfg.figures:
             figures = []
-            env, env_params = first_shift[primary]
-            for c in (list(policies)[:1] or []) + [ctl.recipe(env, env_params, recipe_w, hold_w)]:
-                _, traj = run_shifts(env, env_params, c, eval_keys[:1], trajectory=True)
+            env, env_params, i = first_shift[primary]
+            shown = [p for p in policies if p.name.endswith("deterministic")][:1] or list(policies)[:1]
+            for c in shown + [ctl.recipe(env, env_params, recipe_w, hold_w)]:
+                _, traj = run_shifts(env, env_params, c, eval_keys[i:i + 1], trajectory=True)
                 path = out_dir / f"shift_{c.name}_{primary}.png"
                 if plot_shift(jax.tree.map(lambda x: x[0], traj), env, env_params, path,
-                              f"{c.name}: one {primary} shift"):
+                              f"{c.name}: {primary} shift {i} of the evaluation (stops shaded)"):
                     figures.append(path.name)
             if training_csv is not None and Path(training_csv).is_file():
                 from jaxforge.evaluate.figures import plot_training_curve
