@@ -182,12 +182,16 @@ def _merge_stats(stats: EpisodeStats, episodes, done, episode: dict) -> tuple[Ep
 
 
 def summarize_stats(stats: EpisodeStats) -> dict:
-    """``<name>_100``: the mean of every episode figure over the last HISTORY episodes (NaN before the first)."""
+    """``<name>_100``: the mean of every episode figure over those of the last HISTORY episodes that have it (NaN
+    before the first; a figure an episode does not have is NaN there, e.g. the in-stop fraction of a shift with
+    no piece in a stop)."""
     valid = stats.stamp >= 0
-    any_valid = jnp.any(valid)
-    n = jnp.maximum(jnp.sum(valid), 1)
-    return {f"{k}_100": jnp.where(any_valid, jnp.sum(jnp.where(valid, v, 0.0)) / n, jnp.nan)
-            for k, v in stats.values.items()}
+
+    def mean(v):
+        has = valid & jnp.isfinite(v)
+        return jnp.where(jnp.any(has), jnp.sum(jnp.where(has, v, 0.0)) / jnp.maximum(jnp.sum(has), 1), jnp.nan)
+
+    return {f"{k}_100": mean(v) for k, v in stats.values.items()}
 
 
 def minibatch_order(key, n: int):

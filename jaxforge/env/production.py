@@ -110,11 +110,10 @@ class ProductionEnv(HeatingEnv):
 
     # ------------------------------------------------------------------------------------ params
     def default_params(self, scenario="train", **overrides) -> EnvParams:
-        """As :meth:`HeatingEnv.default_params`, with the time limit one shift (``[production] shift_s``) and
-        the production reward (no R_move)."""
+        """As :meth:`HeatingEnv.default_params`, with the time limit one shift (``[production] shift_s``).  The
+        reward weight ``move`` is accepted and unused (the production reward has no R_move)."""
         shift_steps = int(math.ceil(self.config.plant.shift_duration / self.config.plant.control_period))
         overrides.setdefault("max_steps", shift_steps)
-        overrides.setdefault("move", 0.0)
         return super().default_params(scenario, **overrides)
 
     # ------------------------------------------------------------------------------------ spaces
