@@ -115,7 +115,12 @@ def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool
     With ``trajectory=True`` also returns per-step arrays (segment temperatures and positions, time,
     mode, zone powers) with axes (episode, step, ...), for plots of one or a few episodes.
     """
-    one = _episode(env, env_params, controller, trajectory)
+    return run_per_key(_episode(env, env_params, controller, trajectory), controller, keys, batch)
+
+
+def run_per_key(one, controller: Controller, keys, batch: int | None = None):
+    """``one(ctrl_params, key)`` for every key in one compiled call (vmapped; ``lax.map`` over batches of
+    ``batch`` keys where given), the controller's params shared or, with ``per_episode``, one per key; numpy out."""
     in_axes = (0 if controller.per_episode else None, 0)
     if batch is None or batch >= keys.shape[0]:
         out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
@@ -125,6 +130,21 @@ def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool
                                      batch_size=batch)
         out = jax.jit(f)(controller.params, keys)
     return jax.tree.map(np.asarray, out)
+
+
+def format_table(rows: dict, title: str, columns) -> str:
+    """A text table, a row per controller: ``columns`` are ``(key, header, scale, format)``; an integer format
+    (``d``) shows the value rounded down."""
+    width = max([20] + [len(n) + 1 for n in rows])  # the names as long as they come, columns aligned
+    head = f"{'controller':{width}s}" + "".join(f"{h:>12s}" for _, h, _, _ in columns)
+    lines = [title, head, "-" * len(head)]
+    for name, m in rows.items():
+        cells = []
+        for key, _, scale, fmt in columns:
+            v = m[key] * scale
+            cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
+        lines.append(f"{name:{width}s}" + "".join(cells))
+    return "\n".join(lines)
 
 
 def run_episodes_jax(env, env_params, controller: Controller):

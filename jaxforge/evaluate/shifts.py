@@ -21,7 +21,7 @@ import numpy as np
 
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
-from jaxforge.evaluate.rollout import Controller, episode_keys
+from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_per_key
 from jaxforge.evaluate.seeds import seed_summary
 
 COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired",
@@ -78,16 +78,7 @@ def run_shifts(env, env_params, controller: Controller, keys, trajectory: bool =
     """One shift per key (vmapped, one compiled call): a dict of numpy arrays, one entry per shift (the shift's
     counts, peak temperature, electrical energy, filter interventions); with ``trajectory`` also the per-step
     arrays (time, bar tails, stop flag, zone powers, the exit temperature of every piece cut in the step)."""
-    one = _shift(env, env_params, controller, trajectory)
-    in_axes = (0 if controller.per_episode else None, 0)
-    if batch is None or batch >= keys.shape[0]:
-        out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
-    else:
-        per = controller.per_episode
-        f = lambda p, k: jax.lax.map(lambda x: one(x[0] if per else p, x[1]), (p if per else None, k),  # noqa: E731
-                                     batch_size=batch)
-        out = jax.jit(f)(controller.params, keys)
-    return jax.tree.map(np.asarray, out)
+    return run_per_key(_shift(env, env_params, controller, trajectory), controller, keys, batch)
 
 
 def shift_cost(record, spec):
@@ -146,16 +137,7 @@ def shift_metrics(record: dict, spec) -> dict:
 
 
 def shift_table(rows: dict, title: str) -> str:
-    width = max([20] + [len(n) + 1 for n in rows])
-    head = f"{'controller':{width}s}" + "".join(f"{h:>12s}" for _, h, _, _ in SHIFT_TABLE)
-    lines = [title, head, "-" * len(head)]
-    for name, m in rows.items():
-        cells = []
-        for key, _, scale, fmt in SHIFT_TABLE:
-            v = m[key] * scale
-            cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
-        lines.append(f"{name:{width}s}" + "".join(cells))
-    return "\n".join(lines)
+    return format_table(rows, title, SHIFT_TABLE)
 
 
 def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float = 0.0, training_csv=None,

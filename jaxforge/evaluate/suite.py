@@ -24,7 +24,7 @@ import numpy as np
 from jaxforge.control import MpcConfig
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
-from jaxforge.evaluate.rollout import Controller, episode_keys, metrics, run_episodes
+from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, metrics, run_episodes
 from jaxforge.evaluate.seeds import seed_summary
 from jaxforge.evaluate.shifts import evaluate_shifts
 from jaxforge.env.production import PRODUCTION_METRICS
@@ -94,16 +94,7 @@ class EvalConfig:
 
 
 def _table(controllers: dict, title: str) -> str:
-    width = max([20] + [len(n) + 1 for n in controllers])  # the names as long as they come, columns aligned
-    head = f"{'controller':{width}s}" + "".join(f"{h:>12s}" for _, h, _, _ in TABLE_METRICS)
-    lines = [title, head, "-" * len(head)]
-    for name, m in controllers.items():
-        cells = []
-        for key, _, scale, fmt in TABLE_METRICS:
-            v = m[key] * scale
-            cells.append(f"{fmt.format(int(v) if 'd' in fmt else v):>12s}")
-        lines.append(f"{name:{width}s}" + "".join(cells))
-    return "\n".join(lines)
+    return format_table(controllers, title, TABLE_METRICS)
 
 
 #: Episodes per compiled batch of an MPC row (the memory of its backward passes: about 0.6 MB per episode at
