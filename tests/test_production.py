@@ -189,3 +189,26 @@ def test_the_evaluation_suite_hands_a_production_env_to_the_shift_evaluation(mon
     assert suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1))["mode"] == "production" and len(calls) == 1
     with pytest.raises(ValueError, match="MPC"):
         suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1, mpc=True))
+
+
+def test_production_runs_on_another_line():
+    """The four-zone line (3 coils per zone, 2 controlled): its own slot count, action and observation sizes."""
+    from pathlib import Path
+
+    from jaxforge.env import production_slots
+    from jaxforge.twin import load_line
+
+    plant = load_line(Path(__file__).parent / "data" / "lines" / "four_zones.toml")
+    cfg = EnvConfig(line=line_config(plant, n_segments=SEGMENTS), mode="production", plant=plant,
+                    observation="pyrometer")
+    env = wrap(core_env(cfg))
+    params = env.default_params("train", max_steps=30)
+    obs, state = env.reset(jax.random.PRNGKey(0), params)
+    assert env.unwrapped.n_slots == production_slots(plant.line_length, plant.bar_length, plant.bar_gap)
+    assert state.line.tail.shape == (env.unwrapped.n_slots,) and env.num_actions == len(plant.controlled_zones)
+    assert obs.shape == (2 * plant.n_pyrometers + 4,)
+    step = jax.jit(lambda s, k: env.step(k, s, jnp.zeros(env.num_actions), params))
+    for i in range(3):
+        obs, state, reward, _, _, info = step(state, jax.random.PRNGKey(i))
+    assert np.all(np.isfinite(np.asarray(obs))) and np.isfinite(float(reward))
+    assert info["zone_power"].shape == (plant.n_zones,)
