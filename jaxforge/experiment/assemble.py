@@ -104,7 +104,9 @@ def env_config(exp: Experiment, observation: str | None = None, plant: LineDescr
     cfg = EnvConfig(line=line_config(physics or plant, **static), mode=exp.env.mode, observation=observation,
                     shield=exp.env.shield, safety_filter=exp.env.safety_filter,
                     safety_iterations=exp.env.safety_iterations, plant=plant,
-                    sensors=sensors_for(observation, sensors or exp.env.sensors))
+                    # "auto" in production: ideal (the faulty-pyrometer model follows one bar)
+                    sensors=("ideal" if exp.env.mode == "production" and (sensors or exp.env.sensors) == "auto"
+                             else sensors_for(observation, sensors or exp.env.sensors)))
     return cfg, line_overrides, overrides
 
 
