@@ -37,10 +37,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import OBS_CLIP, OBS_TEMPERATURE_SCALE, EnvParams, EnvState, HeatingEnv, stock_profile
 from jaxforge.env.spaces import Box
-from jaxforge.twin import NORMAL, WARM_HOLD, HeatingLine, LineParams
+from jaxforge.twin import NORMAL, HeatingLine, LineParams
 
 #: m between the points of the "full" production observation.
 GRID_SPACING = 0.5
@@ -298,7 +297,8 @@ class ProductionEnv(HeatingEnv):
             abs_error_sum=c["abs_error_sum"] + jnp.sum(jnp.where(cut, jnp.abs(exit_t - spec.target), 0.0)),
             stops_started=c["stops_started"] + started.astype(jnp.float32),
             tonnes=c["tonnes"] + f(cut) * piece_mass)
-        shift = shift.replace(in_stop=in_stop, counts=counts, stop_index=k, fixed_scale=jnp.ones_like(shift.fixed_scale))
+        shift = shift.replace(in_stop=in_stop, counts=counts, stop_index=k,
+                              fixed_scale=jnp.ones_like(shift.fixed_scale))
         stepped = state.replace(line=ls, params=lp_next, step=state.step + 1, production=shift)
 
         reward, parts = self.reward(fed, stepped, params)

@@ -10,7 +10,6 @@ the electrical energy per tonne sheared.  The classical controllers (recipe, PID
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -197,7 +196,8 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
             entry["optimum_shifts"] = {name: shift_metrics(jax.tree.map(lambda x: x[:n], r), env.spec)
                                        for name, r in records.items()}
             log(f"{scenario}: optimum on the first {n} shifts, {cfg.optimum_iterations} Adam steps (loss "
-                f"{rows['optimum']['initial_loss']:.3g} -> {rows['optimum']['final_loss']:.3g}, {time.time() - t0:.0f} s)")
+                f"{rows['optimum']['initial_loss']:.3g} -> {rows['optimum']['final_loss']:.3g}, "
+                f"{time.time() - t0:.0f} s)")
         result["scenarios"][scenario] = entry
         log(shift_table(rows, f"\n{scenario} scenario, {cfg.episodes} shifts of "
                               f"{int(env_params.max_steps) * float(env_params.line.control_period) / 60:.0f} min"
@@ -283,7 +283,8 @@ def plot_shift(traj, env, env_params, path, title: str) -> bool:
     pt = pieces["time"] / 60.0
     ax.axhspan(spec.required_low, spec.required_high, color="red", alpha=0.08)
     ax.axhspan(spec.desired_low, spec.desired_high, color="blue", alpha=0.12)
-    ax.scatter(pt[~pieces["in_stop"]], pieces["exit_temperature"][~pieces["in_stop"]], s=3, c="k", label="never in a stop")
+    ax.scatter(pt[~pieces["in_stop"]], pieces["exit_temperature"][~pieces["in_stop"]], s=3, c="k",
+               label="never in a stop")
     ax.scatter(pt[pieces["in_stop"]], pieces["exit_temperature"][pieces["in_stop"]], s=3, c="tab:red",
                label="in the heater during a stop")
     ax.set_ylim(spec.required_low - 30, spec.max_temperature + 10)
