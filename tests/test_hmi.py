@@ -171,8 +171,11 @@ def test_the_page_in_a_headless_browser_draws_the_line_file_and_follows_the_plc(
         assert count("#line g.zone") == plant.n_zones == 4
         assert count("#line rect.coil") == plant.n_coils == 12
         assert count("#line g.pyrometer") == plant.n_pyrometers
-        assert [e.text for e in driver.find_elements(By.CSS_SELECTOR, "#zones tr.zone-row td:first-child")] == [
-            z.name + (" *" if z.controlled else "") for z in plant.zones]
+        # The table is re-rendered with every update: read it again if a row is replaced while it is read.
+        names = [z.name + (" *" if z.controlled else "") for z in plant.zones]
+        from selenium.common.exceptions import StaleElementReferenceException
+        WebDriverWait(driver, 20, ignored_exceptions=(StaleElementReferenceException,)).until(
+            lambda d: [e.text for e in d.find_elements(By.CSS_SELECTOR, "#zones tr.zone-row td:first-child")] == names)
         # Live: two reads a second and a half apart differ (cycle, line time), the bar is drawn in the line.
         first = [driver.find_element(By.ID, i).text for i in ("cycle", "sim-time")]
         drawn = count("#bars rect.segment")
