@@ -10,6 +10,7 @@ In a multi-host run (``jax.distributed.initialize()`` called first) ``jax.device
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -32,3 +33,17 @@ def batch_mesh(devices: int, axis: str):
 def mesh_size(mesh) -> int:
     """Devices in ``mesh`` (1 for None)."""
     return 1 if mesh is None else int(mesh.devices.size)
+
+
+def map_batches(f, xs, batch_size: int):
+    """``lax.map(f, xs, batch_size=...)`` (``f`` vmapped over ``batch_size`` items at a time, the batches in
+    sequence) without a remainder: ``xs`` is padded to a whole number of batches (its last item repeated, the
+    copies' outputs dropped).  ``lax.map`` traces and compiles ``f`` a second time for a remainder batch; for a
+    whole-episode ``f`` that doubles the compile.  Traceable (call it inside ``jit``)."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    size = max(1, min(batch_size, n))
+    padded = -(-n // size) * size
+    if padded > n:
+        xs = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], padded - n, axis=0)]), xs)
+    out = jax.lax.map(f, xs, batch_size=size)
+    return jax.tree.map(lambda a: a[:n], out)

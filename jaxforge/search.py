@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.devices import batch_mesh, mesh_size
+from jaxforge.devices import batch_mesh, map_batches, mesh_size
 from jaxforge.env import EnvConfig, HeatingEnv
 from jaxforge.twin import (MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, SEARCHED_PATTERN_FILE, HeatingLine,
                            LineFileError, constant_schedule, line_config, line_params, resolve_line, substeps_for)
@@ -266,7 +266,7 @@ class WarmHoldSearch:
         share = -(-n // d)  # patterns per device; the last pattern is repeated to fill the last share
 
         def score_share(xs):
-            return jax.lax.map(lambda x: self.score_one(*x), xs, batch_size=min(self.batch_size, xs[0].shape[0]))
+            return map_batches(lambda x: self.score_one(*x), xs, self.batch_size)
 
         if self.mesh is None:
             fn = jax.jit(score_share)

@@ -565,15 +565,16 @@ class TwinPLC:
         """The period's values: only those that changed (with 50 subscribed clients every write costs a
         notification each), yielding to the server's clients between writes so that a controller's request is
         not held behind the whole publish, and ``Cycle`` last: a client woken by it reads the period's values."""
-        if self.server is None:
+        server = self.server
+        if server is None:
             return
         _, ua = _ua()
         now = _now()
         values = self.values()
         await self._raise_alarm_events(values)
         last = getattr(self, "_published", {})
-        if last.get("_server") is not self.server:
-            last = {"_server": self.server}  # a new server: everything once
+        if last.get("_server") is not server:
+            last = {"_server": server}  # a new server: everything once
         names = [n for n in values if n != "Cycle"] + ["Cycle"]
         for k, name in enumerate(names):
             value = values[name]
@@ -586,9 +587,11 @@ class TwinPLC:
                 dv = self._lease_values()[name]
             else:
                 dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=now, ServerTimestamp=now)
-            await self.server.write_attribute_value(self.nodes[name].nodeid, dv)
+            await server.write_attribute_value(self.nodes[name].nodeid, dv)
             if k % 4 == 3:
                 await asyncio.sleep(0)
+                if self.server is not server:
+                    return  # stopped (or replaced) while we yielded: the next period publishes to the new one
         self._published = last
 
     async def run(self, cycles: int | None = None, bars: int | None = None):

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxforge.control import MpcConfig, Planner
+from jaxforge.devices import map_batches
 from jaxforge.evaluate.rollout import Controller, cost, run_episodes_jax
 
 
@@ -60,18 +61,22 @@ def episode_scorer(env, env_params, controller: Controller):
     return lambda params, keys: cost(episodes(params, keys), env.spec)
 
 
-def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batch: int = 64, scorer=None):
-    """Cost of every grid point (a dict of stacked params) on the episodes of ``keys``; one compiled call.
+def _grid_scorer(env, env_params, controller: Controller, keys, batch: int = 64, scorer=None):
+    """``costs(grid) -> (n,) numpy``: the cost of every point of ``grid`` (a dict of params stacked on a first
+    axis) on the episodes of ``keys``, ``batch`` points vmapped at a time in one compiled call.
+
+    No remainder batch (:func:`jaxforge.devices.map_batches`), and the compiled call is kept: grids of the same
+    size (the refinement rounds of :func:`search_recipe`) trace and compile once.
     ``scorer(env, env_params, controller) -> score(params, keys)``: how a point is scored (default
     :func:`episode_scorer`; :func:`jaxforge.evaluate.shifts.shift_scorer` for production shifts)."""
     run = (scorer or episode_scorer)(env, env_params, controller)
+    compiled = jax.jit(lambda grid: map_batches(lambda p: run(p, keys), grid, batch))
+    return lambda grid: np.asarray(compiled(grid))
 
-    def score(params):
-        return run(params, keys)
 
-    n = next(iter(jax.tree.leaves(grid))).shape[0]
-    costs = jax.jit(lambda g: jax.lax.map(score, g, batch_size=min(batch, n)))(grid)
-    return np.asarray(costs)
+def _grid_search(env, env_params, controller: Controller, grid: dict, keys, batch: int = 64, scorer=None):
+    """Cost of every grid point (a dict of stacked params) on the episodes of ``keys`` (:func:`_grid_scorer`)."""
+    return _grid_scorer(env, env_params, controller, keys, batch, scorer)(grid)
 
 
 def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements: int = 2, scorer=None):
@@ -86,11 +91,12 @@ def search_recipe(env, env_params, keys, levels_w=None, hold_w=0.0, refinements:
     p_max = float(np.max(np.asarray(env.controlled_power(env_params.line.zone_max_power))))
     levels = np.asarray(levels_w if levels_w is not None else np.linspace(0.0, p_max, 5), np.float64)
     base = recipe(env, env_params, 0.0, hold_w)
+    score = _grid_scorer(env, env_params, base, keys, scorer=scorer)  # one compile for the grid and refinements
 
     def run(points):
         grid = {"production": jnp.asarray(points, jnp.float32),
                 "hold": jnp.broadcast_to(jnp.asarray(hold_w, jnp.float32), (len(points), n))}
-        return _grid_search(env, env_params, base, grid, keys, scorer=scorer)
+        return score(grid)
 
     points = np.array(list(itertools.product(levels, repeat=n)))
     costs = run(points)

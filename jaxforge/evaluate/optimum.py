@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxforge.devices import map_batches
 from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 
@@ -102,6 +103,6 @@ def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = Optimu
         best_l = jnp.minimum(final_l, best_l)
         return best_a, loss(a0, key), best_l
 
-    batched = jax.jit(lambda a, k: jax.lax.map(lambda x: one(*x), (a, k), batch_size=min(cfg.batch_size, n)))
+    batched = jax.jit(lambda a, k: map_batches(lambda x: one(*x), (a, k), cfg.batch_size))
     actions, l0, l1 = batched(init, keys)
     return np.asarray(actions), {"initial_loss": np.asarray(l0), "final_loss": np.asarray(l1)}
