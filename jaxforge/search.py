@@ -308,23 +308,29 @@ def run(grid: GridSpec, top: int = 5, n_segments: int = 40, devices: int = 0, li
     """Score the whole grid and the paper's pattern; returns ``(result, patterns, scores)``."""
     search = WarmHoldSearch(grid, n_segments=n_segments, devices=devices, line=line)
     patterns = search.patterns()
+    n = patterns["base"].shape[0]
+    # The paper's pattern scored in the same call, as one more row (a call of its own would compile again).
+    keys = ("hold_turns", "hold_speed", "hold_power", "zone2_hold_power")
+    paper_pattern = search.paper_pattern()
+    both = {k: np.concatenate([np.asarray(patterns[k]), np.asarray(paper_pattern[k])]) for k in keys}
     t0 = time.time()
-    compiled, xs = search.compile(patterns)
+    compiled, xs = search.compile(both)
     t1 = time.time()
-    scores = jax.tree.map(np.asarray, jax.block_until_ready(compiled(xs)))
+    scored = jax.tree.map(np.asarray, jax.block_until_ready(compiled(xs)))
     seconds = time.time() - t1
-    paper = search.score_all(search.paper_pattern())
+    scores = {k: v[:n] for k, v in scored.items()}
+    paper = {k: v[n:] for k, v in scored.items()}
     feasible = np.flatnonzero(scores["feasible"])
     order = feasible[np.argsort(scores["score"][feasible], kind="stable")]
     result = {
-        "grid_size": int(patterns["base"].shape[0]),
+        "grid_size": int(n),
         "seconds": seconds,
         "compile_seconds": t1 - t0,
-        "patterns_per_second": patterns["base"].shape[0] / seconds,
+        "patterns_per_second": (n + 1) / seconds,  # the grid and the paper's pattern
         "feasible": int(feasible.size),
         "best": _row(patterns, scores, order[0]) if order.size else None,
         "top": [_row(patterns, scores, i) for i in order[:top]],
-        "paper": _row(search.paper_pattern(), paper, 0),
+        "paper": _row(paper_pattern, paper, 0),
         "stop_heads": list(grid.stop_heads),
         "hold_duration": grid.hold_duration,
         "devices": mesh_size(search.mesh),

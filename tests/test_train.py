@@ -256,7 +256,9 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     from jaxforge.agents.finetune import FinetuneConfig, make_finetune
     from jaxforge.agents.ppo import normalizer
 
-    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
+    # Without the safety filter: its three predictions per step, differentiated, treble the fine-tuning's compile
+    # (test_ctrl_c_during_finetuning_saves_its_last_chunk fine-tunes through the filter).
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off")
     assert cfg.finetune_resolved().steps == 4 and tiny(tmp_path).finetune_resolved().steps == 0  # normal: off
     assert tiny(tmp_path, mode="warm-hold").finetune_resolved().steps == WARM_HOLD_FINETUNE_STEPS
     run_dir = train(cfg)
@@ -270,10 +272,10 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
         np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
     # Resume with more fine-tuning steps: the step count goes on from 4.
-    train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, resume=True))
+    train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off", resume=True))
     assert load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
     with pytest.raises(ValueError, match="fine-tuned"):  # PPO cannot go on after the fine-tuning
-        train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, resume=True))
+        train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, safety_filter="off", resume=True))
 
     # On a fixed batch of episodes the gradient steps lower the objective (the gradient is real).
     env, params = trainer.env, trainer.env_params
@@ -314,7 +316,9 @@ def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
     monkeypatch.setattr(training, "Trainer", Interrupted)
     # The fine-tuning of test_finetuning_through_the_twin... (the same compiled chunks), interrupted in the
     # second of its two chunks of two steps.
-    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
+    # Without the safety filter: its three predictions per step, differentiated, treble the fine-tuning's compile
+    # (test_ctrl_c_during_finetuning_saves_its_last_chunk fine-tunes through the filter).
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off")
     run_dir = train(cfg)
     trainer = Trainer(cfg)
     template = trainer.initial_state()

@@ -36,6 +36,7 @@ The env layer knows the twin, never the agents.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -232,6 +233,14 @@ def _zone_regions(line_params: LineParams, coils_per_zone: int):
     return line_params.coil_start[::coils_per_zone]
 
 
+
+@functools.lru_cache(maxsize=16)
+def _jitted_simulate(line_config: LineConfig):
+    """``jit(HeatingLine(line_config).simulate)``, one per line configuration: every env built on a line (an
+    evaluation builds several) traces its nominal run once, the parameters being arguments."""
+    return jax.jit(HeatingLine(line_config).simulate)
+
+
 class HeatingEnv:
     """The MDP core over :class:`~jaxforge.twin.HeatingLine` with one bar per episode."""
 
@@ -341,8 +350,8 @@ class HeatingEnv:
         model = HeatingLine(self.config.model)
         n = model.steps_to_clear(line_params)
         recipe = jnp.asarray(self.config.plant.recipe_power)
-        final, hist = jax.jit(model.simulate)(line_params, model.initial_state(line_params),
-                                              constant_schedule(recipe, n))
+        final, hist = _jitted_simulate(self.config.model)(line_params, model.initial_state(line_params),
+                                                          constant_schedule(recipe, n))
         mid = self.config.line.n_segments // 2
         centres = np.asarray(model.segment_centres(line_params, hist.tail))[:, 0, mid]
         temps = np.asarray(hist.temperature)[:, 0, mid]
