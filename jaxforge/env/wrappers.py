@@ -217,37 +217,58 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     def per_zone(x):
         return x[:, None, None]
 
+    # The 2 + iterations predictions as one loop over a single twin step, each round's power chosen from what
+    # the earlier rounds found: round 0 the request, round 1 the flagged zones at 0 W, then the search's
+    # trials.  One step in the program instead of 2 + iterations (the env's compile is a third shorter); every
+    # round computes exactly what the straight-line version did.
     ones = jnp.ones_like(requested)
-    peak_hi, reach_hi = predict(ones)
-    flagged = excess(peak_hi, reach_hi) > 0
-    off = jnp.where(flagged, 0.0, 1.0)
-    peak_lo, reach_lo = predict(off)
-    searchable = flagged & (excess(peak_lo, reach_lo) <= 0) & (requested > 0)
-    reach = reach_hi | reach_lo
-    lo, hi = jnp.zeros_like(requested), ones
-    scale = off
     target = limit - aim
-    for k in range(iterations):
+    n_rounds = 2 + iterations
+
+    def trial_scale(c):
         # Each element's crossing of ``target`` on the line through its peaks at its zone's lo and hi (the
         # heat an element takes in over one period is nearly linear in its zone's power), and each zone's
         # trial the lowest crossing among its elements.  Per element, not on the zone's hottest element: which
         # element is hottest changes with the power (a cooling one at 0 W, a heated one at full power).
-        rise = peak_hi - peak_lo
-        frac = jnp.where(peak_hi > target, jnp.clip((target - peak_lo) / jnp.maximum(rise, 1e-6), 0.0, 1.0), 1.0)
-        cross = per_zone(lo) + per_zone(hi - lo) * frac[None]
-        s_try = jnp.min(jnp.where(reach, cross, per_zone(hi)), axis=(1, 2))
-        trial = jnp.where(searchable, s_try, off)
-        peak_t, reach_t = predict(trial)
-        ok = excess(peak_t, reach_t) <= 0
-        if k == iterations - 1:
-            scale = jnp.where(searchable & ok, trial, off)
-        else:
-            good = jnp.any(reach_t & per_zone(searchable & ok), axis=0)
-            bad = jnp.any(reach_t & per_zone(searchable & ~ok), axis=0)
-            peak_lo = jnp.where(good & ~bad, peak_t, peak_lo)
-            peak_hi = jnp.where(bad, peak_t, peak_hi)
-            lo = jnp.where(searchable & ok, trial, lo)
-            hi = jnp.where(searchable & ~ok, trial, hi)
+        rise = c["peak_hi"] - c["peak_lo"]
+        frac = jnp.where(c["peak_hi"] > target,
+                         jnp.clip((target - c["peak_lo"]) / jnp.maximum(rise, 1e-6), 0.0, 1.0), 1.0)
+        cross = per_zone(c["lo"]) + per_zone(c["hi"] - c["lo"]) * frac[None]
+        s_try = jnp.min(jnp.where(c["reach"], cross, per_zone(c["hi"])), axis=(1, 2))
+        return jnp.where(c["searchable"], s_try, c["off"])
+
+    def round_(i, c):
+        first, second, last = i == 0, i == 1, i == n_rounds - 1
+        trial = trial_scale(c)
+        scale_i = jnp.where(first, ones, jnp.where(second, c["off"], trial))
+        peak, reach_i = predict(scale_i)
+        over = excess(peak, reach_i)
+        ok = over <= 0
+        # Round 0: the request's peaks bound every element from above; the zones too hot are flagged.
+        flagged = jnp.where(first, over > 0, c["flagged"])
+        off = jnp.where(flagged, 0.0, 1.0)
+        # Round 1: 0 W in the flagged zones bounds them from below; a zone too hot even then is not searched.
+        searchable = jnp.where(second, flagged & ok & (requested > 0), c["searchable"])
+        reach = jnp.where(first, reach_i, jnp.where(second, c["reach"] | reach_i, c["reach"]))
+        # Later rounds: the trial narrows each zone's bracket; the last round's trial is kept where it is safe.
+        search = i >= 2
+        good = jnp.any(reach_i & per_zone(searchable & ok), axis=0)
+        bad = jnp.any(reach_i & per_zone(searchable & ~ok), axis=0)
+        peak_hi = jnp.where(first, peak, jnp.where(search & bad, peak, c["peak_hi"]))
+        peak_lo = jnp.where(second, peak, jnp.where(search & good & ~bad, peak, c["peak_lo"]))
+        lo = jnp.where(search & searchable & ok, trial, c["lo"])
+        hi = jnp.where(search & searchable & ~ok, trial, c["hi"])
+        scale = jnp.where(last & search, jnp.where(searchable & ok, trial, off), off)
+        return dict(peak_hi=peak_hi, peak_lo=peak_lo, reach=reach, flagged=flagged, off=off,
+                    searchable=searchable, lo=lo, hi=hi, scale=scale)
+
+    shape = temperature.shape
+    c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
+              reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
+              off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
+              scale=ones)
+    c = jax.lax.fori_loop(0, n_rounds, round_, c0)
+    flagged, scale = c["flagged"], c["scale"]
     # Unflagged zones keep their request exactly (no rounding through the scale).
     safe = jnp.where(flagged, requested * scale, requested)
     return zone_power.at[idx].set(safe), scale, flagged
