@@ -47,6 +47,7 @@ from jaxforge.twin import (MW, PAPER_HOLD_DURATION, PAPER_HOLD_TURNS, SEARCHED_P
 #: Where the best pattern is written by default, and read by ``train.py --mode warm-hold``.
 DEFAULT_PATTERN_FILE = SEARCHED_PATTERN_FILE
 MAX_TURNS = 12
+MAX_STOP = 4 * 3600.0  # s, the longest stop the search scores (a shift)
 
 AXES = ("base", "delta", "n_turns", "hold_speed", "hold_power", "zone2_hold_power")
 
@@ -70,7 +71,12 @@ class GridSpec:
     stop_heads: tuple = (18.0, 22.0, 26.0)
     """m, head positions at which production stops; scores are averaged over them"""
     hold_duration: float = PAPER_HOLD_DURATION
-    """s, length of the warm hold"""
+    """s, length of the warm hold; with ``stop_durations``, the period of the stroke pattern, which repeats"""
+    stop_durations: tuple = ()
+    """s, lengths of the stop to score each pattern over (empty: one hold of ``hold_duration``, the paper's
+    setting).  A stop of any length runs the pattern again every ``hold_duration`` s and ends when the
+    operator restarts, wherever the strokes have the bar; scores are averaged over stops x stop positions and a
+    pattern is feasible only if it is for every one"""
 
     @property
     def size(self) -> int:
@@ -88,6 +94,9 @@ class GridSpec:
                 raise ValueError(f"grid axis {a} must be >= 0, got {getattr(self, a)}")
         if not self.hold_duration > 0:
             raise ValueError(f"hold_duration must be > 0 s, got {self.hold_duration}")
+        if not all(math.isfinite(d) and 0 < d <= MAX_STOP for d in self.stop_durations):
+            raise ValueError(f"grid axis stop_durations must be stop lengths in (0, {MAX_STOP:g}] s, "
+                             f"got {self.stop_durations}")
 
     def validate_for(self, plant) -> None:
         """The grid's powers and stop positions against a line description (ValueError naming the axis)."""
@@ -161,22 +170,28 @@ class WarmHoldSearch:
         # slower (bench/NOTES.md).
         substeps = substeps_for(max(grid.hold_speed), n_segments, plant.bar_length, plant.control_period,
                                 plant.line_speed)
+        # Stops of several lengths: the pattern repeats every hold_duration s (a static switch of the twin).
+        self.durations = tuple(float(d) for d in grid.stop_durations)
         self.line = HeatingLine(line_config(plant, n_segments=n_segments, n_hold_turns=MAX_TURNS, n_substeps=substeps,
-                                            materialise_enthalpy=False))
+                                            materialise_enthalpy=False, hold_repeat=bool(self.durations)))
         # The restart is production at line speed: the sub-steps it needs (two, as in the env), not the hold's.
         restart_substeps = substeps_for(0.0, n_segments, plant.bar_length, plant.control_period, plant.line_speed)
         self.restart_line = HeatingLine(dataclasses.replace(self.line.config, n_substeps=restart_substeps))
         params = line_params(plant, self.line.config, hold_turns=np.zeros(MAX_TURNS), hold_duration=grid.hold_duration)
-        self.params = params
+        self.params = params.replace(hold_cycle=jnp.asarray(grid.hold_duration, jnp.float32))
         env = HeatingEnv(EnvConfig(line=line_config(plant, n_segments=n_segments, n_hold_turns=MAX_TURNS), plant=plant))
         self.profile = jnp.asarray(env.nominal_profile(params))
         self.recipe = jnp.asarray(plant.recipe_power, jnp.float32)
         self.hold_base = jnp.asarray(plant.hold_power, jnp.float32)
         self.stops = self._stop_states(params)
         period = float(params.control_period)
-        self.n_hold = int(math.ceil(grid.hold_duration / period))
+        self.n_hold = int(math.ceil(max(self.durations or (grid.hold_duration,)) / period))
+        # Periods of each stop at the hold powers (the restart at the recipe from the next period on).
+        self.hold_periods = jnp.asarray([int(math.ceil(d / period)) for d in self.durations], jnp.int32)
         head_min = min(grid.stop_heads)
-        self.n_restart = int(math.ceil((float(params.line_length) - head_min + float(params.bar_length))
+        # A stop that ends mid-stroke leaves the bar up to one stroke behind where the hold began.
+        behind = (max(grid.hold_speed) * (max(grid.base) + max(max(grid.delta), 0.0)) if self.durations else 0.0)
+        self.n_restart = int(math.ceil((float(params.line_length) - head_min + float(params.bar_length) + behind)
                                        / (float(params.line_speed) * period))) + 2
 
     def _stop_states(self, params):
@@ -244,7 +259,45 @@ class WarmHoldSearch:
                 cleared=jnp.all(final.sheared),
             )
 
-        r = jax.vmap(from_stop)(self.stops)
+        def from_stop_for(start, duration, n_held):
+            """A stop of ``duration`` s from ``start``: the hold powers for ``n_held`` periods, then the recipe;
+            the line restarts by itself at the stop's end (its movement manager), wherever the strokes are."""
+            p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time, hold_duration=duration)
+            held_now = jnp.arange(self.n_hold) < n_held
+            schedule = jnp.where(held_now[:, None], hold_zone[None], self.recipe[None])
+            held, hist = self.line.simulate(p, start, schedule)
+            final, _ = self.restart_line.simulate(p, held, restart_schedule)
+            temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
+            centres = self.line.segment_centres(p, hist.tail)[:, 0]
+            t_end, c_end = temps[n_held - 1], centres[n_held - 1]
+            dev = t_end - jnp.interp(c_end, grid, self.profile)
+            inside = (tail >= 0.0) & (tail + p.bar_length <= line_length)
+            in_line_hold = jnp.all(inside | ~held_now)
+            exit_t = final.exit_temperature[0]
+            w = held_now[:, None] / jnp.maximum(n_held, 1)
+            return dict(
+                unevenness=jnp.mean(jnp.abs(dev)),
+                spread=jnp.max(dev) - jnp.min(dev),
+                exit_error=jnp.mean(jnp.abs(exit_t - spec.target)),
+                exit_desired=jnp.mean((exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
+                exit_required=jnp.mean((exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
+                exit_min=jnp.min(exit_t),
+                exit_max=jnp.max(exit_t),
+                hold_mean_temperature=jnp.sum(w * temps) / temps.shape[1],
+                peak_temperature=final.peak_temperature,
+                in_line=in_line_hold,
+                cleared=jnp.all(final.sheared),
+            )
+
+        if self.durations:
+            durations = jnp.asarray(self.durations, jnp.float32)
+            # (stop lengths, stop positions): every stop length from every stop position.
+            per_duration = jax.vmap(lambda d, n: jax.vmap(lambda s: from_stop_for(s, d, n))(self.stops))
+            r = per_duration(durations, self.hold_periods)
+            by_duration = jnp.mean(r["exit_error"], axis=1)
+            r = jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), r)
+        else:
+            r = jax.vmap(from_stop)(self.stops)
         fits = jnp.sum(hold_turns) <= self.grid.hold_duration + 1e-6
         feasible = (jnp.all(r["peak_temperature"] <= spec.max_temperature) & jnp.all(r["in_line"])
                     & jnp.all(r["cleared"]) & fits)
@@ -254,6 +307,8 @@ class WarmHoldSearch:
                    exit_max=jnp.max(r["exit_max"]), overheats=jnp.any(r["peak_temperature"] > spec.max_temperature),
                    leaves_line=~jnp.all(r["in_line"]), strokes_fit=fits, feasible=feasible)
         out["score"] = out["unevenness"] + out["exit_error"]
+        if self.durations:
+            out["exit_error_by_stop"] = by_duration  # K, per stop length (averaged over the stop positions)
         return out
 
     def compile(self, patterns: dict):
@@ -300,7 +355,8 @@ def _row(patterns, scores, i) -> dict:
         "hold_speed": float(patterns["hold_speed"][i]),
         "hold_power_mw": float(patterns["hold_power"][i]),
         "zone2_hold_power_mw": float(patterns["zone2_hold_power"][i]),
-        **{k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in scores.items()},
+        **{k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in scores.items() if v.ndim == 1},
+        **{k: [float(x) for x in v[i]] for k, v in scores.items() if v.ndim > 1},
     }
 
 
@@ -333,6 +389,7 @@ def run(grid: GridSpec, top: int = 5, n_segments: int = 40, devices: int = 0, li
         "paper": _row(paper_pattern, paper, 0),
         "stop_heads": list(grid.stop_heads),
         "hold_duration": grid.hold_duration,
+        "stop_durations": list(grid.stop_durations),
         "devices": mesh_size(search.mesh),
     }
     if not order.size:
@@ -382,7 +439,7 @@ def plot_landscape(result_scores, patterns, x_axis: str, y_axis: str, path: str)
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxforge.search", description=__doc__.split("\n\n")[0])
     ap.add_argument("--grid", default="", help="axes to override, e.g. 'base=40:80:4;n_turns=4,8;hold_power=0.1' "
-                                               f"(axes: {', '.join(AXES)}, stop_heads, hold_duration)")
+                                               f"(axes: {', '.join(AXES)}, stop_heads, hold_duration, stop_durations)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--plot", metavar="FILE", help="draw the objective landscape over two axes (PNG)")
     ap.add_argument("--plot-axes", nargs=2, default=("base", "hold_power"), choices=AXES, help="axes of --plot")
@@ -409,7 +466,8 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"grid: {result['grid_size']} patterns x {len(grid.stop_heads)} stop positions in {seconds:.2f} s "
+        stops = f" x {len(grid.stop_durations)} stop lengths" if grid.stop_durations else ""
+        print(f"grid: {result['grid_size']} patterns x {len(grid.stop_heads)} stop positions{stops} in {seconds:.2f} s "
               f"({result['patterns_per_second']:.0f} patterns/s in one jitted call on {result['devices']} device(s); "
               f"compile {result['compile_seconds']:.1f} s); "
               f"{result['feasible']} feasible")

@@ -89,6 +89,40 @@ def test_bad_grid_specs_name_the_axis():
         parse_grid("base=a,b")
     assert parse_grid("base=40:48:4").base == (40.0, 44.0, 48.0)
     assert main(["--grid", "stop_heads=40"]) == 2
+    for bad in ("stop_durations=30,0", "stop_durations=-5", "stop_durations=20000"):
+        with pytest.raises(ValueError, match=r"stop_durations must be stop lengths in \(0, 14400\] s"):
+            parse_grid(bad)
+    assert parse_grid("stop_durations=30,1800").stop_durations == (30.0, 1800.0)
+
+
+# --------------------------------------------------------------------------------------- stops of any length
+STOP = dict(base=(60.0,), delta=(4.0,), n_turns=(8,), stop_heads=(27.0,), hold_speed=(0.04,), hold_power=(0.1,),
+            zone2_hold_power=(0.0, 0.5))
+
+
+def test_one_stop_of_the_patterns_length_scores_as_the_single_hold():
+    """The repeating pattern (LineConfig.hold_repeat) over one stop as long as its cycle is the paper's hold."""
+    _, _, single = run(GridSpec(**STOP), n_segments=10)
+    _, _, stop = run(GridSpec(stop_durations=(540.0,), **STOP), n_segments=10)
+    assert set(single["score"]) != {single["score"][0]}  # the two zone-2 powers score differently: it has teeth
+    for key in ("score", "unevenness", "exit_error", "peak_temperature", "hold_mean_temperature"):
+        np.testing.assert_allclose(stop[key], single[key], rtol=1e-5, atol=1e-3, err_msg=key)
+    np.testing.assert_array_equal(stop["feasible"], single["feasible"])
+
+
+def test_a_range_of_stop_lengths_is_scored_stop_by_stop_and_changes_the_best_pattern():
+    """A 30 s stop alone: zone 2 off in the hold is best; half an hour at 0.1 MW in zones 3-5 cools the bar and
+    zone 2's 0.5 MW pays off: over the range 30 s-30 min the search picks it.  The figures per stop length are
+    those of the stop alone, the score their mean; the long stop runs the strokes again and again."""
+    short, _, s_short = run(GridSpec(stop_durations=(30.0,), **STOP), n_segments=10)
+    both, _, s_both = run(GridSpec(stop_durations=(30.0, 1800.0), **STOP), n_segments=10)
+    assert short["best"]["zone2_hold_power_mw"] == 0.0 and both["best"]["zone2_hold_power_mw"] == 0.5
+    by_stop = s_both["exit_error_by_stop"]
+    assert by_stop.shape == (2, 2) and both["best"]["exit_error_by_stop"] == pytest.approx(list(by_stop[1]))
+    np.testing.assert_allclose(by_stop[:, 0], s_short["exit_error"], atol=1e-3)  # the 30 s stop as alone
+    assert np.all(by_stop[:, 1] > 3 * by_stop[:, 0])  # half an hour in the hold: far colder at the restart
+    np.testing.assert_allclose(s_both["exit_error"], by_stop.mean(axis=1), rtol=1e-5)
+    assert both["stop_durations"] == [30.0, 1800.0] and s_both["feasible"].all()  # the bar never left the line
 
 
 def test_a_device_count_beyond_the_visible_devices_fails_before_any_compile(capsys, count_compiles):
