@@ -295,6 +295,40 @@ def test_the_reader_is_an_operator_on_the_secured_plc_and_reconnects_after_a_res
     asyncio.run(body())
 
 
+def test_the_line_runs_on_when_its_server_stops_in_the_middle_of_a_publish():
+    """A server stopped while a period's values are being written (the reconnect test above, under load) must not
+    end the line: the publish stops quietly and the next server gets everything."""
+    import random
+
+    from jaxforge.deploy.plc import TwinPLC
+    from jaxforge.experiment import Experiment, build_env
+
+    cfg = Experiment().replace(line=dict(segments=10), env=dict(scenario="nominal"))
+    env, params = build_env(cfg, "nominal", safety_filter="off")
+    plc = TwinPLC(env, params, endpoint=f"opc.tcp://127.0.0.1:{free_port()}/jaxforge/", speedup=1000.0, seed=0,
+                  security=ServerSecurity(insecure=True))
+    rng = random.Random(0)
+
+    async def body():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        try:
+            for _ in range(4):  # stops at random moments of the 5 ms periods
+                await asyncio.sleep(rng.uniform(0.0, 0.02))
+                await plc.stop_server()
+                await asyncio.sleep(rng.uniform(0.0, 0.01))
+                await plc.start_server()
+            c0 = plc.cycle
+            await asyncio.sleep(0.3)
+            assert not line.done(), line.exception() if line.done() else None
+            assert plc.cycle > c0 and plc.server is not None
+        finally:
+            line.cancel()
+            await plc.stop_server()
+
+    asyncio.run(body())
+
+
 # --------------------------------------------------------------------------------------- the record
 def test_the_record_reader_and_who_is_in_charge(tmp_path):
     plant = resolve_line("default")

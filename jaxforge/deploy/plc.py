@@ -562,6 +562,18 @@ class TwinPLC:
             await self._alarm_events.trigger(message=text if active else f"{name}: cleared")
 
     async def publish(self):
+        """The period's values to the server's nodes (:meth:`_publish`); a server stopped while they were being
+        written (``stop_server`` from another task) ends the publish quietly: the line runs on, and the next
+        server gets everything at its first publish."""
+        server = self.server
+        try:
+            await self._publish()
+        except Exception:
+            if self.server is server:
+                raise
+            log.info("the server stopped during a publish: the rest of this period's values not written")
+
+    async def _publish(self):
         """The period's values: only those that changed (with 50 subscribed clients every write costs a
         notification each), yielding to the server's clients between writes so that a controller's request is
         not held behind the whole publish, and ``Cycle`` last: a client woken by it reads the period's values."""
