@@ -11,8 +11,10 @@ from test_train import tiny
 from jaxforge import training
 from jaxforge.agents.ppo import make_train
 from jaxforge.evaluate.seeds import seed_summary
-from jaxforge.experiment import build_env, experiment_from_args
+from jaxforge.experiment import build_env, experiment_from_args, load_runs
 from jaxforge.experiment import sweep as sweeps
+from jaxforge.experiment.evaluation import policy_controllers
+from jaxforge.experiment.rundir import save_checkpoint, save_config
 from jaxforge.training import Trainer
 
 
@@ -91,6 +93,19 @@ def test_a_sweep_of_two_configurations_and_two_seeds_equals_the_four_runs_one_by
     # The comparison has teeth: the two learning rates and the two seeds give four different policies.
     kernels = [np.asarray(p["params"]["actor_out"]["kernel"]) for p in singles]
     assert all(not np.allclose(kernels[i], kernels[j]) for i in range(4) for j in range(i + 1, 4))
+    # The sweep's run directory read back whole (what `python -m jaxforge.evaluate RUN_DIR` evaluates): every
+    # configuration x seed, run c * num_seeds + s, and the configuration count for drl_config<c>[_seed<s>].
+    run_dir = tmp_path / "sweep-run"
+    run_dir.mkdir()
+    save_config(run_dir, exp)
+    save_checkpoint(run_dir, state, exp, {"env_steps": 16 * 8 * 2})
+    artifact, params, obs_norm, configs = load_runs(run_dir)
+    assert configs == 2
+    for r, single in enumerate(singles):
+        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(params)):
+            np.testing.assert_allclose(np.asarray(b[r]), a, rtol=1e-4, atol=1e-6)
+    names = [c.name for c in policy_controllers(artifact.policy, params, obs_norm, 2, configs)]
+    assert names[::2] == ["drl_config0", "drl_config0_seed1", "drl_config1", "drl_config1_seed1"]
 
 
 def _fake_result(fractions: dict, overheated: dict, scenario="train") -> dict:

@@ -14,8 +14,6 @@ import json
 import sys
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 
 
 def build_parser():
@@ -31,7 +29,7 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    from jaxforge.experiment import load_policy
+    from jaxforge.experiment import load_policy, load_runs
     from jaxforge.experiment.evaluation import evaluate_run
 
     parser, dests = build_parser()
@@ -55,11 +53,10 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if as_json else print
-    # Every training seed of the run (drl, drl_seed1, ...), on the same evaluation episodes.
-    seeds = [artifact] + [load_policy(run_dir, seed=s) for s in range(1, exp.run.num_seeds)]
-    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
-    result = evaluate_run(exp, artifact.policy, stack([a.params for a in seeds]),
-                          stack([a.obs_norm for a in seeds]), run_dir, eval_cfg, log=log, out_dir=out or run_dir)
+    # Every run (drl, drl_seed1, ...; a sweep's drl_config<c>, drl_config<c>_seed<s>), on the same episodes.
+    _, params, obs_norm, configs = load_runs(run_dir)
+    result = evaluate_run(exp, artifact.policy, params, obs_norm, run_dir, eval_cfg, log=log, out_dir=out or run_dir,
+                          configs=configs)
     if as_json:
         print(json.dumps(result, indent=2))
     else:

@@ -85,3 +85,19 @@ def load_policy(run_dir: str | Path, seed: int = 0, scenario: str | None = None)
     params, obs_norm, _ = load_policy_state(run_dir, t_params, t_norm, seed, payload=payload)
     policy = make_policy(make_network(exp.ppo, env.num_actions), exp.ppo.normalize_obs)
     return PolicyArtifact(run_dir.name, exp, env, env_params, params, obs_norm, policy, seed)
+
+
+def load_runs(run_dir: str | Path, scenario: str | None = None) -> tuple[PolicyArtifact, Any, ObsNormalizer, int | None]:
+    """Every run of a run directory: ``(artifact of run 0, params, obs_norm, configs)`` with the parameters and
+    normalisers of all runs stacked on a leading axis (the seeds; with a sweep, configuration x seed, run
+    ``c * num_seeds + s``) and ``configs`` the sweep's configuration count (None without a sweep).  The
+    checkpoint is read once."""
+    artifact = load_policy(run_dir, scenario=scenario)
+    exp = artifact.experiment
+    payload = read_checkpoint(run_dir)
+    runs = [load_policy_state(run_dir, artifact.params, artifact.obs_norm, r, payload=payload)
+            for r in range(exp.num_runs)]
+    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    configs = len(exp.sweep_configs()) if exp.run.sweep else None
+    return artifact, stack([r[0] for r in runs]), stack([r[1] for r in runs]), configs
+
