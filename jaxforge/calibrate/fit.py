@@ -178,6 +178,7 @@ class Calibrator:
         self.high = np.asarray([p.high for p in self.fit], np.float64)
         self.base_values = np.asarray([self.value_of(self.base, p) for p in self.fit], np.float64)
         self.n_modes = config.entry_modes
+        self._compiled = self._compiled_replay = None  # jitted on first use (_lm_functions, _replay)
 
     # ----------------------------------------------------------------------------------- params
     @staticmethod
@@ -275,15 +276,41 @@ class Calibrator:
 
     # ------------------------------------------------------------------------ Levenberg-Marquardt
     def _lm_functions(self, bars: Replays, use_exits: bool):
-        res = lambda th, e, b: self.bar_residuals(th, e, b, use_exits)  # noqa: E731
+        """``(jac(theta, entry), loss(theta, entry))`` on ``bars``, vmapped over starts.  The compiled functions
+        take the bars and ``use_exits`` as arguments and are kept on the calibrator, and fewer rows than
+        ``n_starts`` are padded to that many: the fit, its uncertainty and the predictions on bars of one shape
+        trace and compile them once (each compile of the Jacobian through the replay costs seconds)."""
+        if self._compiled is None:
+            def one(theta, entry, bars, use_exits):  # every bar, one start: residuals, mask, Jacobian blocks
+                res = lambda th, e, b: self.bar_residuals(th, e, b, use_exits)  # noqa: E731
+                r, m = jax.vmap(res, in_axes=(None, 0, 0))(theta, entry, bars)
+                j_th, j_e = jax.vmap(jax.jacfwd(lambda th, e, b: res(th, e, b)[0], argnums=(0, 1)),
+                                     in_axes=(None, 0, 0))(theta, entry, bars)
+                return r, m, j_th, j_e
 
-        def one(theta, entry):  # every bar, one start: residuals, mask, Jacobian blocks
-            r, m = jax.vmap(res, in_axes=(None, 0, 0))(theta, entry, bars)
-            j_th, j_e = jax.vmap(jax.jacfwd(lambda th, e, b: res(th, e, b)[0], argnums=(0, 1)),
-                                 in_axes=(None, 0, 0))(theta, entry, bars)
-            return r, m, j_th, j_e
+            jac = jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
+            loss = jax.jit(jax.vmap(lambda th, e, b, u: self.bars_loss(th, e, b, u), in_axes=(0, 0, None, None)))
+            self._compiled = jac, loss
+        jac, loss = self._compiled
+        flag, arrays = jnp.asarray(bool(use_exits)), _arrays_of(bars)
+        rows = self.config.n_starts
 
-        return jax.jit(jax.vmap(one)), jax.jit(jax.vmap(lambda th, e: self.bars_loss(th, e, bars, use_exits)))
+        def padded(f):  # fewer rows than starts (the uncertainty, a prediction): the fit's shapes, one compile
+            def call(theta, entry):
+                n = theta.shape[0]
+                if n < rows:
+                    theta, entry = (jnp.concatenate([x, jnp.repeat(x[-1:], rows - n, 0)]) for x in (theta, entry))
+                return jax.tree.map(lambda a: a[:n], f(theta, entry, arrays, flag))
+            return call
+
+        return padded(jac), padded(loss)
+
+    def _replay(self, theta, bars: Replays, entry) -> "Prediction":
+        """:func:`~jaxforge.calibrate.replay.replay` at ``theta`` (jitted once per shape of the bars)."""
+        if self._compiled_replay is None:
+            self._compiled_replay = jax.jit(lambda th, b, e: replay(self.twin, self.with_values(th), b, e))
+        return jax.device_get(self._compiled_replay(jnp.asarray(theta, jnp.float32), _arrays_of(bars),
+                                                    jnp.asarray(entry, jnp.float32)))
 
     def levenberg_marquardt(self, z0: np.ndarray, bars: Replays, frozen_theta: bool = False, use_exits: bool = True,
                             iterations=None, progress=None):
@@ -379,8 +406,7 @@ class Calibrator:
         std = np.sqrt(np.maximum(np.diag(cov_fit), 0.0))
         corr = cov_fit / np.outer(std, std)
         sensitivity = np.sqrt(np.einsum("brn,br->n", j_th**2, w))
-        pred = jax.device_get(replay(self.twin, self.with_values(jnp.asarray(theta, jnp.float32)), bars,
-                                     jnp.asarray(entry, jnp.float32)))
+        pred = self._replay(theta, bars, entry)
         return Calibration(names=tuple(p.name for p in self.fit), estimate=theta, std=std, base=self.base_values,
                            low=self.low, high=self.high, correlation=corr, s2=s2, n_residuals=n_used,
                            sensitivity=sensitivity, entry=entry, std_noise=np.sqrt(np.diag(cov_noise)[:n_fit]),
@@ -396,8 +422,13 @@ class Calibrator:
         solve = self.levenberg_marquardt if self.config.method == "lm" else self.minimise
         z, _ = solve(z0, bars, frozen_theta=True, use_exits=False, iterations=iterations)
         _, entry = self.split(z[0], bars.n_bars)
-        return jax.device_get(replay(self.twin, self.with_values(jnp.asarray(theta, jnp.float32)), bars,
-                                     jnp.asarray(entry, jnp.float32)))
+        return self._replay(theta, bars, entry)
+
+
+def _arrays_of(bars: Replays) -> Replays:
+    """The bars without their host-side labels (bar numbers, sources): a jit argument whose structure depends
+    only on the shapes."""
+    return bars.replace(bar=None, source=None)
 
 
 def _normal_equations(w, r, j_theta, j_entry, entry, prior):

@@ -55,41 +55,46 @@ class PlantRun:
             raise ValueError(f"PlantRun.hold_probability must be in [0, 1], got {self.hold_probability}")
 
 
-def simulate_bars(plant, run: PlantRun = PlantRun()) -> dict:
-    """Numpy arrays per bar (leading axis: bar): ``time`` (within the bar), ``mode``, ``head``, ``power``
-    (W over the period ending at each row), ``reading`` (C, NaN: none), ``steps`` (rows of each bar before
-    the period in which it leaves), ``exit`` (C, segment order), ``last_power`` (W, that last period's)."""
-    config = line_config(plant, n_segments=run.n_segments)
+#: Bars simulated per compiled batch: a run's bars are padded to a multiple of this, so that runs of a few
+#: bars (and the other :class:`PlantRun` settings, arguments of the compiled call) share one compile.
+BAR_BATCH = 8
+
+_SIMULATORS = {}  # (id(plant), n_segments, power_hold periods) -> (plant, the jitted simulator)
+
+
+def _simulator(plant, n_segments: int, hold_every: int):
+    """The jitted ``sim(keys, values, faults) -> per-bar arrays`` of ``plant`` (kept: one trace and compile per
+    line and size, whatever the run's ranges, noise and number of bars)."""
+    key = (id(plant), n_segments, hold_every)
+    if key in _SIMULATORS and _SIMULATORS[key][0] is plant:
+        return _SIMULATORS[key][1]
+    config = line_config(plant, n_segments=n_segments)
     line = HeatingLine(config)
     base = line_params(plant, config)
     n_steps = line.steps_to_clear(base) + int(np.ceil(float(base.hold_duration) / float(base.control_period))) + 2
     ctrl = np.asarray(plant.controlled_zones)
     recipe = jnp.asarray(plant.recipe_power, jnp.float32)
     zmax = jnp.asarray(plant.zone_max_power, jnp.float32)
-    zones = jnp.asarray(plant.pyrometer_zones())
-    n_pyro, n = plant.n_pyrometers, run.n_segments
-    hold_every = max(1, int(round(run.power_hold_s / float(base.control_period))))
-    eff_scale = jnp.ones(plant.n_zones) if run.efficiency_scale is None else jnp.asarray(run.efficiency_scale)
+    n_pyro, n = plant.n_pyrometers, n_segments
 
-    def bar(key):
+    def bar(key, v, faults):
         ks = jax.random.split(key, 8)
         u = (jnp.arange(n) + 0.5) / n
         draw = lambda k, r: jax.random.uniform(k, (), minval=r[0], maxval=r[1])  # noqa: E731
         periods, phase = jax.random.uniform(ks[0], (2,), minval=jnp.array([0.5, 0.0]), maxval=jnp.array([2.0, 6.283]))
-        profile = (draw(ks[1], run.bar_temperature) + draw(ks[2], run.profile_gradient) * (u - 0.5)
-                   + draw(ks[3], run.profile_ripple) * jnp.sin(2 * jnp.pi * periods * u + phase))
-        head0 = draw(ks[4], run.head_position)
-        hold = jax.random.bernoulli(ks[5], run.hold_probability)
-        hold_at = draw(ks[6], run.hold_head_position)
+        profile = (draw(ks[1], v["bar_temperature"]) + draw(ks[2], v["profile_gradient"]) * (u - 0.5)
+                   + draw(ks[3], v["profile_ripple"]) * jnp.sin(2 * jnp.pi * periods * u + phase))
+        head0 = draw(ks[4], v["head_position"])
+        hold = jax.random.bernoulli(ks[5], v["hold_probability"])
+        hold_at = draw(ks[6], v["hold_head_position"])
         lp = base.replace(hold_start=jnp.where(hold, (hold_at - head0) / base.line_speed, jnp.inf),
-                          efficiency_above_curie=base.efficiency_above_curie * eff_scale)
+                          efficiency_above_curie=base.efficiency_above_curie * v["efficiency_scale"])
         state = line.initial_state(lp, temperature_c=profile[None], head_position=head0)
-        faults = pyr.make_faults(n_pyro, noise=run.noise, dropout=run.dropout)
         k_bias, k_pyro, k_levels, k_read = jax.random.split(ks[7], 4)
-        faults = faults.replace(bias=pyr.one_biased_per_zone(k_bias, plant.pyrometer_zones(), run.bias))
+        faults = faults.replace(bias=pyr.one_biased_per_zone(k_bias, plant.pyrometer_zones(), v["bias"]))
         ps = pyr.initial_state(k_pyro, faults, n_pyro, n, lp.ambient_temperature)
-        levels = jax.random.uniform(k_levels, (n_steps // hold_every + 1, len(ctrl)), minval=run.power_levels[0],
-                                    maxval=run.power_levels[1])
+        levels = jax.random.uniform(k_levels, (n_steps // hold_every + 1, len(ctrl)), minval=v["power_levels"][0],
+                                    maxval=v["power_levels"][1])
 
         def read(key, state, ps):
             true, present, seg = line.pyrometer_view(lp, state.tail[0], line.temperature(lp, state)[0],
@@ -116,7 +121,28 @@ def simulate_bars(plant, run: PlantRun = PlantRun()) -> dict:
                     head=cat(head0, head), power=cat(recipe, power), reading=cat(reading0, reading),
                     steps=steps + 1, exit=exits[steps], last_power=power[steps], done=jnp.any(done))
 
-    out = jax.device_get(jax.jit(jax.vmap(bar))(jax.random.split(jax.random.PRNGKey(run.seed), run.n_bars)))
+    sim = jax.jit(jax.vmap(bar, in_axes=(0, None, None)))
+    _SIMULATORS[key] = (plant, sim)
+    return sim
+
+
+def simulate_bars(plant, run: PlantRun = PlantRun()) -> dict:
+    """Numpy arrays per bar (leading axis: bar): ``time`` (within the bar), ``mode``, ``head``, ``power``
+    (W over the period ending at each row), ``reading`` (C, NaN: none), ``steps`` (rows of each bar before
+    the period in which it leaves), ``exit`` (C, segment order), ``last_power`` (W, that last period's)."""
+    period = float(line_params(plant, line_config(plant, n_segments=run.n_segments)).control_period)
+    hold_every = max(1, int(round(run.power_hold_s / period)))
+    sim = _simulator(plant, run.n_segments, hold_every)
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    values = {name: f(getattr(run, name)) for name in ("bar_temperature", "profile_gradient", "profile_ripple",
+                                                       "head_position", "power_levels", "hold_probability",
+                                                       "hold_head_position", "bias")}
+    values["efficiency_scale"] = f(np.ones(plant.n_zones) if run.efficiency_scale is None else run.efficiency_scale)
+    faults = pyr.make_faults(plant.n_pyrometers, noise=run.noise, dropout=run.dropout)
+    keys = jax.random.split(jax.random.PRNGKey(run.seed), run.n_bars)
+    padded = -(-run.n_bars // BAR_BATCH) * BAR_BATCH  # the last key repeated, its copies dropped
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], padded - run.n_bars, 0)])
+    out = jax.tree.map(lambda a: a[:run.n_bars], jax.device_get(sim(keys, values, faults)))
     if not np.all(out["done"]):
         raise RuntimeError("a simulated bar did not leave the line in the simulated time (raise the steps)")
     return out
