@@ -1,5 +1,6 @@
 """The estimator (jaxforge.estimate) and the faulty pyrometers it reads (jaxforge.twin.pyrometers)."""
 
+import functools
 from pathlib import Path
 
 import jax
@@ -24,6 +25,7 @@ EXACT = dict(bias_std=0.0, gain_std=0.0, loss_std=0.0, entry_std=0.0, gradient_s
              process_relative=0.0, process_std=0.0, gain_walk=0.0, bias_walk=0.0)
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))  # one compiled call (op by op, the setup compiles each op)
 def plant_run(n_steps, head=2.0, temperature=20.0):
     """The twin under the recipe from a bar at ``head``; the measurements it reports after every period."""
     s = TWIN.initial_state(LP, temperature_c=temperature, head_position=head)
@@ -47,9 +49,13 @@ def run_filter(est, params, state, meas):
 
 
 def test_step_measured_equals_the_movement_manager():
-    s = TWIN.initial_state(LP, temperature_c=20.0, head_position=3.0)
-    a, _ = TWIN.step(LP, s, RECIPE)
-    b, _ = TWIN.step_measured(LP, s, RECIPE, LP.line_speed * LP.control_period, NORMAL)
+    @jax.jit  # both steps in one compiled call (op by op, every op of the twin would be compiled on its own)
+    def both():
+        s = TWIN.initial_state(LP, temperature_c=20.0, head_position=3.0)
+        return (TWIN.step(LP, s, RECIPE)[0],
+                TWIN.step_measured(LP, s, RECIPE, LP.line_speed * LP.control_period, NORMAL)[0])
+
+    a, b = both()
     np.testing.assert_allclose(np.asarray(a.tail), np.asarray(b.tail), atol=1e-6)
     np.testing.assert_allclose(np.asarray(a.enthalpy), np.asarray(b.enthalpy), rtol=1e-6)
 
@@ -58,8 +64,8 @@ def test_on_the_nominal_plant_without_noise_the_estimate_is_the_twin():
     est = Estimator(EstimatorConfig(line=CFG, n_members=8))
     params = estimator_params(LP, entry_temperature=20.0, **EXACT)
     s0, meas, temps = plant_run(60)
-    state = est.init(params, jax.random.PRNGKey(0), s0.tail[0])
-    final, (mean, std) = jax.jit(lambda st, m: run_filter(est, params, st, m))(state, meas)
+    final, (mean, std) = jax.jit(lambda key, tail, m: run_filter(est, params, est.init(params, key, tail), m))(
+        jax.random.PRNGKey(0), s0.tail[0], meas)
     np.testing.assert_allclose(np.asarray(mean), np.asarray(temps), atol=2e-3)  # float32 rounding (C)
     assert float(jnp.max(std)) < 1e-3
     assert np.all(np.asarray(final.status)[np.asarray(meas.present[-1])] == USED)
@@ -119,7 +125,7 @@ def running_filter():
     noise = 3.0 * jax.random.normal(jax.random.PRNGKey(3), meas.pyrometer.shape)
     meas = meas._replace(pyrometer=jnp.where(meas.present, meas.pyrometer + noise, meas.pyrometer))
     update = jax.jit(lambda e, m: est.update(params, e, m))
-    e = est.init(params, jax.random.PRNGKey(4), s0.tail[0])
+    e = jax.jit(est.init)(params, jax.random.PRNGKey(4), s0.tail[0])
     for k in range(120):
         e = update(e, jax.tree.map(lambda x: x[k], meas))
     nxt = jax.tree.map(lambda x: x[120], meas)
@@ -237,7 +243,6 @@ def test_the_estimated_observation_runs_the_filter_in_every_episode():
     assert env.observation_size() == full.observation_size()
     params = env.default_params("train", pyrometer_faults=dict(dropout=0.2))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
 
     def body(carry, k):
         obs, state = carry
@@ -245,8 +250,11 @@ def test_the_estimated_observation_runs_the_filter_in_every_episode():
             jax.random.split(k, 2), state, jnp.zeros(3), params)
         return (obs, state), (obs, info["estimate_error_upstream"], info["pyrometers_rejected"])
 
-    _, (obs, err, rejected) = jax.jit(lambda c, ks: jax.lax.scan(body, c, ks))(
-        (obs, state), jax.random.split(jax.random.PRNGKey(1), 130))  # the heads pass the end of zone 2
+    def episodes(keys, ks):  # the resets and the steps in one compiled call
+        return jax.lax.scan(body, jax.vmap(env.reset, in_axes=(0, None))(keys, params), ks)
+
+    _, (obs, err, rejected) = jax.jit(episodes)(keys, jax.random.split(jax.random.PRNGKey(1), 130))  # the heads
+    # pass the end of zone 2
     obs, err = np.asarray(obs), np.asarray(err)
     assert np.all(np.isfinite(obs))
     assert np.isfinite(err).sum() > 20 and np.sqrt(np.nanmean(err**2)) < 8.0
