@@ -168,7 +168,7 @@ def test_the_controller_writes_a_line_log_that_read_log_accepts(tiny_run, tmp_pa
     the measurements, the controller's own after them; one piece row per piece of every finished bar."""
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    plc = make_plc(cfg, endpoint, speedup=100.0)
+    plc = make_plc(cfg, endpoint, speedup=200.0)  # 25 ms per cycle, as the drift test's: two bars in about 9 s
     model = PolicyModel.load(run_dir)
     log = tmp_path / "line.csv"
     ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
@@ -210,7 +210,7 @@ def test_a_restarted_controller_continues_the_record(tiny_run, tmp_path, free_en
 
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    plc = make_plc(cfg, endpoint, speedup=100.0)
+    plc = make_plc(cfg, endpoint, speedup=200.0)
     model = PolicyModel.load(run_dir)
     record = tmp_path / "record.sqlite"
     counts = []
@@ -274,7 +274,7 @@ def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_w
     in-coil emissivity, diameter, conduction) and its pyrometers are noisy, biased and drop readings."""
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    plc = make_plant(cfg, endpoint)
+    plc = make_plant(cfg, endpoint, speedup=100.0)
     model = PolicyModel.load(run_dir)
     log = tmp_path / "cycles.csv"
     ctl = EdgeController(model, endpoint=endpoint, log_csv=log, request_timeout=1.0, max_backoff=0.2)
@@ -295,7 +295,7 @@ def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_pa
 
     run_dir, cfg = tiny_run
     endpoint = free_endpoint()
-    plc = make_plant(cfg, endpoint)
+    plc = make_plant(cfg, endpoint, speedup=100.0)  # 50 ms per cycle
     model = PolicyModel.mpc(run_dir, MpcConfig(horizon=6, iterations=3))
     ctl = EdgeController(model, endpoint=endpoint, log_csv=tmp_path / "cycles.csv", request_timeout=1.0,
                          max_backoff=0.2)
@@ -304,6 +304,7 @@ def test_the_mpc_drives_a_bar_of_the_test_plant_on_the_estimate(tiny_run, tmp_pa
     summary = drive_one_bar(plc, ctl)
     assert summary["bars"] == 1 and summary["faults"] == 0, summary
     assert summary["fraction_required"] == 1.0 and summary["fraction_desired"] >= 0.9, (summary, ctl.pieces)
+    print(f"mpc cycle latency: median {summary['latency_ms_median']:.1f} ms, p95 {summary['latency_ms_p95']:.1f} ms")
     assert plc.setpoint_writes > 50
     rows = list(csv.DictReader(open(tmp_path / "cycles.csv")))
     powers = np.array([[float(r[f"zone_power_{k}_w"]) for k in (3, 4, 5)] for r in rows])
