@@ -30,13 +30,16 @@ def _recipe_actions(params, steps):
     return jnp.broadcast_to(a, (steps, ENV.num_actions))
 
 
+# Compiled once for the module (the key and the params are arguments, not constants of a fresh closure).
+_RESET = jax.jit(lambda key, params: ENV.reset(jax.random.split(key)[0], params)[1])
+_STEP = jax.jit(lambda key, s, a, params: ENV.step_env(key, s, a, params)[1])
+
+
 def _env_state_after(params, key, actions):
     """The env state of the episode of ``key`` after ``actions`` (steps, n)."""
-    k_reset, _ = jax.random.split(key)
-    _, state = ENV.reset(k_reset, params)
-    step = jax.jit(lambda s, a: ENV.step_env(key, s, a, params)[1])
+    state = _RESET(key, params)
     for a in actions:
-        state = step(state, a)
+        state = _STEP(key, state, a, params)
     return state
 
 
@@ -53,7 +56,7 @@ def test_mpc_over_the_whole_episode_matches_the_open_loop_optimum(nominal):
     plan, best, _ = jax.jit(planner.solve)(planner.bar_from_env(state0), start)
     assert float(best) == pytest.approx(float(losses["final_loss"][0]), rel=0.02, abs=2e-3)
     # The open-loop optimum's loss of the MPC's plan (the episode's objective): as good as its own.
-    loss = episode_loss(ENV, nominal, opt_cfg)
+    loss = jax.jit(episode_loss(ENV, nominal, opt_cfg))  # one compiled call, not the reset op by op
     assert float(loss(plan, KEYS[0])) <= float(losses["final_loss"][0]) * 1.05 + 2e-3
     # Closed loop: re-planned every period (one step each, warm-started), from the first plan.
     closed = run_episodes(ENV, nominal, ctl.mpc(ENV, nominal, dataclasses.replace(cfg, iterations=1),
