@@ -314,6 +314,22 @@ class PolicyModel:
         return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
 
 
+def _observer_functions(env, params, cfg):
+    """The jitted functions of a :class:`LineObserver` of ``env``/``params`` with drift settings ``cfg``."""
+    estimator, est_params, lp = env.estimator, params.estimator, params.line
+
+    def nominal(tail):  # the recipe's trajectory (the env's target profile) at the segments: a prior mid-bar
+        centres = env.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
+        return jnp.where(centres > 0, env.target_at(centres, lp, params), est_params.entry_temperature)
+
+    return (jax.jit(lambda p, st, m: drift_detector.update_with_innovation(estimator, p, st, m)),
+            jax.jit(estimator.init), jax.jit(nominal), jax.jit(estimator.new_bar),
+            jax.jit(lambda st: (*estimator.temperature(est_params, st), estimator.on_line(st))),
+            jax.jit(lambda thr, d, inn: drift_detector.cycle(cfg, thr, d, inn)),
+            jax.jit(lambda thr, d, st: drift_detector.bar_end(cfg, thr, d, jnp.mean(st.gain, 0))),
+            jax.jit(lambda thr, d: drift_detector.statistic(cfg, thr, d)))
+
+
 class LineObserver:
     """The estimator beside the line: one ensemble filter followed across cycles and bars, and the drift
     detector on what it sees.
@@ -328,18 +344,6 @@ class LineObserver:
     def __init__(self, model: PolicyModel, seed: int = 0, drift_thresholds=None, drift_config=None):
         env, params = model.env, model.env_params
         self.estimator, self.params = env.estimator, params.estimator
-        estimator = self.estimator
-        self._update = jax.jit(lambda p, st, m: drift_detector.update_with_innovation(estimator, p, st, m))
-        self._init = jax.jit(self.estimator.init)
-        lp = params.line
-
-        def nominal(tail):  # the recipe's trajectory (the env's target profile) at the segments: a prior mid-bar
-            centres = env.line.segment_centres(lp, jnp.asarray(tail)[None])[0]
-            return jnp.where(centres > 0, env.target_at(centres, lp, params), self.params.entry_temperature)
-
-        self._nominal = jax.jit(nominal)
-        self._new_bar = jax.jit(self.estimator.new_bar)
-        self._output = jax.jit(lambda st: (*self.estimator.temperature(self.params, st), self.estimator.on_line(st)))
         self._key = jax.random.PRNGKey(seed)
         self.state, self._bar, self._cycle = None, None, None
         n_pyro = model.plant.n_pyrometers
@@ -351,10 +355,13 @@ class LineObserver:
         self.drift_thresholds = (drift_thresholds if drift_thresholds is not None
                                  else drift_detector.default_thresholds(self.n_zones))
         self.drift = drift_detector.init(self.drift_config)
-        cfg = self.drift_config
-        self._drift_cycle = jax.jit(lambda thr, d, inn: drift_detector.cycle(cfg, thr, d, inn))
-        self._drift_bar = jax.jit(lambda thr, d, st: drift_detector.bar_end(cfg, thr, d, jnp.mean(st.gain, 0)))
-        self._drift_stat = jax.jit(lambda thr, d: drift_detector.statistic(cfg, thr, d))
+        # The jitted functions are the model's (kept on it): observers of one model (a restarted controller, a
+        # standby one) trace and compile them once.
+        jits = model.__dict__.setdefault("_observer_jits", {})
+        if self.drift_config not in jits:
+            jits[self.drift_config] = _observer_functions(env, params, self.drift_config)
+        (self._update, self._init, self._nominal, self._new_bar, self._output, self._drift_cycle, self._drift_bar,
+         self._drift_stat) = jits[self.drift_config]
         # Compile now, not in the first cycle.
         st = self._init(self.params, self._key, np.float32(0.0), self._nominal(np.float32(0.0)))
         dummy = measurement(np.zeros(n_pyro), np.zeros(n_pyro, bool), np.zeros(self.n_zones), np.float32(0.2), 0)
