@@ -305,7 +305,7 @@ class Calibrator:
 
         return padded(jac), padded(loss)
 
-    def _replay(self, theta, bars: Replays, entry) -> "Prediction":
+    def _replay(self, theta, bars: Replays, entry):
         """:func:`~jaxforge.calibrate.replay.replay` at ``theta`` (jitted once per shape of the bars)."""
         if self._compiled_replay is None:
             self._compiled_replay = jax.jit(lambda th, b, e: replay(self.twin, self.with_values(th), b, e))
