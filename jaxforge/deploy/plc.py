@@ -130,6 +130,33 @@ def engineering_units(code: str):
                             Description=ua.LocalizedText(name))
 
 
+async def add_variable(server, obj, idx, name, value, vtype, writable: bool, eu=None):
+    """A variable under ``obj`` with a stable string id (``HeatingLine.<name>``), its ArrayDimensions, access
+    level (read, and write if ``writable``), and with ``eu`` = (EURange, EngineeringUnits) the AnalogItemType
+    with those properties.  The twin PLC's nodes and the aggregating server's copies of them."""
+    _, ua = _ua()
+    array = isinstance(value, list)
+    item = ua.AddNodesItem(RequestedNewNodeId=ua.NodeId(f"{OBJECT}.{name}", idx),
+                           BrowseName=ua.QualifiedName(name, idx), NodeClass=ua.NodeClass.Variable,
+                           ParentNodeId=obj.nodeid, ReferenceTypeId=ua.NodeId(ua.ObjectIds.HasComponent),
+                           TypeDefinition=ua.NodeId(ua.ObjectIds.AnalogItemType if eu is not None
+                                                    else ua.ObjectIds.BaseDataVariableType))
+    access = ua.AccessLevel.CurrentRead.mask | (ua.AccessLevel.CurrentWrite.mask if writable else 0)
+    item.NodeAttributes = ua.VariableAttributes(
+        DisplayName=ua.LocalizedText(name), Description=ua.LocalizedText(name),
+        Value=ua.Variant(value, vtype, Dimensions=[len(value)] if array else None),
+        DataType=ua.NodeId(vtype.value), ValueRank=1 if array else ua.ValueRank.Scalar,
+        ArrayDimensions=[len(value)] if array else None, AccessLevel=access, UserAccessLevel=access,
+        WriteMask=0, UserWriteMask=0, Historizing=False)
+    result = (await server.iserver.isession.add_nodes([item]))[0]
+    result.StatusCode.check()
+    node = server.get_node(result.AddedNodeId)
+    if eu is not None:
+        await node.add_property(0, "EURange", ua.Variant(eu[0]))
+        await node.add_property(0, "EngineeringUnits", ua.Variant(eu[1]))
+    return node
+
+
 def _version() -> str:
     try:
         from importlib.metadata import version
@@ -448,30 +475,14 @@ class TwinPLC:
         return out
 
     async def _add_variable(self, server, obj, idx, name, value, vtype, analog):
-        """A variable with a stable string id (``HeatingLine.<name>``), its ArrayDimensions, access level, and
-        for a measurement or setpoint the AnalogItemType with EURange and EngineeringUnits (UNECE code)."""
+        """A line variable (:func:`add_variable`), writable if a client may write it, for a measurement or
+        setpoint the AnalogItemType with EURange and EngineeringUnits (UNECE code)."""
         _, ua = _ua()
-        array = isinstance(value, list)
-        item = ua.AddNodesItem(RequestedNewNodeId=ua.NodeId(f"{OBJECT}.{name}", idx),
-                               BrowseName=ua.QualifiedName(name, idx), NodeClass=ua.NodeClass.Variable,
-                               ParentNodeId=obj.nodeid, ReferenceTypeId=ua.NodeId(ua.ObjectIds.HasComponent),
-                               TypeDefinition=ua.NodeId(ua.ObjectIds.AnalogItemType if analog
-                                                        else ua.ObjectIds.BaseDataVariableType))
-        access = ua.AccessLevel.CurrentRead.mask | (ua.AccessLevel.CurrentWrite.mask if name in self._writable else 0)
-        item.NodeAttributes = ua.VariableAttributes(
-            DisplayName=ua.LocalizedText(name), Description=ua.LocalizedText(name),
-            Value=ua.Variant(value, vtype, Dimensions=[len(value)] if array else None),
-            DataType=ua.NodeId(vtype.value), ValueRank=1 if array else ua.ValueRank.Scalar,
-            ArrayDimensions=[len(value)] if array else None, AccessLevel=access, UserAccessLevel=access,
-            WriteMask=0, UserWriteMask=0, Historizing=False)
-        result = (await server.iserver.isession.add_nodes([item]))[0]
-        result.StatusCode.check()
-        node = server.get_node(result.AddedNodeId)
+        eu = None
         if analog:
             code, lo, hi = analog
-            await node.add_property(0, "EURange", ua.Variant(ua.Range(Low=lo, High=hi)))
-            await node.add_property(0, "EngineeringUnits", ua.Variant(engineering_units(code)))
-        return node
+            eu = (ua.Range(Low=lo, High=hi), engineering_units(code))
+        return await add_variable(server, obj, idx, name, value, vtype, name in self._writable, eu)
 
     async def start_server(self):
         Server, ua = _ua()

@@ -40,6 +40,10 @@ SERVER_URI = "urn:jaxforge:twin-plc"
 CONTROLLER_URI = "urn:jaxforge:edge-controller"
 CLIENT_URI = "urn:jaxforge:client"
 HMI_URI = "urn:jaxforge:hmi"  # the operator screen (python -m jaxforge.deploy hmi)
+#: The aggregating server (python -m jaxforge.deploy aggregate): one certificate for its client side (its one
+#: session on the PLC) and its server side (the readers' sessions), as an aggregating server has one
+#: application instance certificate.
+AGGREGATOR_URI = "urn:jaxforge:aggregator"
 SCRYPT = dict(n=2 ** 14, r=8, p=1)  # about 40 ms a check: cheap for a login, slow for a guesser
 POLICIES = ("Basic256Sha256", "Aes256Sha256RsaPss")  # SignAndEncrypt only
 
@@ -351,7 +355,8 @@ class ClientSecurity:
         from asyncua import ua
         from asyncua.crypto import security_policies
 
-        names = {CONTROLLER_URI: "jaxforge edge controller", HMI_URI: "jaxforge hmi"}
+        names = {CONTROLLER_URI: "jaxforge edge controller", HMI_URI: "jaxforge hmi",
+                 AGGREGATOR_URI: "jaxforge aggregator"}
         self.pki.ensure(names.get(self.uri, "jaxforge client"), self.uri)
         client.application_uri = self.uri
         client.certificate_validator = PinnedValidator(self.pki, on_refused)
@@ -361,9 +366,10 @@ class ClientSecurity:
         client.set_password(self.password or "")
 
 
-async def secure_server(server, security: ServerSecurity, on_refused) -> None:
-    """Set up an asyncua ``Server`` (after ``init()``, before ``start()``): its policies, certificate, trusted
-    clients, users and request rules; no built-in Admin."""
+async def secure_server(server, security: ServerSecurity, on_refused, name: str = "jaxforge twin PLC",
+                        uri: str = SERVER_URI) -> None:
+    """Set up an asyncua ``Server`` (after ``init()``, before ``start()``): its policies, certificate (made as
+    ``name``, ``uri`` if there is none), trusted clients, users and request rules; no built-in Admin."""
     from asyncua import ua
 
     server.allow_remote_admin(False)
@@ -375,7 +381,7 @@ async def secure_server(server, security: ServerSecurity, on_refused) -> None:
         server.set_identity_tokens([ua.AnonymousIdentityToken, ua.UserNameIdentityToken])
         server.iserver.set_user_manager(LineUserManager(security.users, security.anonymous_role, on_refused))
         return
-    security.pki.ensure("jaxforge twin PLC", SERVER_URI, security.hosts)
+    security.pki.ensure(name, uri, security.hosts)
     await server.load_certificate(str(security.pki.cert))
     await server.load_private_key(str(security.pki.key))
     server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
