@@ -29,6 +29,7 @@ LAYERS = {
     "jaxforge.twin.cli": 7, "jaxforge.twin.__main__": 7,
     "jaxforge.training": 7, "jaxforge.search": 7, "jaxforge.gym": 7, "jaxforge.deploy": 7,
     "jaxforge.deploy.hmi": 7,  # the operator screen: an OPC-UA reader of the PLC and of the controller's record
+    "jaxforge.deploy.aggregate": 7,  # the aggregating server: one session on the PLC, its address space re-served
     "jaxforge.calibrate.cli": 7, "jaxforge.calibrate.__main__": 7,
     "jaxforge.evaluate.cli": 7, "jaxforge.evaluate.table": 7, "jaxforge.evaluate.__main__": 7,
 }

@@ -142,14 +142,14 @@ class Aggregator:
                         await self._build(layout)
                     self._remote = {v["node"].nodeid: name for name, v in layout.items()}
                     self.generation += 1  # notifications of an earlier session are dropped from now on
+                    self.connections += 1
+                    self.state, self.error, delay = "connected", "", 0.2
+                    await self._write_state()  # before the values: a good value means a connected PLC
                     seen = self.forwarded
                     sub = await client.create_subscription(self.interval * 1e3, _Handler(self, self.generation))
                     await sub.subscribe_data_change([v["node"] for v in layout.values()])
                     obj = await layout[next(iter(layout))]["node"].get_parent()
                     await sub.subscribe_events(obj, ua.ObjectIds.AlarmConditionType)
-                    self.connections += 1
-                    self.state, self.error, delay = "connected", "", 0.2
-                    await self._write_state()
                     if not self.started.is_set():  # open once the subscription's first values are in
                         t_end = time.monotonic() + self.timeout
                         while self.forwarded - seen < len(layout) and time.monotonic() < t_end:

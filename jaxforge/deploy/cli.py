@@ -1,6 +1,6 @@
-"""``python -m jaxforge.deploy {serve-twin, control, hmi, plot, certs, user}``: the twin as an OPC-UA PLC, the edge
-controller that drives a line (or the twin) with trained policies, the operator screen, plots of its log, and the
-endpoint's certificates and users."""
+"""``python -m jaxforge.deploy {serve-twin, control, hmi, aggregate, plot, certs, user}``: the twin as an OPC-UA PLC,
+the edge controller that drives a line (or the twin) with trained policies, the operator screen, the aggregating
+server the readers connect to instead of the PLC, plots of its log, and the endpoint's certificates and users."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ from jaxforge.deploy.record import RecordLocked
 
 
 PKI_DEFAULT = {"plc": Path("pki/plc"), "controller": Path("pki/controller"), "hmi": Path("pki/hmi"),
-               "client": Path("pki/client")}
+               "client": Path("pki/client"), "aggregator": Path("pki/aggregator")}
+AGGREGATOR_ENDPOINT = "opc.tcp://127.0.0.1:4841/jaxforge/"
 USERS_DEFAULT = Path("pki/users.txt")
 PASSWORD_ENV = "JAXFORGE_OPCUA_PASSWORD"
 INSECURE_WARNING = ("WARNING: --insecure: SecurityPolicy None, no certificates, anonymous clients. Anyone who can "
@@ -150,6 +151,24 @@ def build_parser():
     h.add_argument("--refresh", type=float, default=0.5, metavar="S", help="seconds between reads (default 0.5)")
     h.add_argument("--bars", type=int, default=3, metavar="N",
                    help="finished bars whose pieces are shown (default 3)")
+    a = sub.add_parser("aggregate", help="an aggregating server: one read-only session on the PLC, its address "
+                                         "space served to the readers (HMIs, historians, dashboards)")
+    a.add_argument("--upstream", default=DEFAULT_ENDPOINT,
+                   help=f"the PLC's OPC-UA endpoint (default {DEFAULT_ENDPOINT})")
+    a.add_argument("--endpoint", default=AGGREGATOR_ENDPOINT,
+                   help=f"this server's endpoint, where the readers connect (default {AGGREGATOR_ENDPOINT})")
+    g = _security_args(a, "aggregator")
+    g.add_argument("--users", type=Path, default=USERS_DEFAULT, metavar="FILE",
+                   help=f"the readers' password file (python -m jaxforge.deploy user add; default {USERS_DEFAULT})")
+    g.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="a host name or address the aggregator is reached at, for its certificate (repeatable)")
+    g.add_argument("--user", default="aggregator", help="user name on the PLC (role operator; default aggregator)")
+    g.add_argument("--password-file", type=Path, default=None, metavar="FILE",
+                   help=f"file holding the PLC password (default: the environment variable {PASSWORD_ENV})")
+    g.add_argument("--policy", choices=("Basic256Sha256", "Aes256Sha256RsaPss"), default="Basic256Sha256",
+                   help="security policy on the PLC, SignAndEncrypt (default Basic256Sha256)")
+    a.add_argument("--interval", type=float, default=0.1, metavar="S",
+                   help="publishing interval of the subscription on the PLC (default 0.1 s)")
     g = sub.add_parser("plot", help="figures of a controller log: exit temperature per piece, powers over time")
     g.add_argument("log", type=Path, help="the record of `control` (.sqlite) or a line log (CSV, and its .pieces.csv)")
     g.add_argument("--out", type=Path, default=None, help="folder for the PNGs (default: beside the log)")
@@ -162,8 +181,8 @@ def build_parser():
                    help="the cycle log; FILE.pieces.csv and FILE.events.csv beside it")
     k = sub.add_parser("certs", help="make an application's certificate (if it has none) and trust peers")
     k.add_argument("--app", choices=sorted(PKI_DEFAULT), default="plc",
-                   help="whose certificate: the PLC (serve-twin), the controller, the operator screen (hmi), or "
-                        "another client (default plc)")
+                   help="whose certificate: the PLC (serve-twin), the controller, the operator screen (hmi), the "
+                        "aggregating server (aggregate), or another client (default plc)")
     k.add_argument("--pki", type=Path, default=None, metavar="DIR", help="certificate folder (default pki/<app>)")
     k.add_argument("--host", action="append", default=[], metavar="NAME", help="host name or address (repeatable)")
     k.add_argument("--trust", type=Path, action="append", default=[], metavar="CERT",
@@ -212,9 +231,11 @@ def _client_security(args):
 
 
 def _certs(args) -> int:
-    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, HMI_URI, SERVER_URI, Pki, fingerprint
+    from jaxforge.deploy.security import AGGREGATOR_URI, CLIENT_URI, CONTROLLER_URI, HMI_URI, SERVER_URI, Pki, \
+        fingerprint
 
-    uri = {"plc": SERVER_URI, "controller": CONTROLLER_URI, "hmi": HMI_URI, "client": CLIENT_URI}[args.app]
+    uri = {"plc": SERVER_URI, "controller": CONTROLLER_URI, "hmi": HMI_URI, "client": CLIENT_URI,
+           "aggregator": AGGREGATOR_URI}[args.app]
     pki = Pki(args.pki or PKI_DEFAULT[args.app])
     made = pki.ensure(f"jaxforge {args.app}", uri, tuple(args.host))
     print(f"{'made' if made else 'kept'} {pki.cert} ({uri}, sha256 {fingerprint(pki.cert.read_bytes())}...)")
@@ -288,6 +309,42 @@ def _hmi(args) -> int:
     hmi = Hmi(plant, PlcReader(plant, args.endpoint, security, refresh=args.refresh), record)
     try:
         asyncio.run(serve(hmi, host, port))
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def _aggregate(args) -> int:
+    from jaxforge.deploy.aggregate import Aggregator
+    from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, PasswordFile, Pki, ServerSecurity
+
+    for flag, value in (("--upstream", args.upstream), ("--endpoint", args.endpoint)):
+        if not str(value).startswith("opc.tcp://"):
+            raise ValueError(f"{flag} must be an OPC-UA endpoint opc.tcp://HOST:PORT/..., got {value!r}")
+    if not (np.isfinite(args.interval) and 0.01 <= args.interval <= 60):
+        raise ValueError(f"--interval must be in [0.01, 60] s, got {args.interval}")
+    if args.insecure:
+        print(INSECURE_WARNING, file=sys.stderr)
+        upstream = ClientSecurity(insecure=True, uri=AGGREGATOR_URI)
+        users = PasswordFile(args.users) if args.users.is_file() else None
+        security = ServerSecurity(users=users, insecure=True, anonymous_role="operator")
+    else:
+        password = _password(args)
+        if password is None:
+            raise ValueError(f"no password for user {args.user!r} on the PLC: --password-file FILE or "
+                             f"{PASSWORD_ENV} (or --insecure against a demo PLC)")
+        users = PasswordFile(args.users) if args.users.is_file() else None
+        if users is None or not users.users:
+            raise ValueError(f"no users in {args.users}: add the readers with python -m jaxforge.deploy user add hmi "
+                             f"--role operator --users {args.users} (or --insecure for a local demo)")
+        pki = Pki(args.pki)
+        # One certificate for both sides, made here with the names the readers reach it at.
+        pki.ensure("jaxforge aggregator", AGGREGATOR_URI, tuple(args.host))
+        upstream = ClientSecurity(pki=pki, user=args.user, password=password, policy=args.policy, uri=AGGREGATOR_URI)
+        security = ServerSecurity(pki=pki, users=users, hosts=tuple(args.host), anonymous_role="operator")
+    agg = Aggregator(args.upstream, args.endpoint, upstream, security, interval=args.interval)
+    try:
+        asyncio.run(agg.run())
     except KeyboardInterrupt:
         pass
     return 0
@@ -443,6 +500,8 @@ def main(argv=None) -> int:
             return _control(args)
         if args.command == "hmi":
             return _hmi(args)
+        if args.command == "aggregate":
+            return _aggregate(args)
         if args.command == "export":
             from jaxforge.deploy.record import export
 

@@ -2,7 +2,9 @@
 
 Two sources, both read only:
 
-* the **PLC** over OPC-UA (:class:`PlcReader`), as a client with the operator role: with the default
+* the **PLC** over OPC-UA (:class:`PlcReader`), or the aggregating server in front of it (``python -m
+  jaxforge.deploy aggregate``: the same address space; Bad values there mean it has lost the PLC, and the
+  screen says "disconnected" while its session stays), as a client with the operator role: with the default
   security its own certificate folder (``--pki``, default ``pki/hmi``; the PLC must trust its certificate and
   it the PLC's), a user and a password as the controller takes them; ``--insecure`` for a local demo.  It
   polls the line's values every ``refresh`` s and, when a read fails or the PLC goes away, says
@@ -121,6 +123,9 @@ class PlcReader:
             raise SetupError(f"{self.endpoint} has no node(s) {missing} under {OBJECT}: not the line of "
                              f"{self.plant.source} (--line)")
         pyro, power = await client.read_values([nodes["PyrometerTemperature"], nodes["ZonePower"]])
+        if pyro is None or power is None:  # an aggregating server whose PLC is away: Bad, no values
+            raise ConnectionError(f"{self.endpoint} has no values of the line (Bad: an aggregating server that "
+                                  f"has lost the PLC?)")
         if len(pyro) != self.plant.n_pyrometers or len(power) != self.plant.n_zones:
             raise SetupError(f"{self.endpoint} has {len(pyro)} pyrometers and {len(power)} zones, the line file "
                              f"{self.plant.source} (--line) {self.plant.n_pyrometers} and {self.plant.n_zones}")
@@ -134,7 +139,7 @@ class PlcReader:
 
     async def run(self, stop: asyncio.Event) -> None:
         """Poll until ``stop`` is set, reconnecting on any fault."""
-        from asyncua import Client
+        from asyncua import Client, ua
 
         delay = 0.2
         while not stop.is_set():
@@ -154,8 +159,19 @@ class PlcReader:
                 self.state, self.error, delay = "connected", "", 0.2
                 log.info("PLC %s: connected (connection %d)", self.endpoint, self.connections)
                 while not stop.is_set():
-                    values = dict(zip(names, await client.read_values(read)))
+                    results = await client.read_attributes(read, ua.AttributeIds.Value)
+                    status = results[names.index("Cycle")].StatusCode
+                    if status is not None and not status.is_good():
+                        # An aggregating server (python -m jaxforge.deploy aggregate) that has lost the PLC: its
+                        # values are Bad; the session to it stays, the screen says the PLC is not reached.
+                        self._down("disconnected", f"{status.name}: {self.endpoint} does not reach the PLC")
+                        await _wait(stop, self.refresh)
+                        continue
+                    values = dict(zip(names, [r.Value.Value if r.Value is not None else None for r in results]))
                     now = time.time()
+                    if self.state != "connected":
+                        log.info("PLC %s: values good again", self.endpoint)
+                        self.state, self.error = "connected", ""
                     if values.get("Cycle") != self.values.get("Cycle"):
                         self.cycle_changed = now
                     self.values, self.updated = values, now
