@@ -4,11 +4,15 @@ loopback, without and with 50 other clients that subscribe to every measurement 
 insecure and secured (Basic256Sha256 SignAndEncrypt), at the speed-up the issue measured (20: 250 ms per 5 s
 control period, the PLC's watchdog at 750 ms).  Target: p95 under 20 % of the control period.
 
-Three processes, as on a plant (the PLC, the controller, the other clients are separate programs): the twin
-PLC (``serve-twin``), the reading clients (this script with ``--clients``), the controller (this process, an
-untrained policy of the default line: its latency is the plumbing's, not the training's).
+The 50 reading clients either hold their sessions on the PLC itself, or on the aggregating server
+(``python -m jaxforge.deploy aggregate``), which holds one session on the PLC and serves them; both in one
+run, so that the rows compare.  Separate processes, as on a plant (the PLC, the aggregator, the controller,
+the other clients are separate programs): the twin PLC (``serve-twin``), the aggregator, the reading clients
+(this script with ``--clients``), the controller (this process, an untrained policy of the default line: its
+latency is the plumbing's, not the training's).  All on the one machine: the aggregator and the readers take
+CPU from the PLC and the controller here, which on a plant they would not (their own box).
 
-Prints JSON, writes bench/deploy_latency.json and its section of bench/RESULTS.md.  About 4 minutes on the
+Prints JSON, writes bench/deploy_latency.json and its section of bench/RESULTS.md.  About 8 minutes on the
 2-core CPU with the defaults.
 """
 
@@ -23,6 +27,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -90,22 +95,51 @@ def tiny_run(root: Path) -> Path:
 
 
 def setup_pki(root: Path) -> dict:
-    from jaxforge.deploy.security import CLIENT_URI, CONTROLLER_URI, SERVER_URI, PasswordFile, Pki
+    """The PLC, the aggregator, the controller and the reading clients, each trusting its peers; the users
+    (one file for both servers: the controller, the readers, the aggregator on the PLC)."""
+    from jaxforge.deploy.security import (AGGREGATOR_URI, CLIENT_URI, CONTROLLER_URI, SERVER_URI, PasswordFile,
+                                          Pki)
 
     apps = {"plc": (Pki(root / "plc"), SERVER_URI), "controller": (Pki(root / "controller"), CONTROLLER_URI),
-            "client": (Pki(root / "client"), CLIENT_URI)}
+            "client": (Pki(root / "client"), CLIENT_URI), "aggregator": (Pki(root / "aggregator"), AGGREGATOR_URI)}
     for name, (p, uri) in apps.items():
         p.ensure(f"bench {name}", uri)
-    for name in ("controller", "client"):
+    for name in ("controller", "client", "aggregator"):
         apps["plc"][0].trust(apps[name][0].cert, name)
         apps[name][0].trust(apps["plc"][0].cert, "plc")
+    apps["aggregator"][0].trust(apps["client"][0].cert, "client")
+    apps["client"][0].trust(apps["aggregator"][0].cert, "aggregator")
     users = PasswordFile(root / "users.txt")
     users.add("controller", "controller", "bench-controller")
     users.add("hmi", "operator", "bench-hmi-pass")
-    return {k: v[0] for k, v in apps.items()} | {"users": root / "users.txt"}
+    users.add("aggregator", "operator", "bench-aggregator")
+    (root / "aggregator.pw").write_text("bench-aggregator")
+    return {k: v[0] for k, v in apps.items()} | {"users": root / "users.txt", "aggregator_pw": root / "aggregator.pw"}
 
 
-def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cycles: int, tmp: Path) -> dict:
+def _lines(proc, seen: list, ready: threading.Event, n: int, word: str):
+    """Read a child's stdout to its end (a full pipe would block it): count the lines starting with ``word``."""
+    for line in proc.stdout:
+        if line.startswith(word):
+            seen.append(time.monotonic())
+            if len(seen) >= n:
+                ready.set()
+
+
+def _start_reader(cmd, cwd, env, n, word, timeout):
+    """A child whose stdout says when it is ready (``n`` lines starting with ``word``): (process, lines seen)
+    after at most ``timeout`` s."""
+    p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    seen, ready = [], threading.Event()
+    threading.Thread(target=_lines, args=(p, seen, ready, n, word), daemon=True).start()
+    ready.wait(timeout)
+    return p, seen
+
+
+def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cycles: int, tmp: Path,
+            via: str = "plc") -> dict:
+    """One row: the controller's latencies on the PLC with ``n_clients`` readers on the PLC (``via`` "plc")
+    or on an aggregator in front of it ("aggregator")."""
     from jaxforge.deploy.edge import EdgeController, PolicyModel
     from jaxforge.deploy.security import ClientSecurity
 
@@ -114,25 +148,32 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
     serve = [sys.executable, "-m", "jaxforge.deploy", "serve-twin", "--endpoint", endpoint, "--speedup", str(speedup)]
     serve += (["--pki", str(pki["plc"].folder), "--users", str(pki["users"])] if pki else ["--insecure"])
     procs = [subprocess.Popen(serve, cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    connected, load = 0, [os.getloadavg()[0]]
     try:
         time.sleep(12.0)  # the PLC compiles its step and starts its server
+        readers = endpoint
+        if via == "aggregator":
+            readers = free_endpoint()
+            agg = [sys.executable, "-m", "jaxforge.deploy", "aggregate", "--upstream", endpoint, "--endpoint", readers]
+            agg += (["--pki", str(pki["aggregator"].folder), "--users", str(pki["users"]), "--password-file",
+                     str(pki["aggregator_pw"])] if pki else ["--insecure"])
+            p, seen = _start_reader(agg, tmp, env, 1, "aggregating", 90)
+            procs.append(p)
+            if not seen:
+                raise RuntimeError("the aggregator did not open its endpoint within 90 s")
         if n_clients:
-            cl = [sys.executable, __file__, "--clients", str(n_clients), "--endpoint", endpoint,
+            cl = [sys.executable, __file__, "--clients", str(n_clients), "--endpoint", readers,
                   "--period", str(5.0 / speedup)]
             cl += ["--client-pki", str(pki["client"].folder), "--client-password", "bench-hmi-pass"] if pki else []
-            p = subprocess.Popen(cl, cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            p, seen = _start_reader(cl, tmp, env, n_clients, "ready", 120)
             procs.append(p)
-            ready = 0
-            deadline = time.monotonic() + 120
-            while ready < n_clients and time.monotonic() < deadline:
-                line = p.stdout.readline()
-                ready += line.startswith("ready")
-            if ready < n_clients:
-                raise RuntimeError(f"only {ready} of {n_clients} reading clients connected")
+            connected = len(seen)
+            if connected < n_clients:  # measured anyway (the others go on trying): the row says how many
+                print(f"only {connected} of {n_clients} reading clients connected within 120 s", file=sys.stderr)
         security = (ClientSecurity(pki=pki["controller"], user="controller", password="bench-controller")
                     if pki else None)
         ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, request_timeout=5.0, security=security,
-                             record=tmp / f"record-{n_clients}-{bool(pki)}.sqlite")
+                             record=tmp / f"record-{n_clients}-{bool(pki)}-{via}.sqlite")
 
         async def run():
             task = asyncio.create_task(ctl.run())
@@ -142,6 +183,7 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
             await asyncio.wait_for(task, 30)
 
         asyncio.run(run())
+        load.append(os.getloadavg()[0])
     finally:
         for p in procs:
             p.kill()
@@ -149,10 +191,11 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
     lat = np.asarray(ctl.latencies_ms[5:])  # after the first cycles (the connection settling)
     period_ms = 5.0 / speedup * 1e3
     return {"security": "Basic256Sha256 SignAndEncrypt" if pki else "none (--insecure)", "clients": n_clients,
+            "clients_on": via if n_clients else "-", "clients_connected": connected,
             "speedup": speedup, "period_ms": period_ms, "cycles": int(lat.size),
             "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
             "p95_fraction_of_period": float(np.percentile(lat, 95) / period_ms),
-            "faults": len(ctl.events)}
+            "faults": len(ctl.events), "load_1min": [round(x, 2) for x in load]}
 
 
 def write_section(results: dict, path: Path) -> None:
@@ -160,15 +203,19 @@ def write_section(results: dict, path: Path) -> None:
     lines = [MARK, f"## OPC-UA control-cycle latency (`python bench/deploy_latency.py`, {m['cpu']}, {m['cores']} "
              f"cores, {m['date']})", "",
              "The edge controller's cycle (read, estimate, decide, write lease + heartbeat + setpoints, write its "
-             "status) on loopback; the PLC, the controller and the reading clients in three processes; each "
-             "reading client subscribes to every measurement and reads them all every period. Target: p95 under "
-             "20 % of the control period.", "",
-             "| security | reading clients | speed-up (period) | cycles | median (ms) | p95 (ms) | max (ms) | "
-             "p95 / period | faults |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "status) on loopback; the PLC, the aggregator, the controller and the reading clients in separate "
+             "processes on the one machine (shared with other jobs: the 1-minute load average before and after "
+             "each row is in the last column); each reading client subscribes to every measurement and reads them "
+             "all every period, on the PLC itself or on the aggregating server (`python -m jaxforge.deploy "
+             "aggregate`: one session on the PLC). Target: p95 under 20 % of the control period.", "",
+             "| security | reading clients (connected) | on | speed-up (period) | cycles | median (ms) | p95 (ms) | "
+             "max (ms) | p95 / period | faults | load |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results["rows"]:
-        lines.append(f"| {r['security']} | {r['clients']} | {r['speedup']:g} ({r['period_ms']:.0f} ms) | "
-                     f"{r['cycles']} | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['max_ms']:.1f} | "
-                     f"{100 * r['p95_fraction_of_period']:.1f} % | {r['faults']} |")
+        lines.append(f"| {r['security']} | {r['clients']} ({r['clients_connected']}) | {r['clients_on']} | "
+                     f"{r['speedup']:g} ({r['period_ms']:.0f} ms) | {r['cycles']} | {r['median_ms']:.1f} | "
+                     f"{r['p95_ms']:.1f} | {r['max_ms']:.1f} | {100 * r['p95_fraction_of_period']:.1f} % | "
+                     f"{r['faults']} | {' -> '.join(f'{x:.1f}' for x in r['load_1min'])} |")
     lines += [MARK, ""]
     text = path.read_text() if path.is_file() else "# Benchmark results\n"
     text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
@@ -180,6 +227,8 @@ def main():
     ap.add_argument("--speedup", type=float, default=20.0)
     ap.add_argument("--cycles", type=int, default=100, help="cycles measured per row")
     ap.add_argument("--n-clients", type=int, default=50)
+    ap.add_argument("--via", nargs="+", choices=("plc", "aggregator"), default=["plc", "aggregator"],
+                    help="where the reading clients connect: the PLC, the aggregator, or both (rows of each)")
     ap.add_argument("--out", default=str(Path(__file__).with_name("deploy_latency.json")))
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
     ap.add_argument("--clients", type=int, default=0, help=argparse.SUPPRESS)  # the reading clients' process
@@ -203,8 +252,10 @@ def main():
         run_dir, pki = tiny_run(tmp / "runs"), setup_pki(tmp / "pki")
         rows = []
         for secure in (False, True):
-            for n in (0, args.n_clients):
-                rows.append(measure(run_dir, pki if secure else None, n, args.speedup, args.cycles, tmp))
+            for n, via in ((0, "plc"), (args.n_clients, "plc"), (args.n_clients, "aggregator")):
+                if via not in args.via:
+                    continue
+                rows.append(measure(run_dir, pki if secure else None, n, args.speedup, args.cycles, tmp, via))
                 print(json.dumps(rows[-1]), flush=True)
     results = {"machine": machine(), "rows": rows}
     Path(args.out).write_text(json.dumps(results, indent=2))
