@@ -40,7 +40,7 @@ import datetime
 import logging
 import time
 
-from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT
+from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SetupError
 from jaxforge.deploy.plc import _ua, _version, add_variable
 from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, ServerSecurity, guard_none_channel, \
     secure_server
@@ -84,9 +84,15 @@ class Aggregator:
         """The PLC's line variables: name -> dict(remote node, vtype, value, writable, eu (EURange,
         EngineeringUnits) or None)."""
         _, ua = _ua()
-        idx = await client.get_namespace_index(NAMESPACE_URI)
-        obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+        try:
+            idx = await client.get_namespace_index(NAMESPACE_URI)
+            obj = await client.nodes.objects.get_child(f"{idx}:{OBJECT}")
+        except (ValueError, ua.UaStatusCodeError) as err:
+            raise SetupError(f"{self.upstream} has no {OBJECT} object in {NAMESPACE_URI} ({err})") from None
         nodes = await obj.get_children(nodeclassmask=ua.NodeClass.Variable)
+        if not nodes:
+            raise SetupError(f"{self.upstream}: {OBJECT} has no variables")
+        self._upstream_object = obj
         names = [r.Value.Value.Name for r in await client.read_attributes(nodes, ua.AttributeIds.BrowseName)]
         types = [r.Value.Value for r in await client.read_attributes(nodes, ua.AttributeIds.DataType)]
         access = [r.Value.Value for r in await client.read_attributes(nodes, ua.AttributeIds.AccessLevel)]
@@ -148,8 +154,7 @@ class Aggregator:
                     seen = self.forwarded
                     sub = await client.create_subscription(self.interval * 1e3, _Handler(self, self.generation))
                     await sub.subscribe_data_change([v["node"] for v in layout.values()])
-                    obj = await layout[next(iter(layout))]["node"].get_parent()
-                    await sub.subscribe_events(obj, ua.ObjectIds.AlarmConditionType)
+                    await sub.subscribe_events(self._upstream_object, ua.ObjectIds.AlarmConditionType)
                     if not self.started.is_set():  # open once the subscription's first values are in
                         t_end = time.monotonic() + self.timeout
                         while self.forwarded - seen < len(layout) and time.monotonic() < t_end:
@@ -161,7 +166,8 @@ class Aggregator:
                     while not stop.is_set():  # the watch read: a PLC that stopped answering is down
                         await asyncio.wait_for(watch.read_value(), self.timeout)
                         await _wait(stop, self.timeout)
-                except Exception as err:  # noqa: BLE001 - a lost connection or a failed request: a new client
+                except Exception as err:  # noqa: BLE001 - a lost connection, a failed request, a server that is
+                    # not the line's PLC (SetupError: it may be reconfigured): a new client, with back-off
                     await self._mark_down(f"{type(err).__name__}: {err}".strip(": "))
                     await _wait(stop, delay)
                     delay = min(2.0 * delay, self.max_backoff)
