@@ -57,6 +57,13 @@ async def reading_clients(endpoint: str, n: int, period: float, pki: str | None,
         def datachange_notification(self, node, val, data):
             pass
 
+    reads = [0]
+
+    async def count():  # the reads done so far, every second: the parent counts them while it measures
+        while True:
+            await asyncio.sleep(1.0)
+            print("reads", reads[0], flush=True)
+
     async def one(k):
         while True:
             try:
@@ -72,12 +79,13 @@ async def reading_clients(endpoint: str, n: int, period: float, pki: str | None,
                 print("ready", k, flush=True)
                 while True:
                     await client.read_values(nodes)
+                    reads[0] += 1
                     await asyncio.sleep(period)
             except (OSError, asyncio.TimeoutError, Exception) as err:  # noqa: BLE001 - keep reading
                 print("client", k, "error", type(err).__name__, err, flush=True)
                 await asyncio.sleep(1.0)
 
-    await asyncio.gather(*(one(k) for k in range(n)))
+    await asyncio.gather(count(), *(one(k) for k in range(n)))
 
 
 def tiny_run(root: Path) -> Path:
@@ -117,9 +125,14 @@ def setup_pki(root: Path) -> dict:
     return {k: v[0] for k, v in apps.items()} | {"users": root / "users.txt", "aggregator_pw": root / "aggregator.pw"}
 
 
-def _lines(proc, seen: list, ready: threading.Event, n: int, word: str):
-    """Read a child's stdout to its end (a full pipe would block it): count the lines starting with ``word``."""
+def _lines(proc, seen: list, ready: threading.Event, n: int, word: str, errors: list):
+    """Read a child's stdout to its end (a full pipe would block it): count the lines starting with ``word``
+    (and the reading clients' errors)."""
     for line in proc.stdout:
+        if line.startswith("client ") and " error " in line:
+            errors.append((time.monotonic(), line.strip()))
+        elif line.startswith("reads "):
+            proc.reads.append((time.monotonic(), int(line.split()[1])))
         if line.startswith(word):
             seen.append(time.monotonic())
             if len(seen) >= n:
@@ -130,8 +143,8 @@ def _start_reader(cmd, cwd, env, n, word, timeout):
     """A child whose stdout says when it is ready (``n`` lines starting with ``word``): (process, lines seen)
     after at most ``timeout`` s."""
     p = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    seen, ready = [], threading.Event()
-    threading.Thread(target=_lines, args=(p, seen, ready, n, word), daemon=True).start()
+    seen, ready, p.errors, p.reads = [], threading.Event(), [], []
+    threading.Thread(target=_lines, args=(p, seen, ready, n, word, p.errors), daemon=True).start()
     ready.wait(timeout)
     return p, seen
 
@@ -148,7 +161,7 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
     serve = [sys.executable, "-m", "jaxforge.deploy", "serve-twin", "--endpoint", endpoint, "--speedup", str(speedup)]
     serve += (["--pki", str(pki["plc"].folder), "--users", str(pki["users"])] if pki else ["--insecure"])
     procs = [subprocess.Popen(serve, cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    connected, load = 0, [os.getloadavg()[0]]
+    connected, load, errors, reads = 0, [os.getloadavg()[0]], [], []
     try:
         time.sleep(12.0)  # the PLC compiles its step and starts its server
         readers = endpoint
@@ -167,6 +180,7 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
             cl += ["--client-pki", str(pki["client"].folder), "--client-password", "bench-hmi-pass"] if pki else []
             p, seen = _start_reader(cl, tmp, env, n_clients, "ready", 120)
             procs.append(p)
+            errors, reads = p.errors, p.reads
             connected = len(seen)
             if connected < n_clients:  # measured anyway (the others go on trying): the row says how many
                 print(f"only {connected} of {n_clients} reading clients connected within 120 s", file=sys.stderr)
@@ -182,12 +196,17 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
             ctl.stop()
             await asyncio.wait_for(task, 30)
 
+        t0 = time.monotonic()
         asyncio.run(run())
+        t1 = time.monotonic()
         load.append(os.getloadavg()[0])
     finally:
-        for p in procs:
+        for p in procs[::-1]:  # the readers first: a reader of a killed server has an error, not a finding
             p.kill()
             p.wait()
+    errors = [line for t, line in errors if t0 <= t <= t1]  # while the controller was measured
+    window = [(t, c) for t, c in reads if t0 <= t <= t1]
+    rate = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0]) if len(window) > 1 else 0.0
     lat = np.asarray(ctl.latencies_ms[5:])  # after the first cycles (the connection settling)
     period_ms = 5.0 / speedup * 1e3
     return {"security": "Basic256Sha256 SignAndEncrypt" if pki else "none (--insecure)", "clients": n_clients,
@@ -195,7 +214,8 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
             "speedup": speedup, "period_ms": period_ms, "cycles": int(lat.size),
             "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
             "p95_fraction_of_period": float(np.percentile(lat, 95) / period_ms),
-            "faults": len(ctl.events), "load_1min": [round(x, 2) for x in load]}
+            "faults": len(ctl.events), "reader_errors": len(errors), "reader_reads_per_s": round(rate, 1),
+            "reader_error_kinds": sorted({" ".join(e.split()[3:5])[:80] for e in errors}), "load_1min": [round(x, 2) for x in load]}
 
 
 def write_section(results: dict, path: Path) -> None:
@@ -205,17 +225,20 @@ def write_section(results: dict, path: Path) -> None:
              "The edge controller's cycle (read, estimate, decide, write lease + heartbeat + setpoints, write its "
              "status) on loopback; the PLC, the aggregator, the controller and the reading clients in separate "
              "processes on the one machine (shared with other jobs: the 1-minute load average before and after "
-             "each row is in the last column); each reading client subscribes to every measurement and reads them "
+             "each row is in the last column); faults: the controller's events; reader errors: failed reads or "
+             "connections of the reading clients while the controller was measured; reads/s: the reading clients' "
+             "completed reads per second then (50 clients keeping up: 200); each reading client subscribes to every measurement and reads them "
              "all every period, on the PLC itself or on the aggregating server (`python -m jaxforge.deploy "
              "aggregate`: one session on the PLC). Target: p95 under 20 % of the control period.", "",
              "| security | reading clients (connected) | on | speed-up (period) | cycles | median (ms) | p95 (ms) | "
-             "max (ms) | p95 / period | faults | load |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "max (ms) | p95 / period | faults | reader errors | reads/s | load |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in results["rows"]:
         lines.append(f"| {r['security']} | {r['clients']} ({r['clients_connected']}) | {r['clients_on']} | "
                      f"{r['speedup']:g} ({r['period_ms']:.0f} ms) | {r['cycles']} | {r['median_ms']:.1f} | "
                      f"{r['p95_ms']:.1f} | {r['max_ms']:.1f} | {100 * r['p95_fraction_of_period']:.1f} % | "
-                     f"{r['faults']} | {' -> '.join(f'{x:.1f}' for x in r['load_1min'])} |")
+                     f"{r['faults']} | {r.get('reader_errors', 0)} | {r.get('reader_reads_per_s', 0):.0f} | "
+                     f"{' -> '.join(f'{x:.1f}' for x in r['load_1min'])} |")
     lines += [MARK, ""]
     text = path.read_text() if path.is_file() else "# Benchmark results\n"
     text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
