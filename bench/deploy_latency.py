@@ -45,9 +45,11 @@ def free_endpoint():
     return f"opc.tcp://127.0.0.1:{port}/jaxforge/"
 
 
-async def reading_clients(endpoint: str, n: int, period: float, pki: str | None, password: str | None):
+async def reading_clients(endpoint: str, n: int, period: float, pki: str | None, password: str | None,
+                          watchdog: float = 1.0):
     """``n`` clients, each subscribed to every measurement (publishing interval: the period) and reading them
-    all every period, until killed."""
+    all every period, until killed.  ``watchdog``: asyncua's client probes the server's state every that many
+    seconds and drops the connection (and reconnects) when the probe takes longer (asyncua's default 1 s)."""
     from asyncua import Client
 
     from jaxforge.deploy.nodes import MEASUREMENTS, NAMESPACE_URI, OBJECT
@@ -67,7 +69,7 @@ async def reading_clients(endpoint: str, n: int, period: float, pki: str | None,
     async def one(k):
         while True:
             try:
-                client = Client(endpoint, timeout=10)
+                client = Client(endpoint, timeout=10, watchdog_intervall=watchdog)
                 if pki:
                     await ClientSecurity(pki=Pki(pki), user="hmi", password=password, uri=CLIENT_URI).apply(client)
                 await client.connect()
@@ -150,7 +152,7 @@ def _start_reader(cmd, cwd, env, n, word, timeout):
 
 
 def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cycles: int, tmp: Path,
-            via: str = "plc") -> dict:
+            via: str = "plc", reader_watchdog: float = 1.0) -> dict:
     """One row: the controller's latencies on the PLC with ``n_clients`` readers on the PLC (``via`` "plc")
     or on an aggregator in front of it ("aggregator")."""
     from jaxforge.deploy.edge import EdgeController, PolicyModel
@@ -176,7 +178,7 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
                 raise RuntimeError("the aggregator did not open its endpoint within 90 s")
         if n_clients:
             cl = [sys.executable, __file__, "--clients", str(n_clients), "--endpoint", readers,
-                  "--period", str(5.0 / speedup)]
+                  "--period", str(5.0 / speedup), "--reader-watchdog", str(reader_watchdog)]
             cl += ["--client-pki", str(pki["client"].folder), "--client-password", "bench-hmi-pass"] if pki else []
             p, seen = _start_reader(cl, tmp, env, n_clients, "ready", 120)
             procs.append(p)
@@ -211,7 +213,7 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
     period_ms = 5.0 / speedup * 1e3
     return {"security": "Basic256Sha256 SignAndEncrypt" if pki else "none (--insecure)", "clients": n_clients,
             "clients_on": via if n_clients else "-", "clients_connected": connected,
-            "speedup": speedup, "period_ms": period_ms, "cycles": int(lat.size),
+            "reader_watchdog_s": reader_watchdog, "speedup": speedup, "period_ms": period_ms, "cycles": int(lat.size),
             "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
             "p95_fraction_of_period": float(np.percentile(lat, 95) / period_ms),
             "faults": len(ctl.events), "reader_errors": len(errors), "reader_reads_per_s": round(rate, 1),
@@ -254,6 +256,9 @@ def main():
                     help="where the reading clients connect: the PLC, the aggregator, or both (rows of each)")
     ap.add_argument("--out", default=str(Path(__file__).with_name("deploy_latency.json")))
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
+    ap.add_argument("--reader-watchdog", type=float, default=1.0, metavar="S",
+                    help="the reading clients' connection watchdog: a server state probe every S s that must answer "
+                         "within S s, else the client reconnects (default 1: asyncua's)")
     ap.add_argument("--clients", type=int, default=0, help=argparse.SUPPRESS)  # the reading clients' process
     ap.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--period", type=float, default=0.25, help=argparse.SUPPRESS)
@@ -261,7 +266,8 @@ def main():
     ap.add_argument("--client-password", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.clients:
-        asyncio.run(reading_clients(args.endpoint, args.clients, args.period, args.client_pki, args.client_password))
+        asyncio.run(reading_clients(args.endpoint, args.clients, args.period, args.client_pki, args.client_password,
+                                    args.reader_watchdog))
         return
     import logging
 
@@ -278,7 +284,8 @@ def main():
             for n, via in ((0, "plc"), (args.n_clients, "plc"), (args.n_clients, "aggregator")):
                 if via not in args.via:
                     continue
-                rows.append(measure(run_dir, pki if secure else None, n, args.speedup, args.cycles, tmp, via))
+                rows.append(measure(run_dir, pki if secure else None, n, args.speedup, args.cycles, tmp, via,
+                                    args.reader_watchdog))
                 print(json.dumps(rows[-1]), flush=True)
     results = {"machine": machine(), "rows": rows}
     Path(args.out).write_text(json.dumps(results, indent=2))
