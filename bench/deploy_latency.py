@@ -217,7 +217,8 @@ def measure(run_dir: Path, pki: dict | None, n_clients: int, speedup: float, cyc
             "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
             "p95_fraction_of_period": float(np.percentile(lat, 95) / period_ms),
             "faults": len(ctl.events), "reader_errors": len(errors), "reader_reads_per_s": round(rate, 1),
-            "reader_error_kinds": sorted({" ".join(e.split()[3:5])[:80] for e in errors}), "load_1min": [round(x, 2) for x in load]}
+            "reader_error_kinds": sorted({" ".join(e.split()[3:5])[:80] for e in errors}),
+            "load_1min": [round(x, 2) for x in load]}
 
 
 def write_section(results: dict, path: Path) -> None:
@@ -229,9 +230,10 @@ def write_section(results: dict, path: Path) -> None:
              "processes on the one machine (shared with other jobs: the 1-minute load average before and after "
              "each row is in the last column); faults: the controller's events; reader errors: failed reads or "
              "connections of the reading clients while the controller was measured; reads/s: the reading clients' "
-             "completed reads per second then (50 clients keeping up: 200); each reading client subscribes to every measurement and reads them "
-             "all every period, on the PLC itself or on the aggregating server (`python -m jaxforge.deploy "
-             "aggregate`: one session on the PLC). Target: p95 under 20 % of the control period.", "",
+             "completed reads per second then (50 clients keeping up: 200); each reading client subscribes to "
+             "every measurement and reads them all every period, on the PLC itself or on the aggregating server "
+             "(`python -m jaxforge.deploy aggregate`: one session on the PLC). Target: p95 under 20 % of the "
+             "control period.", "",
              "| security | reading clients (connected) | on | speed-up (period) | cycles | median (ms) | p95 (ms) | "
              "max (ms) | p95 / period | faults | reader errors | reads/s | load |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -42,8 +42,7 @@ import time
 
 from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SetupError
 from jaxforge.deploy.plc import _ua, _version, add_variable
-from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, ServerSecurity, guard_none_channel, \
-    secure_server
+from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, ServerSecurity, guard_none_channel, secure_server
 
 log = logging.getLogger("jaxforge.deploy.aggregate")
 
@@ -214,7 +213,6 @@ class Aggregator:
         """An alarm event of the PLC raised again from this server's ``HeatingLine``, with its time."""
         if self.server is None or generation != self.generation:
             return
-        _, ua = _ua()
         ev = self._alarm_events.event
         for field in ("ConditionName", "Severity", "Retain", "ActiveState", "ActiveState/Id", "EnabledState",
                       "EnabledState/Id", "AckedState/Id", "SourceName"):
