@@ -8,6 +8,16 @@ import pytest
 # Tests run on the CPU: the CI machine has 2 cores and no accelerator.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+# The suite's time is XLA compiling, not computing (a test's programs run for milliseconds): LLVM at -O0 compiles
+# them 2-3x faster (bench/NOTES.md, "The test suite's time").  It changes the last bits of float results (no fused
+# multiply-adds), so the tests that compare against stored bit-exact references are marked
+# ``default_optimisation`` and run again in a process at XLA's default level (``_rerun_at_default``).  The
+# subprocesses of tests inherit it.  JAXFORGE_TEST_XLA_OPT=default runs everything at the default level.
+O0_FLAG = "--xla_backend_optimization_level=0"
+AT_O0 = os.environ.get("JAXFORGE_TEST_XLA_OPT", "O0") != "default"
+if AT_O0 and O0_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + O0_FLAG).strip()
+
 import jax  # noqa: E402
 
 # Many tests compile the same small configurations (the tiny trainer, the 10-segment env): a compilation
@@ -32,6 +42,34 @@ SLOW_FILES = ("test_train.py", "test_docs.py", "test_evaluate.py", "test_product
 
 def pytest_configure(config):
     config.option.loadscopereorder = False  # --no-loadscope-reorder (pytest-xdist >= 3.8; ignored before)
+    config.addinivalue_line("markers", "default_optimisation: compares against stored bit-exact references, so it "
+                                       "runs at XLA's default optimisation level (in a subprocess when the suite "
+                                       "runs at -O0)")
+
+
+def pytest_runtest_call(item):
+    if AT_O0 and item.get_closest_marker("default_optimisation") is not None:
+        _rerun_at_default(item)
+        item.runtest = lambda: None  # ran in the subprocess
+
+
+def _rerun_at_default(item):
+    """Run ``item`` alone in a fresh pytest process with XLA at its default optimisation level; fail with its
+    output if it fails there."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAXFORGE_TEST_XLA_OPT="default")
+    flags = env.get("XLA_FLAGS", "").replace(O0_FLAG, "").strip()
+    env["XLA_FLAGS"] = flags
+    if not flags:
+        env.pop("XLA_FLAGS")
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
+                           item.nodeid], cwd=str(item.config.rootpath), env=env, capture_output=True, text=True,
+                          timeout=900)
+    if proc.returncode != 0:
+        pytest.fail(f"{item.nodeid} at XLA's default optimisation level:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}",
+                    pytrace=False)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -237,6 +237,7 @@ def test_warm_hold_mode_holds_then_restarts_until_the_bar_has_left():
 REFERENCE = Path(__file__).parent / "data" / "reference_rollouts.npz"
 
 
+@pytest.mark.default_optimisation
 def test_the_wrapped_env_reproduces_the_reference_rollouts_bit_for_bit():
     """4 configurations x 4 envs x 260 steps with auto-reset, made on commit 9835aa1 (before the env was
     split into a core and wrappers) by tests/data/make_reference_rollouts_9835aa1.py; the same actions now."""

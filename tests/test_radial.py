@@ -27,6 +27,7 @@ RECIPE = np.array([2.0, 4.2, 0.2, 0.2, 0.2]) * MW
 
 
 # ----------------------------------------------------------------------- n_radial = 1 is today's twin
+@pytest.mark.default_optimisation
 def test_one_ring_reproduces_the_lumped_twin_of_ae08b8c_bit_for_bit():
     """The reference was written by tests/data/make_twin_reference_ae08b8c.py at the commit before the radial
     model; the same cases now, with the default n_radial = 1."""
