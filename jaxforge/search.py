@@ -235,16 +235,9 @@ class WarmHoldSearch:
         hold_schedule = jnp.broadcast_to(hold_zone, (self.n_hold, n_zones))
         restart_schedule = jnp.broadcast_to(self.recipe, (self.n_restart, n_zones))
 
-        def from_stop(start):
-            p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time)
-            held, hist = self.line.simulate(p, start, hold_schedule)
-            final, _ = self.restart_line.simulate(p, held, restart_schedule)
-            temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
-            centres = self.line.segment_centres(p, hist.tail)[:, 0]
-            t_end, c_end = temps[-1], centres[-1]
+        def figures(t_end, c_end, exit_t, hold_mean, in_line, final):
+            """The pattern's figures from one stop: the bar at the hold's end, the pieces after the restart."""
             dev = t_end - jnp.interp(c_end, grid, self.profile)
-            in_line_hold = jnp.all((tail >= 0.0) & (tail + p.bar_length <= line_length))
-            exit_t = final.exit_temperature[0]
             return dict(
                 unevenness=jnp.mean(jnp.abs(dev)),
                 spread=jnp.max(dev) - jnp.min(dev),
@@ -253,11 +246,20 @@ class WarmHoldSearch:
                 exit_required=jnp.mean((exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
                 exit_min=jnp.min(exit_t),
                 exit_max=jnp.max(exit_t),
-                hold_mean_temperature=jnp.mean(temps),
+                hold_mean_temperature=hold_mean,
                 peak_temperature=final.peak_temperature,
-                in_line=in_line_hold,
+                in_line=in_line,
                 cleared=jnp.all(final.sheared),
             )
+
+        def from_stop(start):
+            p = lp.replace(hold_turns=hold_turns, hold_speed=hold_speed, hold_start=start.time)
+            held, hist = self.line.simulate(p, start, hold_schedule)
+            final, _ = self.restart_line.simulate(p, held, restart_schedule)
+            temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
+            centres = self.line.segment_centres(p, hist.tail)[:, 0]
+            in_line_hold = jnp.all((tail >= 0.0) & (tail + p.bar_length <= line_length))
+            return figures(temps[-1], centres[-1], final.exit_temperature[0], jnp.mean(temps), in_line_hold, final)
 
         def from_stop_for(start, duration, n_held):
             """A stop of ``duration`` s from ``start``: the hold powers for ``n_held`` periods, then the recipe;
@@ -269,25 +271,10 @@ class WarmHoldSearch:
             final, _ = self.restart_line.simulate(p, held, restart_schedule)
             temps, tail = hist.temperature[:, 0], hist.tail[:, 0]
             centres = self.line.segment_centres(p, hist.tail)[:, 0]
-            t_end, c_end = temps[n_held - 1], centres[n_held - 1]
-            dev = t_end - jnp.interp(c_end, grid, self.profile)
             inside = (tail >= 0.0) & (tail + p.bar_length <= line_length)
-            in_line_hold = jnp.all(inside | ~held_now)
-            exit_t = final.exit_temperature[0]
-            w = held_now[:, None] / jnp.maximum(n_held, 1)
-            return dict(
-                unevenness=jnp.mean(jnp.abs(dev)),
-                spread=jnp.max(dev) - jnp.min(dev),
-                exit_error=jnp.mean(jnp.abs(exit_t - spec.target)),
-                exit_desired=jnp.mean((exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
-                exit_required=jnp.mean((exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
-                exit_min=jnp.min(exit_t),
-                exit_max=jnp.max(exit_t),
-                hold_mean_temperature=jnp.sum(w * temps) / temps.shape[1],
-                peak_temperature=final.peak_temperature,
-                in_line=in_line_hold,
-                cleared=jnp.all(final.sheared),
-            )
+            w = held_now[:, None] / jnp.maximum(n_held, 1)  # the mean over the stop's periods only
+            return figures(temps[n_held - 1], centres[n_held - 1], final.exit_temperature[0],
+                           jnp.sum(w * temps) / temps.shape[1], jnp.all(inside | ~held_now), final)
 
         if self.durations:
             durations = jnp.asarray(self.durations, jnp.float32)
