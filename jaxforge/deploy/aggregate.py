@@ -41,8 +41,8 @@ import logging
 import time
 
 from jaxforge.deploy.nodes import NAMESPACE_URI, OBJECT, SetupError
-from jaxforge.deploy.plc import _ua, _version, add_variable
-from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, ServerSecurity, guard_none_channel, secure_server
+from jaxforge.deploy.plc import _ua, add_variable, line_server
+from jaxforge.deploy.security import AGGREGATOR_URI, ClientSecurity, ServerSecurity, guard_none_channel
 
 log = logging.getLogger("jaxforge.deploy.aggregate")
 
@@ -240,24 +240,15 @@ class Aggregator:
 
     async def _build(self, layout: dict) -> None:
         """(Re)build the endpoint with the PLC's address space ``layout`` (opened by :meth:`_open`)."""
-        Server, ua = _ua()
+        _, ua = _ua()
         if self.server is not None:
             log.warning("the PLC's address space changed: the endpoint %s is rebuilt", self.endpoint)
             server, self.server = self.server, None
             if self.started.is_set():
                 self.started.clear()
                 await server.stop()
-        server = Server()
-        await server.init()
-        server.set_endpoint(self.endpoint)
-        server.set_server_name("jaxforge aggregating server")
-        server.product_uri = "urn:jaxforge"
-        await server.set_application_uri(AGGREGATOR_URI)
-        await server.set_build_info("urn:jaxforge", "jaxforge", "jaxforge aggregating server", _version(),
-                                    _version(), datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc))
-        await secure_server(server, self.security, self.refusal, name="jaxforge aggregator", uri=AGGREGATOR_URI)
-        idx = await server.register_namespace(NAMESPACE_URI)
-        obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT, idx), ua.QualifiedName(OBJECT, idx))
+        server, idx, obj = await line_server(self.endpoint, "jaxforge aggregating server", AGGREGATOR_URI,
+                                             self.security, self.refusal, cert_name="jaxforge aggregator")
         # Read only here whatever the PLC allows: the access level says so to a browsing client.
         self.nodes = {name: await add_variable(server, obj, idx, name, v["value"], v["vtype"], False, v["eu"])
                       for name, v in layout.items()}

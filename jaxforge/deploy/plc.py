@@ -157,6 +157,26 @@ async def add_variable(server, obj, idx, name, value, vtype, writable: bool, eu=
     return node
 
 
+async def line_server(endpoint: str, title: str, uri: str, security, on_refused, cert_name: str | None = None):
+    """A secured asyncua ``Server`` for the line's address space, not started: endpoint, name ``title``,
+    application URI ``uri`` and the project's build info, :func:`~jaxforge.deploy.security.secure_server`
+    (certificate made as ``cert_name``, default ``title``), the line's namespace and its ``HeatingLine`` object.
+    Returns ``(server, namespace index, HeatingLine node)``: the twin PLC's and the aggregating server's."""
+    Server, ua = _ua()
+    server = Server()
+    await server.init()
+    server.set_endpoint(endpoint)
+    server.set_server_name(title)
+    server.product_uri = "urn:jaxforge"
+    await server.set_application_uri(uri)
+    await server.set_build_info("urn:jaxforge", "jaxforge", title, _version(), _version(),
+                                datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc))
+    await secure_server(server, security, on_refused, name=cert_name or title, uri=uri)
+    idx = await server.register_namespace(NAMESPACE_URI)
+    obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT, idx), ua.QualifiedName(OBJECT, idx))
+    return server, idx, obj
+
+
 def _version() -> str:
     try:
         from importlib.metadata import version
@@ -485,18 +505,9 @@ class TwinPLC:
         return await add_variable(server, obj, idx, name, value, vtype, name in self._writable, eu)
 
     async def start_server(self):
-        Server, ua = _ua()
-        server = Server()
-        await server.init()
-        server.set_endpoint(self.endpoint)
-        server.set_server_name("jaxforge twin PLC")
-        server.product_uri = "urn:jaxforge"
-        await server.set_application_uri(SERVER_URI)
-        await server.set_build_info("urn:jaxforge", "jaxforge", "jaxforge twin PLC", _version(), _version(),
-                                    datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc))
-        await secure_server(server, self.security, self.intrusion)
-        idx = await server.register_namespace(NAMESPACE_URI)
-        obj = await server.nodes.objects.add_object(ua.NodeId(OBJECT, idx), ua.QualifiedName(OBJECT, idx))
+        _, ua = _ua()
+        server, idx, obj = await line_server(self.endpoint, "jaxforge twin PLC", SERVER_URI, self.security,
+                                             self.intrusion)
         self._types, self.nodes = {}, {}
         self._writable = self._writable_nodes()
         self._shapes = self.values()

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.devices import map_batches
 from jaxforge.twin.spec import SPEC
 
 @dataclasses.dataclass(frozen=True)
@@ -119,15 +120,16 @@ def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool
 
 
 def run_per_key(one, controller: Controller, keys, batch: int | None = None):
-    """``one(ctrl_params, key)`` for every key in one compiled call (vmapped; ``lax.map`` over batches of
-    ``batch`` keys where given), the controller's params shared or, with ``per_episode``, one per key; numpy out."""
+    """``one(ctrl_params, key)`` for every key in one compiled call (vmapped; over batches of ``batch`` keys where
+    given, :func:`jaxforge.devices.map_batches`), the controller's params shared or, with ``per_episode``, one per
+    key; numpy out."""
     in_axes = (0 if controller.per_episode else None, 0)
     if batch is None or batch >= keys.shape[0]:
         out = jax.jit(jax.vmap(one, in_axes=in_axes))(controller.params, keys)
     else:
         per = controller.per_episode
-        f = lambda p, k: jax.lax.map(lambda x: one(x[0] if per else p, x[1]), (p if per else None, k),  # noqa: E731
-                                     batch_size=batch)
+        f = lambda p, k: map_batches(lambda x: one(x[0] if per else p, x[1]), (p if per else None, k),  # noqa: E731
+                                     batch)
         out = jax.jit(f)(controller.params, keys)
     return jax.tree.map(np.asarray, out)
 
