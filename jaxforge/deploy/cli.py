@@ -58,6 +58,9 @@ def build_parser():
                    help="line description file of the line the twin plays (default: the shipped line)")
     s.add_argument("--seed", type=int, default=0, help="seed of the bar draws")
     s.add_argument("--bars", type=int, default=None, help="stop after this many bars (default: run until Ctrl-C)")
+    s.add_argument("--retain", type=Path, default=None, metavar="FILE",
+                   help="the PLC's retentive memory (SQLite): cycle count, line time and every finished bar survive "
+                        "a restart on the same file (default: none, a restart starts the line afresh)")
     s.add_argument("--recipe", type=float, nargs="+", default=None, metavar="MW",
                    help="recipe powers (MW), one per controlled zone, the PLC runs at start and when its watchdog "
                         "trips (default: the line file's production_power_mw)")
@@ -372,7 +375,7 @@ def _serve(args) -> int:
                             plant=args.plant, pyrometer_faults=faults if faulty else None, safety_filter="off")
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
                   recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift,
-                  security=security)
+                  security=security, retain=args.retain)
 
     async def main():
         await plc.start_server()
@@ -380,6 +383,7 @@ def _serve(args) -> int:
             await plc.run(bars=args.bars)
         finally:
             await plc.stop_server()
+            plc.close()
 
     asyncio.run(main())
     print(json.dumps({"bars": len(plc.finished), "rejected_writes": plc.rejected, "intrusions": plc.intrusion_count}))

@@ -55,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
+from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
                                    SOFT_SENSOR, SetupError, setpoint_names)
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
@@ -152,16 +152,20 @@ class ControllerLog:
         self.bars.add(self.last_bar)
         return True
 
-    def pieces(self, bar: int, exits) -> bool:
-        """A finished bar's pieces (False: logged before, or the log has no cycle of the bar)."""
+    def pieces(self, bar: int, exits, from_history: bool = False) -> bool:
+        """A finished bar's pieces (False: logged before, or the log has no cycle of the bar and they are not
+        from the PLC's history of finished bars)."""
         if bar in self.pieces_logged:
             return False  # a controller before this one logged them
-        if bar not in self.bars:
+        if bar not in self.bars and not from_history:
             self.event(None, f"pieces of bar {bar} not logged: the log has no cycle of that bar")
             return False
         self.writer.pieces(bar, exits)
         self.pieces_logged.add(bar)
         return True
+
+    def commit(self):
+        """Nothing to do: every row and piece is written when it is given."""
 
 
 def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
@@ -479,6 +483,8 @@ class EdgeController:
         self.latencies_ms = []
         self.events = []  # (wall time, text) of faults, recoveries and drift alarms
         self.pieces = {}  # bar -> exit temperatures
+        self._unrecordable = set()  # bars of the PLC's history with exit temperatures not all finite
+        self._first_bar = None  # the record's first bar (with the PLC's history: older bars are not recorded)
         self.connections = 0
         self.rejected_readings = 0  # pyrometer readings the estimator rejected
         self.filter_interventions = 0  # cycles in which the safety filter reduced a zone
@@ -571,6 +577,46 @@ class EdgeController:
         if self.log is None or self.log.pieces(finished, t):
             self.pieces[finished] = t
 
+    def _not_recorded(self, bar: int) -> bool:
+        return bar not in self.pieces and bar not in self._unrecordable and (
+            self.log is None or bar not in self.log.pieces_logged)
+
+    async def _record_history(self, client, history_nodes, m):
+        """Every bar in the PLC's ``RecentBars`` that is not in the record yet, with its pieces from
+        ``RecentBarExitTemperature`` (both read in one request: one snapshot of the PLC, checked by their
+        source timestamps), in one transaction: the bars that finished while this controller was away (a
+        restart, a lost connection) too.  A bar the PLC no longer keeps is named in an event, never faked; bars
+        that finished before the record began (before its first row's bar) are not its bars."""
+        if self._first_bar is None:
+            self._first_bar = min(self.log.bars) if self.log is not None and self.log.bars else int(m["BarNumber"])
+        recent = [int(b) for b in m["RecentBars"]]
+        missing = [b for b in recent if b >= self._first_bar and self._not_recorded(b)]
+        if not missing:
+            return
+        bars_dv, temps_dv = await client.read_attributes(history_nodes)
+        bars = [int(b) for b in bars_dv.Value.Value]
+        if bars_dv.SourceTimestamp != temps_dv.SourceTimestamp or len(bars) != len(recent):
+            return  # read between the two writes of a publish (through a server that copies them): next cycle
+        table = np.asarray(temps_dv.Value.Value, np.float64).reshape(len(bars), -1)
+        known = [b for b in (self.pieces.keys() | (self.log.pieces_logged if self.log is not None else set()))]
+        newest = max(known) if known else None
+        valid = [b for b in bars if b >= 0]
+        if newest is not None and valid and all(b >= 0 for b in bars) and min(valid) > newest + 1:
+            self._event(f"bars {newest + 1} to {min(valid) - 1} may have finished while this controller was away and "
+                        f"are past the PLC's history of its last {len(bars)} bars: not recorded", m.get("Cycle"))
+        for b, t in zip(bars, table):
+            if b < self._first_bar or not self._not_recorded(b):
+                continue
+            if not np.all(np.isfinite(t)):
+                self._event(f"bar {b} in the PLC's history with exit temperatures that are not all finite "
+                            f"({int(np.sum(~np.isfinite(t)))} of {t.size}): not recorded", m.get("Cycle"))
+                self._unrecordable.add(b)  # said once
+                continue
+            if self.log is None or self.log.pieces(b, t, from_history=True):
+                self.pieces[b] = t
+        if self.log is not None:
+            self.log.commit()
+
     def choose(self, m) -> str:
         if self.models["hold"] is None:
             return "normal"
@@ -595,11 +641,11 @@ class EdgeController:
         if self.soft_sensor:
             needed += SOFT_SENSOR
         nodes, missing = {}, []
-        for n in needed + CONTROLLER_STATUS + LEASE:
+        for n in needed + CONTROLLER_STATUS + LEASE + HISTORY:
             try:
                 nodes[n] = await obj.get_child(f"{idx}:{n}")
             except ua.UaStatusCodeError:
-                if n not in CONTROLLER_STATUS + LEASE:  # optional: a line may not offer the status or lease nodes
+                if n not in CONTROLLER_STATUS + LEASE + HISTORY:  # optional: a line may not offer these
                     missing.append(n)
         if missing:
             hint = (" (the soft sensor: start serve-twin with --soft-sensor, or control without --soft-sensor to "
@@ -662,6 +708,9 @@ class EdgeController:
             read_names = MEASUREMENTS + (SOFT_SENSOR if self.soft_sensor else ())
             if self.shadow:
                 read_names += self.setpoint_names  # the line's own setpoints, logged beside ours
+            history = [nodes[n] for n in HISTORY] if all(n in nodes for n in HISTORY) else None
+            if history is not None:
+                read_names += ("RecentBars",)  # 16 numbers a cycle; the temperatures only for a new bar
             status_nodes = {n: nodes[n] for n in CONTROLLER_STATUS if n in nodes}
             period = float(await nodes["ControlPeriod"].read_value()) / float(await nodes["Speedup"].read_value())
             queue: asyncio.Queue = asyncio.Queue()
@@ -698,7 +747,8 @@ class EdgeController:
                     continue  # controlled already (before a reconnect)
                 t0 = time.perf_counter()
                 m = dict(zip(read_names, await client.read_values(read_nodes)))
-                self._record_pieces(m)
+                if history is None:
+                    self._record_pieces(m)
                 if bars is not None and len(self.pieces) >= bars:
                     self._stop.set()
                     break
@@ -743,6 +793,8 @@ class EdgeController:
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
                           line_powers, filtered)
                 self._last_cycle = m["Cycle"]
+                if history is not None:  # after the row: the cycle's latency does not wait for it
+                    await self._record_history(client, history, m)
         finally:
             try:
                 await asyncio.wait_for(client.disconnect(), timeout=self.request_timeout)

@@ -29,6 +29,14 @@ ZonePower                  Double[n_zones]         R      W, power applied per z
 PieceExitTemperature       Double[n_segments]      R      C, exit temperature of each piece of the last
                                                           finished bar (NaN before the first)
 PiecesCut                  Int64                   R      pieces of the current bar past the shear
+RecentBars                 Int64[16]               R      the last bars that left the line, oldest first (-1:
+                                                          none yet); with ``serve-twin --retain`` they survive
+                                                          a restart of the PLC
+RecentBarExitTemperature   Double[16 * n_segments] R      C, their pieces: bar i of RecentBars at
+                                                          ``i * n_segments ...``, ordered as
+                                                          PieceExitTemperature (NaN: none); written with
+                                                          RecentBars in one step (one read of both is one
+                                                          snapshot, same SourceTimestamp)
 AlarmOverTemperature       Boolean                 R      an element of the current bar is above the limit
 AlarmWatchdog              Boolean                 R      no setpoint written for ``watchdog`` s: the PLC
                                                           runs the recipe powers
@@ -102,5 +110,7 @@ MEASUREMENTS = ("Cycle", "SimTime", "BarNumber", "BarTime", "Mode", "HoldTime", 
 SOFT_SENSOR = ("SegmentTemperature", "SegmentOnLine")
 #: What the controller writes beside the setpoints (nothing in shadow mode); a line may offer none of them.
 CONTROLLER_STATUS = ("ControllerStatus", "PyrometerFlags", "AlarmDrift", "DriftText")
+#: The PLC's last finished bars (optional: a line may not offer them; then PieceExitTemperature is used).
+HISTORY = ("RecentBars", "RecentBarExitTemperature")
 #: The lease: the controller that holds the line writes its id and a heartbeat (+1) with every setpoint write.
 LEASE = ("ControllerId", "ControllerHeartbeat")

@@ -16,6 +16,10 @@ rejected with ``BadTypeMismatch``, one that is NaN, infinite or outside ``[0, P_
 ``BadOutOfRange``; the setpoint keeps its value and the server goes on.  A PLC-side watchdog runs the
 recipe powers when no setpoint has been written for ``watchdog`` seconds (``AlarmWatchdog``).
 
+The PLC publishes its last ``HISTORY_BARS`` finished bars (``RecentBars``, ``RecentBarExitTemperature``), so
+that a controller that was away records every bar; with a retentive memory (``serve-twin --retain FILE``,
+:mod:`jaxforge.deploy.retain`) those, the cycle count and the line time survive a restart of the PLC.
+
 The twin keeps running while the OPC-UA server is stopped (:meth:`TwinPLC.stop_server`), as a line
 keeps running while its server restarts; :meth:`TwinPLC.start_server` brings the server back with
 the current values.
@@ -29,6 +33,7 @@ drift alarm (``AlarmDrift``, ``DriftText``, written by the controller) is folded
 from __future__ import annotations
 
 import asyncio
+import collections
 import dataclasses
 import datetime
 import logging
@@ -46,6 +51,8 @@ from jaxforge.twin.linelog import TEMPERATURE_RANGE_C
 
 log = logging.getLogger("jaxforge.deploy.plc")
 
+#: Finished bars the PLC publishes for a controller that was away (RecentBars).
+HISTORY_BARS = 16
 DRIFT_ADVICE = "recalibrate the twin (python -m jaxforge.calibrate)"
 DRIFT_FORMAT = "ZONE:FRACTION:ONSET_S:RAMP_S (e.g. 2:-0.10:600:3600)"
 
@@ -100,6 +107,13 @@ class EfficiencyDrift:
     def scale(self, time_s, n_zones: int) -> np.ndarray:
         """(n_zones,) factor on each zone's efficiency above the Curie point at line time ``time_s``."""
         return 1.0 + self.fraction * self.progress(time_s) * (np.arange(n_zones) == self.zone - 1)
+
+
+def _same(a, b) -> bool:
+    """Equal values, NaN equal to NaN (lists of floats with NaN compare unequal in Python)."""
+    if isinstance(a, list) and isinstance(b, list) and a and isinstance(a[0], float):
+        return len(a) == len(b) and bool(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True))
+    return a == b
 
 
 def _now():
@@ -199,7 +213,8 @@ class TwinPLC:
 
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
                  recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False,
-                 drift: EfficiencyDrift | None = None, security: ServerSecurity | None = None):
+                 drift: EfficiencyDrift | None = None, security: ServerSecurity | None = None,
+                 retain=None, history_bars: int = HISTORY_BARS):
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
@@ -232,7 +247,24 @@ class TwinPLC:
         self._measure = jax.jit(self._measurements)
         self._key = jax.random.PRNGKey(seed)
         self.cycle, self.bar, self.sim_time = 0, 0, 0.0
-        self.finished = []  # exit temperatures (C) of every finished bar
+        self.finished = []  # exit temperatures (C) of every bar finished since this PLC started
+        # The last bars that left the line, (bar, exit temperatures), published as RecentBars and
+        # RecentBarExitTemperature so that a controller that was away records them; with ``retain`` (a file:
+        # jaxforge.deploy.retain) they, the counters and the line time survive a restart of the PLC.
+        if not (isinstance(history_bars, int) and 1 <= history_bars <= 1000):
+            raise ValueError(f"history_bars must be an integer in [1, 1000], got {history_bars!r}")
+        self.history = collections.deque(maxlen=history_bars)
+        self.memory, self._pending_writes = None, []
+        if retain is not None:
+            from jaxforge.deploy.retain import RetainedMemory
+
+            self.memory = RetainedMemory(retain, plant.summary(), env.config.line.n_segments)
+            restored = self.memory.restore()
+            if restored is not None:
+                self.cycle, self.sim_time, self.bar = restored
+                log.info("retentive memory %s: cycle %d, line time %.1f s, bar %d next (the bar in the heater at "
+                         "the stop is lost)", retain, self.cycle, self.sim_time, self.bar)
+            self.history.extend(self.memory.recent(history_bars))
         self.rejected = 0  # writes refused for their value (type, range, status code)
         # Security (jaxforge.deploy.security): None is an insecure demo endpoint (logged as such).
         self.security = security if security is not None else ServerSecurity(insecure=True)
@@ -282,11 +314,33 @@ class TwinPLC:
         self.sim_time += self.period
         self._state = state
         self._info = jax.device_get(info)
+        finished = None
         if bool(term) or bool(trunc):
             self._last_exit = np.asarray(state.line.exit_temperature, np.float64)[0]  # host side: no JAX op
             self.finished.append(self._last_exit)
+            finished = (self.bar, self._last_exit)
+            self.history.append(finished)
             self.bar += 1
             self._state = self._new_bar()
+        if self.memory is not None:  # before the period is published: what a client sees is retained
+            self.memory.commit(self.cycle, self.sim_time, self.bar, finished, self._pending_writes)
+        self._pending_writes = []
+
+    def recent_values(self) -> dict:
+        """``RecentBars`` (Int64[history_bars], oldest first, -1 where empty) and ``RecentBarExitTemperature``
+        (Double[history_bars * n_segments]: bar i's pieces at ``i * n_segments ...``, in the order of
+        ``PieceExitTemperature``; NaN where empty)."""
+        n_hist, n_seg = self.history.maxlen, self.env.config.line.n_segments
+        bars = np.full(n_hist, -1, np.int64)
+        exits = np.full((n_hist, n_seg), np.nan)
+        for i, (b, t) in enumerate(self.history):
+            bars[i], exits[i] = b, t
+        return {"RecentBars": bars.tolist(), "RecentBarExitTemperature": exits.ravel().tolist()}
+
+    def close(self):
+        """Close the retentive memory (its lock goes with it)."""
+        if self.memory is not None:
+            self.memory.close()
 
     def _measurements(self, state):
         lp, ls = state.params, state.line
@@ -319,6 +373,7 @@ class TwinPLC:
             **soft,
             "ZonePower": np.asarray(zone_power, np.float64).tolist(),
             "PieceExitTemperature": self._last_exit.tolist(), "PiecesCut": int(np.sum(m["sheared"])),
+            **self.recent_values(),
             "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
             **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
             "ControllerStatus": self.controller_status, "PyrometerFlags": list(self.pyrometer_flags),
@@ -411,6 +466,7 @@ class TwinPLC:
             self.drift_text = value
         elif name == "ControllerHeartbeat":
             self.lease["heartbeat"], self.lease["time"] = value, time.monotonic()
+            self._pending_writes.append((self.cycle, int(value), str(self.lease["id"])))
             self._last_write = self.lease["time"]
         elif name == "AlarmIntruder":
             self.alarm_intruder = value
@@ -485,7 +541,8 @@ class TwinPLC:
         setpoints with their engineering units and ranges."""
         plant = self.env.config.plant
         lo, hi = TEMPERATURE_RANGE_C
-        out = {n: ("CEL", lo, hi) for n in ("PyrometerTemperature", "SegmentTemperature", "PieceExitTemperature")}
+        out = {n: ("CEL", lo, hi) for n in ("PyrometerTemperature", "SegmentTemperature", "PieceExitTemperature",
+                                            "RecentBarExitTemperature")}
         out.update({n: ("MTR", -plant.bar_length, plant.line_length + plant.bar_length)
                     for n in ("HeadPosition", "TailPosition")})
         out["ZonePower"] = ("WTT", 0.0, float(np.max(plant.zone_max_power)))
@@ -614,7 +671,7 @@ class TwinPLC:
             value = values[name]
             if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
                 continue  # written by clients; the server side never overwrites them
-            if name in last and last[name] == value and name not in ("SimTime", "Cycle"):
+            if name in last and _same(last[name], value) and name not in ("SimTime", "Cycle"):
                 continue
             last[name] = value
             if name in ("ControllerId", "ControllerHeartbeat"):
@@ -622,7 +679,7 @@ class TwinPLC:
             else:
                 dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=now, ServerTimestamp=now)
             await server.write_attribute_value(self.nodes[name].nodeid, dv)
-            if k % 4 == 3:
+            if k % 4 == 3 and name != "RecentBars":  # RecentBars and its temperatures in one step: one snapshot
                 await asyncio.sleep(0)
                 if self.server is not server:
                     return  # stopped (or replaced) while we yielded: the next period publishes to the new one

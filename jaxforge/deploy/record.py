@@ -3,7 +3,9 @@ nothing is lost on a crash (docs/deployment.md, "The record").
 
 * WAL journal, ``synchronous=NORMAL``: a committed transaction survives a killed process (kill -9); a power
   cut may lose the last commits, never corrupt the file.  Each control cycle is one transaction (its row and,
-  when a bar has just finished, that bar's pieces), so a kill loses at most the cycle in flight.
+  when a bar has just finished, that bar's pieces; from a PLC that publishes its last bars, ``RecentBars``,
+  the new bars' pieces in one transaction after the row), so a kill loses at most the cycle in flight, and
+  a restarted controller records the bars that finished meanwhile from the PLC's history.
 * A restarted controller continues the record: it reads the last line time and bar back and skips what is
   there already (``time_s`` is unique, a bar's pieces are written once: ``(bar, piece)`` is the key).
 * One writer: an exclusive lock (``flock``) on ``<record>.lock``, held while the record is open and released
@@ -186,18 +188,24 @@ class Record:
         self.bars.add(self.last_bar)
         return True
 
-    def pieces(self, bar: int, exits) -> bool:
-        """Stage a finished bar's pieces (segment order, tail first, as the twin's) for the cycle's transaction;
-        False (an event) if the record has no cycle of the bar, or has its pieces already."""
+    def pieces(self, bar: int, exits, from_history: bool = False) -> bool:
+        """Stage a finished bar's pieces (segment order, tail first, as the twin's) for the cycle's transaction
+        (or :meth:`commit`); False (an event) if the record has them already, or has no cycle of the bar and
+        they are not from the PLC's history of finished bars (``RecentBars``: a bar that finished while no
+        controller was recording is a real bar all the same)."""
         if bar in self.pieces_logged:
             return False  # a controller before this one recorded them
-        if bar not in self.bars:
+        if bar not in self.bars and not from_history:
             self.event(None, f"pieces of bar {bar} not recorded: the record has no cycle of that bar")
             return False
         self._staged += [(int(bar), k, float(t)) for k, t in enumerate(np.asarray(exits, np.float64)[::-1])
                          if math.isfinite(t)]
         self.pieces_logged.add(bar)
         return True
+
+    def commit(self) -> None:
+        """The staged pieces in one transaction of their own."""
+        self._flush()
 
     def counts(self) -> dict:
         return {t: self.db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cycles", "pieces", "events")}

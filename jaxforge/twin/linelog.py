@@ -20,7 +20,8 @@ Any other column (the controller's own: its model, the estimate's spread, latenc
 file and ignored here.
 
 ``FILE.pieces.csv`` (one row per piece past the shear): ``bar, piece, exit_temperature_c``; pieces are
-numbered in the order they are cut, 0 the head end of the bar.  (Inside jaxforge a bar's arrays run from
+numbered in the order they are cut, 0 the head end of the bar.  A bar is one from the first to the last bar
+of the cycle log (a bar in between may have no cycles: it passed while the controller was restarting).  (Inside jaxforge a bar's arrays run from
 its tail to its head, as the twin's segments do: :attr:`LineLog.pieces` and :meth:`LogWriter.pieces` use
 that order and convert.)
 
@@ -237,7 +238,9 @@ def _read_pieces(path: Path, bars: set) -> dict:
     out: dict = {}
     for row, cells in body:
         b = _number(path, row, "bar", cells[index["bar"]])
-        if b != int(b) or int(b) not in bars:
+        # A bar between two logged ones passed while no cycle was logged (a controller restart); its pieces
+        # are known from the PLC's history of finished bars.
+        if b != int(b) or not min(bars) <= int(b) <= max(bars):
             _fail(path, row, "bar", f"must be a bar of the cycle log ({min(bars)}..{max(bars)}), got "
                   f"{cells[index['bar']]!r}")
         p = _number(path, row, "piece", cells[index["piece"]])
