@@ -153,7 +153,8 @@ def write_section(out: dict, path: Path) -> None:
     m = out["machine"]
     lines = [MARK, f"## Kill -9 soak of the PLC and the controller (`python bench/soak_deploy.py`, {m['cpu']}, "
              f"{m['cores']} cores, {m['date']})", "",
-             f"{out['bars_finished']} finished bars (the soak's target {out['bars']}) at speed-up {out['speedup']:g} (8.5 s a bar), {out['wall_s'] / 60:.1f} min: "
+             f"{out['bars_finished']} finished bars (the soak's target {out['bars']}) at speed-up "
+             f"{out['speedup']:g} (8.5 s a bar), {out['wall_s'] / 60:.1f} min: "
              f"the controller killed {out['kills']['controller']} times, the PLC {out['kills']['plc']} times "
              f"({out['plc_lives']} PLC lives on one retentive memory, the last one slow for the catch-up), all with "
              "SIGKILL at random moments; one record throughout. Checked against the PLC's memory (docs/deployment.md, "
@@ -252,7 +253,8 @@ def main():
         kill(plc)
         plc = start_plc(1.0)
         first = first_bar(record)  # the bars before the record's first row are not its bars
-        target = query(memory, f"SELECT COUNT(*) FROM bars WHERE outcome='finished' AND bar >= {first}", [(0,)])[0][0]
+        target = query(memory, f"SELECT COUNT(*) FROM bars WHERE outcome='finished' AND bar >= {first}",
+                       [(0,)])[0][0]
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline:
             if query(record, "SELECT COUNT(DISTINCT bar) FROM pieces", [(0,)])[0][0] >= target:

@@ -328,7 +328,8 @@ class PPOPhase(Phase):
         ppo = self.t.ppo
         total = ppo.num_updates * ppo.batch_size
         done = int(m["env_steps"][0, -1])
-        eta = (total - done) / self.sps if self.sps > 0 else float("nan")
+        # sps counts the steps of every run (seeds x configurations); done and total are one run's.
+        eta = (total - done) * self.t.num_runs / self.sps if self.sps > 0 else float("nan")
         with np.errstate(all="ignore"):  # NaN until the first episode has ended
             last = {k: float(np.mean(np.asarray(m[k])[:, -1])) for k in self.t.metric_names if k in m}
         figures = "  ".join(f"{k[:-4]} {v:7.1f}" if k == "return_100" else f"{k[:-4]} {100 * v:5.1f}%"

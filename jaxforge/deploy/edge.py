@@ -55,8 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY, LEASE, MEASUREMENTS, NAMESPACE_URI, OBJECT,
-                                   SOFT_SENSOR, SetupError, setpoint_names)
+from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY, LEASE, MEASUREMENTS, NAMESPACE_URI,
+                                   OBJECT, SOFT_SENSOR, SetupError, setpoint_names)
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones

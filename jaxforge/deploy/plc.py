@@ -44,7 +44,7 @@ import jax
 import numpy as np
 
 from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
-from jaxforge.deploy.security import SERVER_URI, ROLES, ServerSecurity, guard_none_channel, secure_server
+from jaxforge.deploy.security import ROLES, SERVER_URI, ServerSecurity, guard_none_channel, secure_server
 from jaxforge.estimate import STATUS_NAMES
 from jaxforge.twin import WARM_HOLD
 from jaxforge.twin.linelog import TEMPERATURE_RANGE_C

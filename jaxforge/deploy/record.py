@@ -22,16 +22,15 @@ runs that drive it, as JSON, for the operator screen).
 from __future__ import annotations
 
 import csv
-import fcntl
 import json
 import math
-import os
 import sqlite3
 import time
 from pathlib import Path
 
 import numpy as np
 
+from jaxforge.deploy.sqlite import LockedDatabase
 from jaxforge.twin.linelog import MODES, PIECE_FIELDS, TEMPERATURE_RANGE_C, LogFileError, cycle_fields
 
 EVENT_FIELDS = ("wall_time", "cycle", "event")
@@ -77,31 +76,17 @@ def line_cells(m: dict) -> list:
     return cells
 
 
-class Record:
+class Record(LockedDatabase):
     """The controller's record in SQLite (see the module's doc); the interface of the CSV log
-    (:class:`jaxforge.deploy.edge.ControllerLog`): ``row``, ``pieces``, ``event``, ``last_time``,
+    (:class:`jaxforge.deploy.edge.ControllerLog`): ``row``, ``pieces``, ``event``, ``commit``, ``last_time``,
     ``last_bar``."""
 
     def __init__(self, path, plant, extra_fields: tuple):
-        self.path, self.plant = Path(path), plant
+        self.plant = plant
         self.fields = cycle_fields(plant) + tuple(f for f in extra_fields if f not in cycle_fields(plant))
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.path.with_name(self.path.name + ".lock"), "a+")
-        try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lock.seek(0)
-            holder = self._lock.read().strip() or "?"
-            self._lock.close()
-            raise RecordLocked(f"record {self.path} is open in another process (pid {holder}): one controller "
-                               f"writes one record") from None
-        self._lock.seek(0)
-        self._lock.truncate()
-        self._lock.write(str(os.getpid()))
-        self._lock.flush()
-        self.db = sqlite3.connect(self.path, isolation_level=None, timeout=5.0)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
+        self._staged = []  # a finished bar's piece rows, committed with the cycle's row
+        super().__init__(path, lambda holder: RecordLocked(
+            f"record {path} is open in another process (pid {holder}): one controller writes one record"))
         cols = ", ".join(f'"{f}"' for f in self.fields[1:])
         with self.db:
             self.db.execute("BEGIN IMMEDIATE")
@@ -115,7 +100,6 @@ class Record:
             if found is None:
                 self.db.execute("INSERT INTO meta VALUES ('fields', ?), ('line', ?)",
                                 (json.dumps(self.fields), plant.summary()))
-        self._staged = []
         if found is not None and tuple(json.loads(found[0])) != self.fields:
             self.close()
             raise LogFileError(f"{self.path}: a record with other columns ({', '.join(json.loads(found[0])[:6])}, "
@@ -124,7 +108,6 @@ class Record:
         self.last_time, self.last_bar = (float(last[0]), int(last[1])) if last else (-np.inf, -1)
         self.bars = {int(b) for (b,) in self.db.execute('SELECT DISTINCT "bar" FROM cycles')}
         self.pieces_logged = {int(b) for (b,) in self.db.execute("SELECT DISTINCT bar FROM pieces")}
-        # self._staged: a finished bar's piece rows, committed with the cycle's row
 
     def set_meta(self, key: str, value: str) -> None:
         """A ``meta`` entry other than the columns (``controller``: which run is DRL_n, which DRL_wh, for the
@@ -135,20 +118,8 @@ class Record:
             self.db.execute("BEGIN")
             self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, str(value)))
 
-    def close(self):
-        if getattr(self, "db", None) is not None:
-            self._flush()
-            self.db.close()
-            self.db = None
-        if not self._lock.closed:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
-
-    def __del__(self):  # noqa: D105 - the lock goes with the object (and with the process, whatever happens)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001
-            pass
+    def _before_close(self):
+        self._flush()
 
     def _flush(self):
         if self._staged:

@@ -14,46 +14,32 @@ restart, a lost connection) reads the last bars back from it.  Here:
 * ``writes``: the lease holder's accepted setpoint requests (the PLC's cycle when it arrived, the
   heartbeat, the controller), committed with the period's state: an audit trail of who drove the line.
 
-One PLC per memory: an exclusive ``flock`` on ``<file>.lock`` (released by the system with the process).
+One PLC per memory (:class:`jaxforge.deploy.sqlite.LockedDatabase`: an exclusive ``flock`` on ``<file>.lock``).
 The memory belongs to one line (its summary is stored and checked on open) and one bar length in segments.
 """
 
 from __future__ import annotations
 
-import fcntl
 import math
-import os
 import sqlite3
 from pathlib import Path
 
 import numpy as np
+
+from jaxforge.deploy.sqlite import LockedDatabase
 
 
 class RetainError(RuntimeError):
     """The retentive memory cannot be used (another PLC has it, or it is another line's)."""
 
 
-class RetainedMemory:
+class RetainedMemory(LockedDatabase):
     """The PLC's retentive memory in SQLite (see the module's doc)."""
 
     def __init__(self, path, line_summary: str, n_pieces: int):
-        self.path, self.n_pieces = Path(path), int(n_pieces)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.path.with_name(self.path.name + ".lock"), "a+")
-        try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self._lock.seek(0)
-            holder = self._lock.read().strip() or "?"
-            self._lock.close()
-            raise RetainError(f"retentive memory {self.path} is held by another PLC (pid {holder})") from None
-        self._lock.seek(0)
-        self._lock.truncate()
-        self._lock.write(str(os.getpid()))
-        self._lock.flush()
-        self.db = sqlite3.connect(self.path, isolation_level=None, timeout=5.0)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=NORMAL")
+        self.n_pieces = int(n_pieces)
+        super().__init__(path, lambda holder: RetainError(
+            f"retentive memory {path} is held by another PLC (pid {holder})"))
         with self.db:
             self.db.execute("BEGIN IMMEDIATE")
             self.db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")
@@ -110,20 +96,6 @@ class RetainedMemory:
                                     [(b, k, float(t) if math.isfinite(t) else None)
                                      for k, t in enumerate(exits[::-1])])
             self.db.executemany("INSERT INTO writes VALUES (?, ?, ?)", list(writes))
-
-    def close(self):
-        if getattr(self, "db", None) is not None:
-            self.db.close()
-            self.db = None
-        if not self._lock.closed:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
-
-    def __del__(self):  # noqa: D105 - the lock goes with the object (and with the process, whatever happens)
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001
-            pass
 
 
 def read_memory(path) -> dict:
