@@ -80,6 +80,30 @@ def test_the_filter_holds_every_element_below_the_limit_under_all_zones_at_maxim
     assert np.all(info["peak_temperature"].max(axis=0) <= np.maximum(limit, unavoidable) + 1e-3)
 
 
+def test_the_interlock_on_the_fixed_zones_holds_what_the_controlled_zones_cannot():
+    """safety_zones="all": a bar the fixed zones alone take over the limit (the held-out hot corner, zone 2 at
+    110 % of its recipe) stays at or below it, whatever the controlled zones do; the episode's converter factor
+    comes back after each step, and the bar still leaves the line."""
+    env, controlled, off = make(safety_zones="all"), make(), make("off")
+    told = Uncertainty.from_scenario(SCENARIOS["held-out"])
+    params = env.default_params(Scenario.fixed(**corner("held-out")), safety_uncertainty=told)
+    params = params.replace(production_power=params.production_power * jnp.asarray([1.0, 1.1]))
+    limit = env.spec.max_temperature - float(params.safety_margin)
+    full = jnp.ones(env.num_actions)
+    unavoidable = episodes(off, params, -full, 2)["peak_temperature"].max()
+    assert unavoidable > 1100.0  # the fixed zones alone overheat this bar
+    assert episodes(controlled, params, full, 2)["peak_temperature"].max() > limit  # the controlled filter cannot
+    for action in (full, -full):
+        info = episodes(env, params, action, 2)
+        assert info["peak_temperature"].max() <= limit + 1e-3
+        assert info["pieces"][-1].min() == SEGMENTS
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    _, after, *_ = env.step_env(jax.random.PRNGKey(1), state, full, params)
+    np.testing.assert_array_equal(after.upstream_scale, state.upstream_scale)
+    with pytest.raises(ValueError, match=r"EnvConfig.safety_zones must be one of \('controlled', 'all'\)"):
+        make(safety_zones="fixed")
+
+
 def test_the_filter_leaves_safe_actions_unchanged_bit_for_bit():
     env, off = make(), make("off")
     params = env.default_params("train")

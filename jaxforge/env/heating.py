@@ -56,6 +56,9 @@ OBSERVATIONS = ("full", "pyrometer", "estimated")
 SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
 SAFETY_FILTERS = ("on", "off")
+#: Which zones the safety filter may reduce: the controlled ones, or every zone (the line's interlock on the
+#: fixed zones too, as continuous production always has).
+SAFETY_ZONES = ("controlled", "all")
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -111,6 +114,10 @@ class EnvConfig:
     safety_filter: str = "off"
     """Predictive safety filter (:class:`jaxforge.env.wrappers.SafetyFilter`): "on" or "off".  Off here so that
     a bare ``EnvConfig()`` keeps the env's numerics; an experiment (``EnvSection.safety_filter``) turns it on."""
+    safety_zones: str = "controlled"
+    """Zones the safety filter may reduce: "controlled" (the policy's), or "all": the fixed zones too, the line's
+    interlock (their recipe can overheat a held-out bar before the controlled zones reach it); continuous
+    production always filters all zones."""
     safety_iterations: int = 1
     """Secant refinements of the filter's per-zone power scale after its two bracketing predictions (one
     twin period each): 1 costs three predicted periods per control step."""
@@ -119,7 +126,8 @@ class EnvConfig:
 
     def __post_init__(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS),
-                              ("sensors", SENSORS), ("safety_filter", SAFETY_FILTERS)):
+                              ("sensors", SENSORS), ("safety_filter", SAFETY_FILTERS),
+                              ("safety_zones", SAFETY_ZONES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not isinstance(self.safety_iterations, int) or not 1 <= self.safety_iterations <= 8:

@@ -277,15 +277,16 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
 def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False):
     """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
     requested powers (W): ``(safe controlled powers W, flagged)``.  ``with_fixed`` (static): the fixed zones are
-    filtered in the same predictions (the line's interlock in continuous production, where a warm-hold stroke
-    takes pieces that have passed a fixed zone back under it); then also ``(fixed zones' factors, their flags)``."""
+    filtered in the same predictions (the line's interlock: in continuous production, where a warm-hold stroke
+    takes pieces that have passed a fixed zone back under it, and with ``EnvConfig.safety_zones = "all"``); then
+    also ``(fixed zones' factors, their flags)``."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
     drift = jnp.asarray(env.config.plant.power_drift)
     worst_drift = jnp.where(drift, u.upstream_power_scale[..., 1], 1.0).astype(jnp.float32)
     unscaled = state.replace(upstream_scale=worst_drift)
-    if with_fixed:
+    if with_fixed and state.production is not None:
         unscaled = unscaled.replace(production=state.production.replace(
             fixed_scale=jnp.ones_like(state.production.fixed_scale)))
     zone_power = env.zone_powers(unscaled, params, controlled_power)
@@ -353,17 +354,25 @@ class SafetyFilter(Wrapper):
             obs, state, reward, term, trunc, info = self.env.step(key, state, action, params)
             return obs, state, reward, term, trunc, dict(info, filter_active=jnp.zeros(n, bool),
                                                          filter_power_cut=jnp.zeros(n, jnp.float32))
-        if getattr(self.unwrapped, "interlocks_fixed_zones", False):
-            # Continuous production: the fixed zones in the same predictions, their factors for this period
-            # handed to the core in the state (it applies them to the fixed zones' powers).
+        production = getattr(self.unwrapped, "interlocks_fixed_zones", False)
+        if production or (self.config.safety_zones == "all" and self.config.fixed):
+            # The line's interlock: the fixed zones in the same predictions.  In continuous production their
+            # factors for this period go to the core in the state (it applies them to the fixed zones' powers);
+            # a single bar's fixed zones are scaled through the episode's converter factor for this step only.
             requested, _ = self.action_to_power(action, params)
             safe_ctrl, flagged, fixed_scale, fixed_flag = _filter_zone_powers(self, params, state, requested, None,
                                                                               with_fixed=True)
             a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
             safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
             cut = jnp.where(flagged, requested - safe_ctrl, 0.0)
-            state = state.replace(production=state.production.replace(fixed_scale=fixed_scale))
-            obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
+            if production:
+                state = state.replace(production=state.production.replace(fixed_scale=fixed_scale))
+                obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
+            else:
+                drift = state.upstream_scale
+                obs, state, reward, term, trunc, info = self.env.step(
+                    key, state.replace(upstream_scale=drift * fixed_scale), safe, params)
+                state = state.replace(upstream_scale=drift)  # the episode's own drift again (no reset in here)
             return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
                                                          interlock_active=fixed_flag,
                                                          power_fault=self.action_fault(action))

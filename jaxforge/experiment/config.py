@@ -17,7 +17,7 @@ from pathlib import Path
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
-from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SENSORS, SHIELDS
+from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_ZONES, SENSORS, SHIELDS
 from jaxforge.evaluate.suite import EvalConfig
 from jaxforge.experiment.sweep import grid as sweep_grid
 from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
@@ -126,6 +126,9 @@ class EnvSection:
                                   "hottest corner of the scenario's physics ranges and scales down a zone that "
                                   "would pass the limit minus --safety-margin (docs/training.md)",
                             choices=SAFETY_FILTERS)
+    safety_zones: str = _f("controlled", "zones the safety filter may reduce: 'controlled', or 'all' (the fixed "
+                                         "zones too: the line's interlock; production always filters all)",
+                           choices=SAFETY_ZONES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
     hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
@@ -139,7 +142,7 @@ class EnvSection:
     def validate(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("scenario", tuple(SCENARIOS)),
                               ("shield", SHIELDS), ("sensors", ("auto",) + SENSORS),
-                              ("safety_filter", SAFETY_FILTERS)):
+                              ("safety_filter", SAFETY_FILTERS), ("safety_zones", SAFETY_ZONES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         for name in ("w_even", "w_heat", "w_move", "w_exit"):
