@@ -44,7 +44,7 @@ def _program(kind: str, num_envs: int, steps: int):
                                             total_timesteps=num_envs * 16 * 10), eval=dict(episodes=0))
         trainer = Trainer(cfg)
         state = trainer.initial_state()
-        return trainer.chunk.lower(state).compile(), (state,), num_envs * cfg.ppo.num_steps
+        return trainer.chunk_jit.lower(state, trainer.hp).compile(), (state, trainer.hp), num_envs * cfg.ppo.num_steps
     env, params = build_env(Experiment())
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
     zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])

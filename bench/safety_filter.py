@@ -65,18 +65,21 @@ def bench_call(iterations: int, calls: int) -> dict:
             "scale": [float(s) for s in scale]}
 
 
-def bench_training(safety_filter: str, num_envs: int, updates: int, repeats: int) -> dict:
+def bench_training(safety_filter: str, num_envs: int, updates: int, repeats: int,
+                   safety_zones: str = "controlled") -> dict:
     exp = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=updates,
                                         total_timesteps=num_envs * 16 * updates * 10),
-                               env=dict(safety_filter=safety_filter), eval=dict(episodes=0))
+                               env=dict(safety_filter=safety_filter, safety_zones=safety_zones), eval=dict(episodes=0))
     trainer = Trainer(exp)
     state = trainer.initial_state()
     t0 = time.perf_counter()
-    compiled = trainer.chunk.lower(state).compile()
+    program = trainer.chunk_jit.lower(state, trainer.hp).compile()
+    compiled = lambda s: program(s, trainer.hp)  # noqa: E731
     compile_s = time.perf_counter() - t0
     med = _median_time(lambda s: compiled(s)[0].env_steps, state, repeats=repeats)
     steps = num_envs * exp.ppo.num_steps * updates
-    return {"safety_filter": safety_filter, "num_envs": num_envs, "updates_per_call": updates,
+    return {"safety_filter": safety_filter, "safety_zones": safety_zones if safety_filter == "on" else "-",
+            "num_envs": num_envs, "updates_per_call": updates,
             "compile_seconds": compile_s, "median_seconds": med, "env_steps_per_second": steps / med}
 
 
@@ -90,9 +93,11 @@ def main(argv=None) -> int:
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
     args = ap.parse_args(argv)
     out = {"machine": machine(), "call": [bench_call(k, args.calls) for k in args.iterations],
-           "training": [bench_training(f, args.envs, args.updates, args.repeats) for f in ("off", "on")]}
-    off, on = (r["median_seconds"] for r in out["training"])
+           "training": [bench_training(f, args.envs, args.updates, args.repeats, z)
+                        for f, z in (("off", "controlled"), ("on", "controlled"), ("on", "all"))]}
+    off, on, on_all = (r["median_seconds"] for r in out["training"])
     out["training_overhead"] = on / off - 1.0
+    out["training_overhead_all_zones"] = on_all / off - 1.0  # --safety-zones all: the fixed zones too
     print(json.dumps(out, indent=2))
     if args.results:
         path = Path(args.results)

@@ -129,7 +129,8 @@ def bench_e2e(num_envs: int, num_seeds: int, repeats: int, updates: int = 4, dev
     trainer = Trainer(cfg)
     state = trainer.initial_state()
     t0 = time.perf_counter()
-    compiled = trainer.chunk.lower(state).compile()
+    program = trainer.chunk_jit.lower(state, trainer.hp).compile()
+    compiled = lambda s: program(s, trainer.hp)  # noqa: E731
     compile_s = time.perf_counter() - t0
     med = _median_time(lambda s: compiled(s)[0].env_steps, state, repeats=repeats)
     steps = num_envs * cfg.ppo.num_steps * updates * num_seeds
@@ -303,11 +304,13 @@ def write_results(results: dict, path: Path) -> None:
                   "| --- | --- | --- | --- | --- |"]
         lines += [f"| {c['iterations']} | {2 + c['iterations']} | {c['zones_flagged']} | {c['call_ms_median']:.2f} | "
                   f"{c['call_ms_p95']:.2f} |" for c in f["call"]]
-        lines += ["", "| PPO training, filter | envs | env steps/s |", "| --- | --- | --- |"]
-        lines += [f"| {r['safety_filter']} | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |"
-                  for r in f["training"]]
-        lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the training time (medians of 3 calls "
-                  "of 2 updates; the machine shared with other jobs: a noisy figure).", ""]
+        lines += ["", "| PPO training, filter | zones filtered | envs | env steps/s |", "| --- | --- | --- | --- |"]
+        lines += [f"| {r['safety_filter']} | {r.get('safety_zones', 'controlled' if r['safety_filter'] == 'on' else '-')}"
+                  f" | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in f["training"]]
+        lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the training time"
+                  + (f" ({100 * f['training_overhead_all_zones']:.0f} % filtering every zone, `--safety-zones all`)"
+                     if "training_overhead_all_zones" in f else "")
+                  + f" (medians of 3 calls of 2 updates, one run{f.get('load_note', '')}).", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]

@@ -99,7 +99,9 @@ class Trainer:
         # init_with(keys, stacked params): a fresh state around given parameters
         self.init_with = lambda keys, params: init_fn(keys, params, hp)
         compiled = jax.jit(jax.vmap(chunk))
-        # chunk(state): one chunk of every run, the sweep's traced values (self.hp, run axis first) beside the state.
+        # chunk(state): one chunk of every run, the sweep's traced values (self.hp, run axis first) beside the state;
+        # chunk_jit(state, hp) the jitted function itself (to lower and compile ahead, bench/).
+        self.chunk_jit = compiled
         self.chunk = lambda state: compiled(state, self.hp)
         self.finetune_cfg = exp.finetune_resolved()
         ft_init, ft_chunk = make_finetune(self.finetune_cfg, self.env, self.env_params, self.network,

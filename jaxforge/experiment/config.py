@@ -126,8 +126,8 @@ class EnvSection:
                                   "hottest corner of the scenario's physics ranges and scales down a zone that "
                                   "would pass the limit minus --safety-margin (docs/training.md)",
                             choices=SAFETY_FILTERS)
-    safety_zones: str = _f("controlled", "zones the safety filter may reduce: 'controlled', or 'all' (the fixed "
-                                         "zones too: the line's interlock; production always filters all)",
+    safety_zones: str = _f("all", "zones the safety filter may reduce: 'all' (the fixed zones too: the line's "
+                                  "interlock; production always filters all) or 'controlled' (the policy's only)",
                            choices=SAFETY_ZONES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
