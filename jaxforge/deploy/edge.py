@@ -598,7 +598,7 @@ class EdgeController:
         if bars_dv.SourceTimestamp != temps_dv.SourceTimestamp or len(bars) != len(recent):
             return  # read between the two writes of a publish (through a server that copies them): next cycle
         table = np.asarray(temps_dv.Value.Value, np.float64).reshape(len(bars), -1)
-        known = [b for b in (self.pieces.keys() | (self.log.pieces_logged if self.log is not None else set()))]
+        known = self.pieces.keys() | (self.log.pieces_logged if self.log is not None else set())
         newest = max(known) if known else None
         valid = [b for b in bars if b >= 0]
         if newest is not None and valid and all(b >= 0 for b in bars) and min(valid) > newest + 1:
