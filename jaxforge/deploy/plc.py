@@ -265,6 +265,7 @@ class TwinPLC:
                 log.info("retentive memory %s: cycle %d, line time %.1f s, bar %d next (the bar in the heater at "
                          "the stop is lost)", retain, self.cycle, self.sim_time, self.bar)
             self.history.extend(self.memory.recent(history_bars))
+        self._recent = self.recent_values()  # published every period, changed only when a bar finishes
         self.rejected = 0  # writes refused for their value (type, range, status code)
         # Security (jaxforge.deploy.security): None is an insecure demo endpoint (logged as such).
         self.security = security if security is not None else ServerSecurity(insecure=True)
@@ -320,6 +321,7 @@ class TwinPLC:
             self.finished.append(self._last_exit)
             finished = (self.bar, self._last_exit)
             self.history.append(finished)
+            self._recent = self.recent_values()
             self.bar += 1
             self._state = self._new_bar()
         if self.memory is not None:  # before the period is published: what a client sees is retained
@@ -373,7 +375,7 @@ class TwinPLC:
             **soft,
             "ZonePower": np.asarray(zone_power, np.float64).tolist(),
             "PieceExitTemperature": self._last_exit.tolist(), "PiecesCut": int(np.sum(m["sheared"])),
-            **self.recent_values(),
+            **self._recent,
             "AlarmOverTemperature": over, "AlarmWatchdog": self.watchdog_tripped, "AlarmText": ", ".join(alarms),
             **{name: float(v) for name, v in zip(self.setpoint_names, self.setpoints)},
             "ControllerStatus": self.controller_status, "PyrometerFlags": list(self.pyrometer_flags),

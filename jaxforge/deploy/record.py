@@ -119,9 +119,10 @@ class Record(LockedDatabase):
             self.db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, str(value)))
 
     def _before_close(self):
-        self._flush()
+        self.commit()
 
-    def _flush(self):
+    def commit(self) -> None:
+        """The staged pieces in one transaction of their own."""
         if self._staged:
             with self.db:
                 self.db.execute("BEGIN")
@@ -173,10 +174,6 @@ class Record(LockedDatabase):
                          if math.isfinite(t)]
         self.pieces_logged.add(bar)
         return True
-
-    def commit(self) -> None:
-        """The staged pieces in one transaction of their own."""
-        self._flush()
 
     def counts(self) -> dict:
         return {t: self.db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("cycles", "pieces", "events")}
