@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from throughput import _median_time, machine, write_results  # noqa: E402
+from throughput import machine, write_results  # noqa: E402
 
 from jaxforge.env import EnvConfig, HeatingEnv, wrap  # noqa: E402
 from jaxforge.env.wrappers import controlled_zone_bounds, safe_zone_power, worst_case_line  # noqa: E402
@@ -65,8 +65,9 @@ def bench_call(iterations: int, calls: int) -> dict:
             "scale": [float(s) for s in scale]}
 
 
-def bench_training(safety_filter: str, num_envs: int, updates: int, repeats: int,
-                   safety_zones: str = "controlled") -> dict:
+def training_program(safety_filter: str, num_envs: int, updates: int, safety_zones: str = "controlled"):
+    """A compiled PPO training chunk (default settings) with the filter as given, its initial state, and the
+    row's fixed fields."""
     exp = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=updates,
                                         total_timesteps=num_envs * 16 * updates * 10),
                                env=dict(safety_filter=safety_filter, safety_zones=safety_zones), eval=dict(episodes=0))
@@ -74,13 +75,31 @@ def bench_training(safety_filter: str, num_envs: int, updates: int, repeats: int
     state = trainer.initial_state()
     t0 = time.perf_counter()
     program = trainer.chunk_jit.lower(state, trainer.hp).compile()
-    compiled = lambda s: program(s, trainer.hp)  # noqa: E731
     compile_s = time.perf_counter() - t0
-    med = _median_time(lambda s: compiled(s)[0].env_steps, state, repeats=repeats)
-    steps = num_envs * exp.ppo.num_steps * updates
-    return {"safety_filter": safety_filter, "safety_zones": safety_zones if safety_filter == "on" else "-",
-            "num_envs": num_envs, "updates_per_call": updates,
-            "compile_seconds": compile_s, "median_seconds": med, "env_steps_per_second": steps / med}
+    run = lambda: program(state, trainer.hp)  # noqa: E731
+    _, metrics = jax.block_until_ready(run())  # warm-up; the chunk's filter rate
+    row = {"safety_filter": safety_filter, "safety_zones": safety_zones if safety_filter == "on" else "-",
+           "num_envs": num_envs, "updates_per_call": updates, "compile_seconds": compile_s,
+           "filter_rate": float(np.mean(metrics["filter_rate"])),
+           "env_steps": num_envs * exp.ppo.num_steps * updates}
+    return run, row
+
+
+def bench_training(variants, num_envs: int, updates: int, repeats: int) -> list:
+    """Each variant's chunk timed in turn, ``repeats`` rounds (interleaved: a shared machine's load changes
+    between rows otherwise, and the overhead is a ratio of rows); the median of each."""
+    programs = [training_program(f, num_envs, updates, z) for f, z in variants]
+    times = [[] for _ in programs]
+    for _ in range(repeats):
+        for (run, _), t in zip(programs, times):
+            t0 = time.perf_counter()
+            jax.block_until_ready(run())
+            t.append(time.perf_counter() - t0)
+    rows = []
+    for (_, row), t in zip(programs, times):
+        med = float(np.median(t))
+        rows.append(dict(row, median_seconds=med, env_steps_per_second=row["env_steps"] / med))
+    return rows
 
 
 def main(argv=None) -> int:
@@ -89,12 +108,12 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--envs", type=int, default=2048)
     ap.add_argument("--updates", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
     args = ap.parse_args(argv)
     out = {"machine": machine(), "call": [bench_call(k, args.calls) for k in args.iterations],
-           "training": [bench_training(f, args.envs, args.updates, args.repeats, z)
-                        for f, z in (("off", "controlled"), ("on", "controlled"), ("on", "all"))]}
+           "training": bench_training((("off", "controlled"), ("on", "controlled"), ("on", "all")),
+                                      args.envs, args.updates, args.repeats)}
     off, on, on_all = (r["median_seconds"] for r in out["training"])
     out["training_overhead"] = on / off - 1.0
     out["training_overhead_all_zones"] = on_all / off - 1.0  # --safety-zones all: the fixed zones too

@@ -165,6 +165,24 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, safe, ctrl, lo, hi, limit)
     assert not np.asarray(flagged).any()
     np.testing.assert_array_equal(np.asarray(power), np.asarray(safe))
+    # Batched (the search runs for a whole batch or is skipped for it): every env gets what it gets alone, in
+    # a batch with flagged envs, in one with none, and through nested vmaps.  (Reverse mode through it: the
+    # warm-hold fine-tuning of tests/test_train.py.)
+    def filtered(t, p):
+        return safe_zone_power(env.line, lp_worst, ls, t, p, ctrl, lo, hi, limit)
+
+    one = jax.jit(filtered)
+
+    def alone(requests):
+        return [np.stack([np.asarray(one(temperature, r)[i]) for r in requests]) for i in range(3)]
+
+    mixed, cool = jnp.stack([request, safe, request, safe]), jnp.stack([safe] * 4)
+    for requests in (mixed, cool):
+        for got, want in zip(jax.jit(jax.vmap(filtered, (None, 0)))(temperature, requests), alone(requests)):
+            np.testing.assert_allclose(np.asarray(got), want, rtol=1e-6)
+    nested = jax.jit(jax.vmap(jax.vmap(filtered, (None, 0)), (None, 0)))(temperature, mixed.reshape(2, 2, -1))
+    for got, want in zip(nested, alone(mixed)):
+        np.testing.assert_allclose(np.asarray(got).reshape(want.shape), want, rtol=1e-6)
 
 
 def test_bad_filter_settings_are_rejected_with_the_field_named():

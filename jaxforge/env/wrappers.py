@@ -200,14 +200,46 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     on its request (1 where untouched) and the zones the filter reduced.  Costs ``2 + iterations`` predicted
     periods (one twin step each).
     """
+    ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
+               zone_lo=zone_lo, zone_hi=zone_hi, limit=jnp.asarray(limit, temperature.dtype))
+    static = dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
     idx = jnp.asarray(controlled)
     requested = zone_power[idx]
+    ones = jnp.ones_like(requested)
+    shape = temperature.shape
+    c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
+              reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
+              off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
+              scale=ones)
+    # Round 0 (the check) always; the search (rounds 1 and on) only where a zone was flagged: under vmap the
+    # whole batch skips it when no env in it is (:func:`_search_where_flagged`).
+    c = _filter_rounds(static, ops, c0, 0, 1)
+    c = _search_where_flagged(lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"]), ops, c)
+    flagged, scale = c["flagged"], c["scale"]
+    # Unflagged zones keep their request exactly (no rounding through the scale).
+    safe = jnp.where(flagged, requested * scale, requested)
+    return zone_power.at[idx].set(safe), scale, flagged
+
+
+def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_round: int) -> dict:
+    """Rounds ``first_round`` to ``stop_round - 1`` of :func:`safe_zone_power`'s predictions, on its loop state
+    ``c``: one loop over a single twin step, each round's power chosen from what the earlier rounds found
+    (round 0 the request, round 1 the flagged zones at 0 W, then the search's trials).  One step in the
+    program instead of one per round (the env's compile is a third shorter); ``ops`` holds every array the
+    rounds read (passed, not closed over: the search is batched by its own rule), ``static`` the rest."""
+    line, n_rounds, aim = static["line"], static["n_rounds"], static["aim"]
+    idx = jnp.asarray(static["controlled"])
+    zone_power, limit = ops["zone_power"], ops["limit"]
+    line_state = ops["line_state"]
+    requested = zone_power[idx]
+    ones = jnp.ones_like(requested)
 
     def predict(scale):
         """Each element's predicted peak (C), and where each controlled zone can reach during the period."""
-        peak, tail_end = predicted_peaks(line, lp_worst, line_state, temperature,
+        peak, tail_end = predicted_peaks(line, ops["lp"], line_state, ops["temperature"],
                                          zone_power.at[idx].set(requested * scale))
-        reach = zone_reach(line, lp_worst, line_state.tail, tail_end, line_state.sheared, zone_lo, zone_hi)
+        reach = zone_reach(line, ops["lp"], line_state.tail, tail_end, line_state.sheared, ops["zone_lo"],
+                           ops["zone_hi"])
         return peak, reach
 
     def excess(peak, reach):
@@ -217,13 +249,7 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     def per_zone(x):
         return x[:, None, None]
 
-    # The 2 + iterations predictions as one loop over a single twin step, each round's power chosen from what
-    # the earlier rounds found: round 0 the request, round 1 the flagged zones at 0 W, then the search's
-    # trials.  One step in the program instead of 2 + iterations (the env's compile is a third shorter); every
-    # round computes exactly what the straight-line version did.
-    ones = jnp.ones_like(requested)
     target = limit - aim
-    n_rounds = 2 + iterations
 
     def trial_scale(c):
         # Each element's crossing of ``target`` on the line through its peaks at its zone's lo and hi (the
@@ -262,16 +288,59 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
         return dict(peak_hi=peak_hi, peak_lo=peak_lo, reach=reach, flagged=flagged, off=off,
                     searchable=searchable, lo=lo, hi=hi, scale=scale)
 
-    shape = temperature.shape
-    c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
-              reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
-              off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
-              scale=ones)
-    c = jax.lax.fori_loop(0, n_rounds, round_, c0)
-    flagged, scale = c["flagged"], c["scale"]
-    # Unflagged zones keep their request exactly (no rounding through the scale).
-    safe = jnp.where(flagged, requested * scale, requested)
-    return zone_power.at[idx].set(safe), scale, flagged
+    return jax.lax.fori_loop(first_round, stop_round, round_, c)
+
+
+def _search_where_flagged(search, ops, c):
+    """``search(ops, c)`` (the filter's rounds after the check, on the loop state ``c``), computed only where
+    it can change the result: an env whose check flagged no zone leaves the search with every factor at 1,
+    exactly what it had before it.  Per env that is ``search(ops, c)`` itself.  Batched (the trainer's and the
+    evaluation's vmap over environments, seeds and configurations) the whole batch skips the search in one
+    ``lax.cond`` when no env in it is flagged: a vmapped ``cond`` on a per-env flag runs both branches for
+    every env, and the trained policy is rarely filtered (bench/NOTES.md: the search was two thirds of the
+    filter's training cost).  Nested vmaps are merged into one batch first, so the condition is on all of
+    them.  Reverse-mode autodiff (fine-tuning through the twin) differentiates the plain ``search``,
+    recomputed: ``custom_vmap`` has no reverse-mode rule."""
+
+    def skipped(ops, c):
+        return dict(c, scale=jnp.ones_like(c["scale"]))
+
+    def broadcast(n, batched, tree):
+        return jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree, tuple(batched))
+
+    def all_batched(tree):
+        return jax.tree.map(lambda _: True, tree)
+
+    @jax.custom_batching.custom_vmap
+    def on_batch(ops_b, c_b):
+        """The loop states of a batch of envs, stacked on a leading axis: one decision for all of them."""
+        return jax.lax.cond(jnp.any(c_b["flagged"]), jax.vmap(search), jax.vmap(skipped), ops_b, c_b)
+
+    @on_batch.def_vmap
+    def _merge_outer(n, batched, ops_b, c_b):
+        # An outer vmap (seeds, configurations) over a batch of envs: one batch of n x m envs.
+        ops_b, c_b = broadcast(n, batched, (ops_b, c_b))
+        m = jax.tree.leaves(c_b)[0].shape[1]
+        flat = jax.tree.map(lambda a: a.reshape((n * m,) + a.shape[2:]), (ops_b, c_b))
+        out = on_batch(*flat)
+        return jax.tree.map(lambda a: a.reshape((n, m) + a.shape[1:]), out), all_batched(out)
+
+    @jax.custom_batching.custom_vmap
+    def per_env(ops, c):
+        return search(ops, c)
+
+    @per_env.def_vmap
+    def _batched(n, batched, ops_b, c_b):
+        out = on_batch(*broadcast(n, batched, (ops_b, c_b)))
+        return out, all_batched(out)
+
+    @jax.custom_vjp
+    def differentiable(ops, c):
+        return per_env(ops, c)
+
+    differentiable.defvjp(lambda ops, c: (per_env(ops, c), (ops, c)),
+                          lambda res, g: jax.vjp(search, *res)[1](g))
+    return differentiable(ops, c)
 
 
 def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False):
