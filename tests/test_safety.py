@@ -199,3 +199,48 @@ def test_bad_filter_settings_are_rejected_with_the_field_named():
         Experiment().replace(env=dict(safety_margin=500.0)).validate()
     with pytest.raises(ValueError, match="safety_filter"):
         Experiment().replace(env=dict(safety_filter="sometimes")).validate()
+
+
+def test_the_bound_that_skips_the_check_never_skips_a_period_the_check_flags():
+    # The filter runs its twin check only where a bound without the twin says an element could pass the limit
+    # (wrappers.peak_bound): along whole episodes at full power and at the recipe, at the hottest corner, every
+    # live element's predicted peak is at or below its bound, every period the check flags (any zone, the
+    # fixed ones too) has the bound saying so, and the bound lets some periods go unchecked.
+    from jaxforge.env.wrappers import _filter_inputs, _filter_rounds, _may_pass_limit, peak_bound
+    env = make("off")
+    params = env.default_params("held-out")
+    cpz = env.config.line.coils_per_zone
+    lo, hi = params.line.coil_start[::cpz], params.line.coil_end[cpz - 1::cpz]
+    limit = env.spec.max_temperature - params.safety_margin
+    recipe = env.power_to_action(env.controlled_power(jnp.asarray(env.config.plant.recipe_power)), params)
+
+    def period(state, action):
+        lp_worst = worst_case_line(state.params, params.line, params.safety_uncertainty)
+        zone_power = env.zone_powers(state, params, env.action_to_power(action, params)[0])
+        ops, static = _filter_inputs(env.line, lp_worst, state.line, env.line.temperature(state.params, state.line),
+                                     zone_power, tuple(range(env.config.plant.n_zones)), lo, hi, limit)
+        c0 = dict(peak_hi=jnp.zeros_like(ops["temperature"]), peak_lo=jnp.zeros_like(ops["temperature"]),
+                  reach=jnp.zeros((len(static["controlled"]),) + ops["temperature"].shape, bool),
+                  flagged=jnp.zeros(len(static["controlled"]), bool), off=jnp.ones(len(static["controlled"])),
+                  searchable=jnp.zeros(len(static["controlled"]), bool), lo=jnp.zeros(len(static["controlled"])),
+                  hi=jnp.ones(len(static["controlled"])), scale=jnp.ones(len(static["controlled"])))
+        checked = _filter_rounds(static, ops, c0, 0, 1)
+        above = jnp.where(state.line.sheared, -jnp.inf, checked["peak_hi"] - peak_bound(env.line, ops)[0])
+        return _may_pass_limit(env.line, ops), jnp.any(checked["flagged"]), jnp.max(above)
+
+    @jax.jit
+    def run(keys, action):
+        _, state = jax.vmap(env.reset, (0, None))(keys, params)
+
+        def body(s, k):
+            out = jax.vmap(period, (0, None))(s, action)
+            _, s, *_ = jax.vmap(env.step_env, (0, 0, None, None))(jax.random.split(k, keys.shape[0]), s, action,
+                                                                  params)
+            return s, out
+        return jax.lax.scan(body, state, jax.random.split(keys[0], int(params.max_steps)))[1]
+
+    keys = jax.random.split(jax.random.PRNGKey(4), 16)
+    for action in (jnp.ones(env.num_actions), recipe):
+        needed, flagged, above = (np.asarray(x) for x in run(keys, jnp.asarray(action, jnp.float32)))
+        assert above.max() <= 1e-3 and flagged.any() and not (flagged & ~needed).any()
+        assert (~needed).mean() > 0.2, (~needed).mean()

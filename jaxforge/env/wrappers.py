@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EnvState
 from jaxforge.physics import enthalpy
+from jaxforge.physics import temperature as temperature_of
 from jaxforge.twin import NORMAL, WARM_HOLD
 
 
@@ -200,9 +201,8 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     on its request (1 where untouched) and the zones the filter reduced.  Costs ``2 + iterations`` predicted
     periods (one twin step each).
     """
-    ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
-               zone_lo=zone_lo, zone_hi=zone_hi, limit=jnp.asarray(limit, temperature.dtype))
-    static = dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
+    ops, static = _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo, zone_hi,
+                                 limit, iterations, aim)
     idx = jnp.asarray(controlled)
     requested = zone_power[idx]
     ones = jnp.ones_like(requested)
@@ -211,14 +211,25 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
               reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
               off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
               scale=ones)
-    # Round 0 (the check) always; the search (rounds 1 and on) only where a zone was flagged: under vmap the
-    # whole batch skips it when no env in it is (:func:`_search_where_flagged`).
-    c = _filter_rounds(static, ops, c0, 0, 1)
-    c = _search_where_flagged(lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"]), ops, c)
+    # Round 0 (the check) only where a bound without the twin says an element could pass the limit, the search
+    # (rounds 1 and on) only where a zone was flagged; where skipped each gives what it would have given (no
+    # flag, factors 1).  Batched, each runs on the envs that need it alone (:func:`_only_where_needed`).
+    check = lambda ops, c: _filter_rounds(static, ops, c, 0, 1)  # noqa: E731
+    search = lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"])  # noqa: E731
+    c = _only_where_needed(check, _may_pass_limit(line, ops), ops, c0)
+    c = _only_where_needed(search, jnp.any(c["flagged"]), ops, c)
     flagged, scale = c["flagged"], c["scale"]
     # Unflagged zones keep their request exactly (no rounding through the scale).
     safe = jnp.where(flagged, requested * scale, requested)
     return zone_power.at[idx].set(safe), scale, flagged
+
+
+def _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo, zone_hi, limit,
+                   iterations: int = 1, aim: float = 0.1):
+    """:func:`safe_zone_power`'s arguments as the arrays its rounds read (``ops``) and the rest (``static``)."""
+    ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
+               zone_lo=zone_lo, zone_hi=zone_hi, limit=jnp.asarray(limit, temperature.dtype))
+    return ops, dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
 
 
 def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_round: int) -> dict:
@@ -291,19 +302,50 @@ def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_roun
     return jax.lax.fori_loop(first_round, stop_round, round_, c)
 
 
-def _search_where_flagged(search, ops, c):
-    """``search(ops, c)`` (the filter's rounds after the check, on the loop state ``c``), computed only where
-    it can change the result: an env whose check flagged no zone leaves the search with every factor at 1,
-    exactly what it had before it.  Per env that is ``search(ops, c)`` itself.  Batched (the trainer's and the
-    evaluation's vmap over environments, seeds and configurations) the whole batch skips the search in one
-    ``lax.cond`` when no env in it is flagged: a vmapped ``cond`` on a per-env flag runs both branches for
-    every env, and the trained policy is rarely filtered (bench/NOTES.md: the search was two thirds of the
-    filter's training cost).  Nested vmaps are merged into one batch first, so the condition is on all of
-    them.  Reverse-mode autodiff (fine-tuning through the twin) differentiates the plain ``search``,
-    recomputed: ``custom_vmap`` has no reverse-mode rule."""
+def peak_bound(line, ops: dict):
+    """Each element's highest temperature over the period (C) bounded without the twin: the temperature its
+    enthalpy reaches with every watt its coils can put in and no loss, at the largest coil power per metre
+    and efficiency among the zones that can reach it (a segment lies under at most its length of coil).  The
+    twin's losses only cool an element above the air; one below it is started at the air's temperature (the
+    air warms it by less than 0.01 K in a period).  Also returns where each checked zone can reach, over the
+    movement of one period either way.  Not for rings or axial conduction (heat paths the bound leaves out)."""
+    lp, ls = ops["lp"], ops["line_state"]
+    n_zones, cpz = line.config.n_zones, line.config.coils_per_zone
+    start, end = lp.coil_start.reshape(n_zones, cpz), lp.coil_end.reshape(n_zones, cpz)
+    efficiency = jnp.maximum(lp.efficiency_below_curie, lp.efficiency_above_curie)
+    per_metre = ops["zone_power"] / jnp.sum(end - start, axis=-1) * efficiency  # (n_zones,) W/m absorbed
+    pad = jnp.maximum(lp.line_speed, lp.hold_speed) * lp.control_period
+    heated = zone_reach(line, lp, ls.tail - pad, ls.tail + pad, ls.sheared, start[:, 0], end[:, -1])
+    gain = jnp.max(jnp.where(heated, per_metre[:, None, None], 0.0), axis=0) * lp.control_period
+    start_t = jnp.maximum(ops["temperature"], lp.ambient_temperature)
+    bound = temperature_of(enthalpy(start_t, lp.cp_scale) + gain / lp.mass_per_metre, lp.cp_scale)
+    checked = zone_reach(line, lp, ls.tail - pad, ls.tail + pad, ls.sheared, ops["zone_lo"], ops["zone_hi"])
+    return bound, checked
 
-    def skipped(ops, c):
-        return dict(c, scale=jnp.ones_like(c["scale"]))
+
+def _may_pass_limit(line, ops: dict, slack: float = 0.05):
+    """False where :func:`safe_zone_power`'s check cannot flag a zone: no element under a checked zone has a
+    :func:`peak_bound` above ``limit - slack``.  Always True with rings or axial conduction."""
+    if line.config.n_radial > 1 or line.config.axial_conduction:
+        return jnp.asarray(True)
+    bound, checked = peak_bound(line, ops)
+    return jnp.any(checked & (bound[None] > ops["limit"] - slack))
+
+
+def _only_where_needed(f, needed, ops: dict, c: dict, share: int = 4):
+    """``f(ops, c)`` where ``needed``, ``c`` elsewhere: the caller's ``f`` gives ``c`` back (in what is read
+    after it) wherever it is not needed, so per env this is ``f`` itself, skipped.  One env (the edge
+    controller): a ``lax.cond``.  Batched (the trainer's and the evaluation's vmap over environments, seeds
+    and configurations): a vmapped ``cond`` would run ``f`` for every env, so a rule for the whole batch runs
+    ``f`` only on the envs that need it, gathered in batches of ``1/share`` of its size, none when no env
+    does (bench/NOTES.md: in training the filter is rarely needed).  Nested vmaps are merged into one batch first.  Reverse mode (fine-tuning through the twin)
+    differentiates the plain per-env form: ``custom_vmap`` has no reverse-mode rule."""
+
+    def keep(ops, c):
+        return c
+
+    def plain(needed, ops, c):
+        return jax.tree.map(lambda a, b: jnp.where(needed, a, b), f(ops, c), c)
 
     def broadcast(n, batched, tree):
         return jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (n,) + jnp.shape(a)), tree, tuple(batched))
@@ -312,35 +354,49 @@ def _search_where_flagged(search, ops, c):
         return jax.tree.map(lambda _: True, tree)
 
     @jax.custom_batching.custom_vmap
-    def on_batch(ops_b, c_b):
-        """The loop states of a batch of envs, stacked on a leading axis: one decision for all of them."""
-        return jax.lax.cond(jnp.any(c_b["flagged"]), jax.vmap(search), jax.vmap(skipped), ops_b, c_b)
+    def on_batch(needed_b, ops_b, c_b):
+        """A batch of envs stacked on a leading axis: ``f`` on the rows that need it, ``k`` rows at a time
+        (none: no pass; one program holds one ``f``)."""
+        n = needed_b.shape[0]
+        k = max(1, n // share)
+        padded = -(-n // k) * k
+        rows = jnp.nonzero(needed_b, size=padded, fill_value=n)[0]  # the needed rows first, then n (none)
+
+        def chunk(i, c_b):
+            r = jax.lax.dynamic_slice(rows, (i * k,), (k,))
+            done = jax.vmap(f)(*jax.tree.map(lambda a: a[jnp.minimum(r, n - 1)], (ops_b, c_b)))
+            return jax.tree.map(lambda a, b: a.at[r].set(b, mode="drop"), c_b, done)  # row n: dropped
+
+        return jax.lax.fori_loop(0, -(-jnp.sum(needed_b) // k), chunk, c_b)
 
     @on_batch.def_vmap
-    def _merge_outer(n, batched, ops_b, c_b):
+    def _merge_outer(n, batched, needed_b, ops_b, c_b):
         # An outer vmap (seeds, configurations) over a batch of envs: one batch of n x m envs.
-        ops_b, c_b = broadcast(n, batched, (ops_b, c_b))
-        m = jax.tree.leaves(c_b)[0].shape[1]
-        flat = jax.tree.map(lambda a: a.reshape((n * m,) + a.shape[2:]), (ops_b, c_b))
-        out = on_batch(*flat)
+        tree = broadcast(n, batched, (needed_b, ops_b, c_b))
+        m = tree[0].shape[1]
+        out = on_batch(*jax.tree.map(lambda a: a.reshape((n * m,) + a.shape[2:]), tree))
         return jax.tree.map(lambda a: a.reshape((n, m) + a.shape[1:]), out), all_batched(out)
 
     @jax.custom_batching.custom_vmap
-    def per_env(ops, c):
-        return search(ops, c)
+    def per_env(needed, ops, c):
+        return jax.lax.cond(needed, f, keep, ops, c)
 
     @per_env.def_vmap
-    def _batched(n, batched, ops_b, c_b):
-        out = on_batch(*broadcast(n, batched, (ops_b, c_b)))
+    def _batched(n, batched, needed_b, ops_b, c_b):
+        out = on_batch(*broadcast(n, batched, (needed_b, ops_b, c_b)))
         return out, all_batched(out)
 
     @jax.custom_vjp
-    def differentiable(ops, c):
-        return per_env(ops, c)
+    def differentiable(needed, ops, c):
+        return per_env(needed, ops, c)
 
-    differentiable.defvjp(lambda ops, c: (per_env(ops, c), (ops, c)),
-                          lambda res, g: jax.vjp(search, *res)[1](g))
-    return differentiable(ops, c)
+    def backward(res, g):
+        needed, ops, c = res
+        d_ops, d_c = jax.vjp(lambda ops, c: plain(needed, ops, c), ops, c)[1](g)
+        return np.zeros(np.shape(needed), jax.dtypes.float0), d_ops, d_c
+
+    differentiable.defvjp(lambda needed, ops, c: (per_env(needed, ops, c), (needed, ops, c)), backward)
+    return differentiable(jnp.asarray(needed, bool), ops, c)
 
 
 def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False):
