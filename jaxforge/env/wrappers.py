@@ -211,13 +211,11 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
               reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
               off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
               scale=ones)
-    # Round 0 (the check) only where a bound without the twin says an element could pass the limit, the search
-    # (rounds 1 and on) only where a zone was flagged; where skipped each gives what it would have given (no
-    # flag, factors 1).  Batched, each runs on the envs that need it alone (:func:`_only_where_needed`).
-    check = lambda ops, c: _filter_rounds(static, ops, c, 0, 1)  # noqa: E731
-    search = lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"])  # noqa: E731
-    c = _only_where_needed(check, _may_pass_limit(line, ops), ops, c0)
-    c = _only_where_needed(search, jnp.any(c["flagged"]), ops, c)
+    # The predictions only where a bound without the twin says an element could pass the limit; where skipped
+    # they would have flagged nothing (factors 1).  Batched, they run on the envs that need them alone
+    # (:func:`_only_where_needed`), and the program holds one predicted step.
+    rounds = lambda ops, c: _filter_rounds(static, ops, c, 0, static["n_rounds"])  # noqa: E731
+    c = _only_where_needed(rounds, _may_pass_limit(line, ops), ops, c0)
     flagged, scale = c["flagged"], c["scale"]
     # Unflagged zones keep their request exactly (no rounding through the scale).
     safe = jnp.where(flagged, requested * scale, requested)
@@ -332,14 +330,15 @@ def _may_pass_limit(line, ops: dict, slack: float = 0.05):
     return jnp.any(checked & (bound[None] > ops["limit"] - slack))
 
 
-def _only_where_needed(f, needed, ops: dict, c: dict, share: int = 4):
+def _only_where_needed(f, needed, ops: dict, c: dict):
     """``f(ops, c)`` where ``needed``, ``c`` elsewhere: the caller's ``f`` gives ``c`` back (in what is read
     after it) wherever it is not needed, so per env this is ``f`` itself, skipped.  One env (the edge
     controller): a ``lax.cond``.  Batched (the trainer's and the evaluation's vmap over environments, seeds
-    and configurations): a vmapped ``cond`` would run ``f`` for every env, so a rule for the whole batch runs
-    ``f`` only on the envs that need it, gathered in batches of ``1/share`` of its size, none when no env
-    does (bench/NOTES.md: in training the filter is rarely needed).  Nested vmaps are merged into one batch first.  Reverse mode (fine-tuning through the twin)
-    differentiates the plain per-env form: ``custom_vmap`` has no reverse-mode rule."""
+    and configurations) a vmapped ``cond`` would run ``f`` for every env at every step, so a rule for the
+    whole batch skips it in one ``cond`` when no env of the batch needs it (bench/NOTES.md: gathering the envs
+    that do into a smaller batch ran no faster and doubled the compile).  Nested vmaps are merged into one
+    batch first.  Reverse mode (fine-tuning through the twin) differentiates the plain per-env form:
+    ``custom_vmap`` has no reverse-mode rule."""
 
     def keep(ops, c):
         return c
@@ -355,19 +354,9 @@ def _only_where_needed(f, needed, ops: dict, c: dict, share: int = 4):
 
     @jax.custom_batching.custom_vmap
     def on_batch(needed_b, ops_b, c_b):
-        """A batch of envs stacked on a leading axis: ``f`` on the rows that need it, ``k`` rows at a time
-        (none: no pass; one program holds one ``f``)."""
-        n = needed_b.shape[0]
-        k = max(1, n // share)
-        padded = -(-n // k) * k
-        rows = jnp.nonzero(needed_b, size=padded, fill_value=n)[0]  # the needed rows first, then n (none)
-
-        def chunk(i, c_b):
-            r = jax.lax.dynamic_slice(rows, (i * k,), (k,))
-            done = jax.vmap(f)(*jax.tree.map(lambda a: a[jnp.minimum(r, n - 1)], (ops_b, c_b)))
-            return jax.tree.map(lambda a, b: a.at[r].set(b, mode="drop"), c_b, done)  # row n: dropped
-
-        return jax.lax.fori_loop(0, -(-jnp.sum(needed_b) // k), chunk, c_b)
+        """A batch of envs stacked on a leading axis: one decision for all of them."""
+        return jax.lax.cond(jnp.any(needed_b), lambda o, c: jax.vmap(plain)(needed_b, o, c), lambda o, c: c,
+                            ops_b, c_b)
 
     @on_batch.def_vmap
     def _merge_outer(n, batched, needed_b, ops_b, c_b):
