@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--results", default=str(Path(__file__).with_name("RESULTS.md")))
     args = ap.parse_args(argv)
-    out = {"machine": machine(), "call": [bench_call(k, args.calls) for k in args.iterations],
+    out = {"machine": machine(), "repeats": args.repeats, "call": [bench_call(k, args.calls) for k in args.iterations],
            "training": bench_training((("off", "controlled"), ("on", "controlled"), ("on", "all")),
                                       args.envs, args.updates, args.repeats)}
     off, on, on_all = (r["median_seconds"] for r in out["training"])

@@ -310,7 +310,8 @@ def write_results(results: dict, path: Path) -> None:
         lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the training time"
                   + (f" ({100 * f['training_overhead_all_zones']:.0f} % filtering every zone, `--safety-zones all`)"
                      if "training_overhead_all_zones" in f else "")
-                  + f" (medians of 3 calls of 2 updates, one run{f.get('load_note', '')}).", ""]
+                  + f" (medians of {f.get('repeats', 3)} calls of {f['training'][0]['updates_per_call']} updates, "
+                  f"{'the rows timed in turn, ' if 'repeats' in f else ''}one run{f.get('load_note', '')}).", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
