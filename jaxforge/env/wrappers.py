@@ -199,7 +199,8 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
 
     Returns ``(zone_power_safe, scale, flagged)``: the powers to apply (W), each controlled zone's factor
     on its request (1 where untouched) and the zones the filter reduced.  Costs ``2 + iterations`` predicted
-    periods (one twin step each).
+    periods (one twin step each) where :func:`peak_bound` says an element under a zone it checks could pass
+    ``limit``, nothing more than that bound elsewhere (under vmap: for a batch in which no env needs them).
     """
     ops, static = _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo, zone_hi,
                                  limit, iterations, aim)
