@@ -165,8 +165,8 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, safe, ctrl, lo, hi, limit)
     assert not np.asarray(flagged).any()
     np.testing.assert_array_equal(np.asarray(power), np.asarray(safe))
-    # Batched (the search runs for a whole batch or is skipped for it): every env gets what it gets alone, in
-    # a batch with flagged envs, in one with none, and through nested vmaps.  (Reverse mode through it: the
+    # Batched (the predictions run for a whole batch or are skipped for it): every env gets what it gets alone,
+    # in a batch with flagged envs, in one with none, and through nested vmaps.  (Reverse mode through it: the
     # warm-hold fine-tuning of tests/test_train.py.)
     def filtered(t, p):
         return safe_zone_power(env.line, lp_worst, ls, t, p, ctrl, lo, hi, limit)
@@ -217,13 +217,9 @@ def test_the_bound_that_skips_the_check_never_skips_a_period_the_check_flags():
     def period(state, action):
         lp_worst = worst_case_line(state.params, params.line, params.safety_uncertainty)
         zone_power = env.zone_powers(state, params, env.action_to_power(action, params)[0])
-        ops, static = _filter_inputs(env.line, lp_worst, state.line, env.line.temperature(state.params, state.line),
-                                     zone_power, tuple(range(env.config.plant.n_zones)), lo, hi, limit)
-        c0 = dict(peak_hi=jnp.zeros_like(ops["temperature"]), peak_lo=jnp.zeros_like(ops["temperature"]),
-                  reach=jnp.zeros((len(static["controlled"]),) + ops["temperature"].shape, bool),
-                  flagged=jnp.zeros(len(static["controlled"]), bool), off=jnp.ones(len(static["controlled"])),
-                  searchable=jnp.zeros(len(static["controlled"]), bool), lo=jnp.zeros(len(static["controlled"])),
-                  hi=jnp.ones(len(static["controlled"])), scale=jnp.ones(len(static["controlled"])))
+        ops, static, c0 = _filter_inputs(env.line, lp_worst, state.line,
+                                         env.line.temperature(state.params, state.line), zone_power,
+                                         tuple(range(env.config.plant.n_zones)), lo, hi, limit)
         checked = _filter_rounds(static, ops, c0, 0, 1)
         above = jnp.where(state.line.sheared, -jnp.inf, checked["peak_hi"] - peak_bound(env.line, ops)[0])
         return _may_pass_limit(env.line, ops), jnp.any(checked["flagged"]), jnp.max(above)

@@ -202,19 +202,13 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     periods (one twin step each) where :func:`peak_bound` says an element under a zone it checks could pass
     ``limit``, nothing more than that bound elsewhere (under vmap: for a batch in which no env needs them).
     """
-    ops, static = _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo, zone_hi,
-                                 limit, iterations, aim)
+    ops, static, c0 = _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo,
+                                     zone_hi, limit, iterations, aim)
     idx = jnp.asarray(controlled)
     requested = zone_power[idx]
-    ones = jnp.ones_like(requested)
-    shape = temperature.shape
-    c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
-              reach=jnp.zeros((idx.shape[0],) + shape, bool), flagged=jnp.zeros(requested.shape, bool),
-              off=ones, searchable=jnp.zeros(requested.shape, bool), lo=jnp.zeros_like(requested), hi=ones,
-              scale=ones)
     # The predictions only where a bound without the twin says an element could pass the limit; where skipped
-    # they would have flagged nothing (factors 1).  Batched, they run on the envs that need them alone
-    # (:func:`_only_where_needed`), and the program holds one predicted step.
+    # they would have flagged nothing (factors 1).  Batched, a batch in which no env needs them skips them
+    # (:func:`_only_where_needed`); the program holds one predicted step.
     rounds = lambda ops, c: _filter_rounds(static, ops, c, 0, static["n_rounds"])  # noqa: E731
     c = _only_where_needed(rounds, _may_pass_limit(line, ops), ops, c0)
     flagged, scale = c["flagged"], c["scale"]
@@ -225,10 +219,17 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
 
 def _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controlled, zone_lo, zone_hi, limit,
                    iterations: int = 1, aim: float = 0.1):
-    """:func:`safe_zone_power`'s arguments as the arrays its rounds read (``ops``) and the rest (``static``)."""
+    """:func:`safe_zone_power`'s arguments as the arrays its rounds read (``ops``) and the rest (``static``),
+    and the rounds' loop state before round 0 (nothing flagged, every factor 1)."""
     ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
                zone_lo=zone_lo, zone_hi=zone_hi, limit=jnp.asarray(limit, temperature.dtype))
-    return ops, dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
+    static = dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
+    n, shape = len(static["controlled"]), temperature.shape
+    ones, no = jnp.ones(n, zone_power.dtype), jnp.zeros(n, bool)
+    c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
+              reach=jnp.zeros((n,) + shape, bool), flagged=no, off=ones, searchable=no,
+              lo=jnp.zeros(n, zone_power.dtype), hi=ones, scale=ones)
+    return ops, static, c0
 
 
 def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_round: int) -> dict:
@@ -236,7 +237,8 @@ def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_roun
     ``c``: one loop over a single twin step, each round's power chosen from what the earlier rounds found
     (round 0 the request, round 1 the flagged zones at 0 W, then the search's trials).  One step in the
     program instead of one per round (the env's compile is a third shorter); ``ops`` holds every array the
-    rounds read (passed, not closed over: the search is batched by its own rule), ``static`` the rest."""
+    rounds read (passed, not closed over: :func:`_only_where_needed` batches them by its own rule), ``static``
+    the rest."""
     line, n_rounds, aim = static["line"], static["n_rounds"], static["aim"]
     idx = jnp.asarray(static["controlled"])
     zone_power, limit = ops["zone_power"], ops["limit"]
