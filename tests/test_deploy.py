@@ -268,6 +268,45 @@ def test_the_plant_publishes_no_soft_sensor_by_default(tiny_run, free_endpoint):
     assert "SegmentTemperature" in TwinPLC(env, params, endpoint=free_endpoint(), soft_sensor=True).values()
 
 
+def test_a_read_during_a_publish_gets_one_periods_measurements(tiny_run, free_endpoint):
+    """A client that reads the measurements without pause while the PLC publishes period after period,
+    through bar changes: every answer is one period's values (those the PLC published with that ``Cycle``),
+    never the new bar's number with the old bar's head position."""
+    _, cfg = tiny_run
+    endpoint = free_endpoint()
+    plc = make_plc(cfg, endpoint, speedup=5000.0)  # 1 ms a period: the PLC publishes back to back
+    published = {}
+    values = plc.values
+
+    def recorded():
+        v = values()
+        published[v["Cycle"]] = v
+        return v
+
+    plc.values = recorded
+    names = ("Cycle", "SimTime", "BarNumber", "BarTime", "Mode", "HeadPosition", "TailPosition", "PiecesCut")
+
+    async def main():
+        await plc.start_server()
+        try:
+            async with Client(endpoint, timeout=5) as client:
+                nodes = await line_nodes(client, *names)
+                line = asyncio.create_task(plc.run(bars=2))
+                reads = []
+                while not line.done():
+                    reads.append(dict(zip(names, await client.read_values(nodes))))
+                await line
+                return reads
+        finally:
+            await plc.stop_server()
+
+    reads = asyncio.run(asyncio.wait_for(main(), 120))
+    bars = {r["BarNumber"] for r in reads}
+    assert len(reads) > 20 and {0, 1} <= bars, (len(reads), bars)
+    for r in reads:
+        assert {n: published[r["Cycle"]][n] for n in names} == r, (r, published[r["Cycle"]])
+
+
 def test_controller_on_a_pyrometer_only_line_keeps_every_piece_in_the_required_window(tiny_run, tmp_path,
                                                                                      free_endpoint):
     """The full-observation policy runs on the estimator: the plant differs from the twin (efficiency,

@@ -4,6 +4,7 @@ controller that was away (restarted, or through a PLC restart) records every bar
 the PLC's own exit temperatures.  Needs the deploy extra (asyncua)."""
 
 import asyncio
+import re
 import sqlite3
 
 import numpy as np
@@ -120,10 +121,17 @@ def test_every_bar_that_finished_is_recorded_once_through_controller_and_plc_res
     assert len(set(cycles)) == len(cycles) and cycles == sorted(cycles)
     assert any(int(bar) == lost for (bar,) in con.execute('SELECT DISTINCT "bar" FROM cycles'))
     assert {w for _, _, w in m["writes"]} == {"A", "B"}  # the journal has both controllers' writes
-    written = {c for _, c, status in rows if status == "ok"}
-    misses = [w for w, _, _ in m["writes"] if not {w, w - 1, w - 2} & written]
-    stale = con.execute("SELECT COUNT(*) FROM events WHERE event LIKE 'stale data%'").fetchone()[0]
-    assert len(misses) <= stale, misses  # a write without a row is a stale-data write, which is an event
+    # Every write the PLC took joins its row (the controller id and heartbeat sent with it), or, written on
+    # stale data, the event that says so; however late the write reached the PLC under load.
+    sent = {(w, int(h)) for w, h in con.execute("SELECT controller_id, heartbeat FROM cycles WHERE heartbeat != ''")}
+    for (event,) in con.execute("SELECT event FROM events WHERE event LIKE 'stale data%'"):
+        found = re.search(r"controller '(\w+)', heartbeat (\d+)\)", event)
+        sent.add((found.group(1), int(found.group(2))))
+    assert sent and all(w in ("A", "B") for w, _ in sent)
+    taken = {(w, h) for _, h, w in m["writes"]}
+    assert taken <= sent, sorted(taken - sent)
+    ok = {(w, int(h)) for w, h in con.execute("SELECT controller_id, heartbeat FROM cycles WHERE status = 'ok'")}
+    assert len(ok - taken) <= 2, sorted(ok - taken)  # sent, answered, and then lost with the PLC's last period
     con.close()
     export(record, tmp_path / "line.csv")
     log = read_log(tmp_path / "line.csv", model.plant)

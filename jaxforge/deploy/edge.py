@@ -78,13 +78,16 @@ def log_fields(plant, shadow: bool = False) -> tuple:
     (:func:`jaxforge.twin.linelog.cycle_fields`): what it wrote to each controlled zone (1-based numbers;
     empty: nothing written), in shadow mode the line's own setpoints beside it, the estimate's largest
     spread, the rejected pyrometers, the shielded zones, the zones the safety filter reduced, latency (read to
-    write, the filter included), status, and the drift detector's
+    write, the filter included), status, the lease's controller id and heartbeat sent with the write (the
+    PLC's journal of writes names the same pair: a row and the write the line took join exactly; empty when
+    nothing was sent, in shadow mode, or on a line without the lease), and the drift detector's
     statistic per zone (signed: negative, the zone heats less than the twin; +-1 is the alarm level) with
     the alarmed zones ("2:less")."""
     zones = [z + 1 for z in plant.controlled_zones]
     return (("wall_time", "cycle", "model") + tuple(f"setpoint_{k}_w" for k in zones)
             + (tuple(f"line_setpoint_{k}_w" for k in zones) if shadow else ())
-            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "filtered", "latency_ms", "status")
+            + ("estimate_std_max_k", "pyrometers_rejected", "shielded", "filtered", "latency_ms", "status",
+               "controller_id", "heartbeat")
             + tuple(f"drift_{k + 1}" for k in range(plant.n_zones)) + ("drift_alarm",))
 
 
@@ -452,7 +455,7 @@ class EdgeController:
         # The lease: the PLC takes setpoints from one controller, the one whose id holds ControllerId and
         # whose heartbeat (ControllerHeartbeat, +1 per write) feeds its watchdog.
         self.controller_id = controller_id or f"{socket.gethostname()}:{os.getpid()}"
-        self._heartbeat = 0
+        self._heartbeat, self._sent_heartbeat = 0, None
         self._status_names = []
         self.lease_refusals = 0
         self.shadow, self.soft_sensor = bool(shadow), bool(soft_sensor)
@@ -518,15 +521,17 @@ class EdgeController:
             self.log.event(cycle, text)
 
     def _row(self, m, model, powers, shielded, latency_ms, status, std_max=None, rejected="", line_powers=None,
-             filtered=None):
-        """The cycle's row of the line log; ``powers`` None: nothing was written (or would be, in shadow mode)."""
+             filtered=None, heartbeat=None):
+        """The cycle's row of the line log; ``powers`` None: nothing was written (or would be, in shadow mode);
+        ``heartbeat`` the lease heartbeat sent with this cycle's write (None: nothing sent)."""
         if not self.log:
             return
         extra = {"wall_time": f"{time.time():.3f}", "cycle": m.get("Cycle", ""), "model": model,
                  "estimate_std_max_k": "" if std_max is None else f"{std_max:.2f}", "pyrometers_rejected": rejected,
                  "shielded": "" if shielded is None else int(np.sum(shielded)),
                  "filtered": "" if filtered is None else int(np.sum(filtered)), "latency_ms": f"{latency_ms:.2f}",
-                 "status": status}
+                 "status": status, "controller_id": "" if heartbeat is None else self.controller_id,
+                 "heartbeat": "" if heartbeat is None else heartbeat}
         for name, p in zip(self.setpoint_names, powers if powers is not None else [None] * len(self.setpoint_names)):
             extra[f"setpoint_{name[len('ZonePowerSetpoint'):]}_w"] = "" if p is None else f"{p:.1f}"
         if self.shadow and line_powers is not None:
@@ -669,6 +674,7 @@ class EdgeController:
         item was taken, else what was refused (the PLC applies none of a refused lease's setpoints).  A status
         node that refuses its item costs a logged warning, never the setpoints."""
         self._heartbeat += 1
+        self._sent_heartbeat = self._heartbeat if lease_nodes else None  # what the row and the event name
         status = status or {}
         values = ([self.controller_id, self._heartbeat] if lease_nodes else []) + [float(p) for p in powers]
         results = await client.write_values(lease_nodes + write_nodes + list(status), values + list(status.values()),
@@ -735,9 +741,11 @@ class EdgeController:
                         await client.read_values(read_nodes[:1])  # raises if the connection is gone
                         continue
                     refused = await self._write_setpoints(client, lease_nodes, write_nodes, self.recipe_w)
+                    sent = ("" if self._sent_heartbeat is None
+                            else f" (controller {self.controller_id!r}, heartbeat {self._sent_heartbeat})")
                     self._event(f"stale data: no new cycle for {self.stale_periods:g} control periods; "
                                 + (f"recipe powers {refused}" if refused else "wrote the recipe powers "
-                                   f"{' '.join(f'{p:.1f}' for p in self.recipe_w)} W"), self._last_cycle)
+                                   f"{' '.join(f'{p:.1f}' for p in self.recipe_w)} W") + sent, self._last_cycle)
                     continue
                 while not queue.empty() and cycle is not None:  # only the newest cycle matters
                     cycle = queue.get_nowait()
@@ -776,13 +784,16 @@ class EdgeController:
                     line_powers = None
                     names = self._status_values(status_nodes, rejected, flags)
                     self._status_names = list(names)
+                    self._sent_heartbeat = None
                     try:
                         refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers,
                                                               {status_nodes[n]: v for n, v in names.items()})
                     except Exception as err:  # the measurements are the line's all the same: logged, then the fault
+                        # "nothing written" as far as the controller knows; the heartbeat it sent is in the row,
+                        # so a write the PLC took before the answer was lost still joins its journal entry.
                         self._row(m, self.models[which].name, None, shielded, 1e3 * (time.perf_counter() - t0),
                                   f"write failed ({type(err).__name__}): nothing written", std_max, rejected,
-                                  filtered=filtered)
+                                  filtered=filtered, heartbeat=self._sent_heartbeat)
                         self._last_cycle = m["Cycle"]
                         raise
                     status = refused or "ok"
@@ -791,7 +802,7 @@ class EdgeController:
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
-                          line_powers, filtered)
+                          line_powers, filtered, None if self.shadow else self._sent_heartbeat)
                 self._last_cycle = m["Cycle"]
                 if history is not None:  # after the row: the cycle's latency does not wait for it
                     await self._record_history(client, history, m)

@@ -43,7 +43,8 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import DEFAULT_ENDPOINT, MODE_NAMES, NAMESPACE_URI, OBJECT, setpoint_names
+from jaxforge.deploy.nodes import (DEFAULT_ENDPOINT, HISTORY, MEASUREMENTS, MODE_NAMES, NAMESPACE_URI, OBJECT, SOFT_SENSOR,
+                                   setpoint_names)
 from jaxforge.deploy.security import ROLES, SERVER_URI, ServerSecurity, guard_none_channel, secure_server
 from jaxforge.estimate import STATUS_NAMES
 from jaxforge.twin import WARM_HOLD
@@ -656,8 +657,13 @@ class TwinPLC:
 
     async def _publish(self):
         """The period's values: only those that changed (with 50 subscribed clients every write costs a
-        notification each), yielding to the server's clients between writes so that a controller's request is
-        not held behind the whole publish, and ``Cycle`` last: a client woken by it reads the period's values."""
+        notification each).  First everything a controller does not read, yielding to the server's clients
+        between writes so that a controller's request is not held behind the whole publish; then the
+        measurements a controller reads in one request (``nodes.MEASUREMENTS``, the soft sensor, the history)
+        without yielding, ``Cycle`` last.  So a read answers with one period's measurements, never half of
+        this period's and half of the last (a slow controller, woken by the last ``Cycle``, may read while
+        this period is being published: a bar number of the new bar with the old bar's head position would
+        be a log that jumps 30 m in one period), and a client woken by ``Cycle`` reads the period's values."""
         server = self.server
         if server is None:
             return
@@ -668,8 +674,10 @@ class TwinPLC:
         last = getattr(self, "_published", {})
         if last.get("_server") is not server:
             last = {"_server": server}  # a new server: everything once
-        names = [n for n in values if n != "Cycle"] + ["Cycle"]
-        for k, name in enumerate(names):
+        snapshot = set(MEASUREMENTS) | set(SOFT_SENSOR) | set(HISTORY)
+        rest = [n for n in values if n not in snapshot]
+        measured = [n for n in values if n in snapshot and n != "Cycle"] + ["Cycle"]
+        for k, name in enumerate(rest + measured):
             value = values[name]
             if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
                 continue  # written by clients; the server side never overwrites them
@@ -681,7 +689,7 @@ class TwinPLC:
             else:
                 dv = ua.DataValue(ua.Variant(value, self._types[name]), SourceTimestamp=now, ServerTimestamp=now)
             await server.write_attribute_value(self.nodes[name].nodeid, dv)
-            if k % 4 == 3 and name != "RecentBars":  # RecentBars and its temperatures in one step: one snapshot
+            if k < len(rest) and k % 4 == 3:
                 await asyncio.sleep(0)
                 if self.server is not server:
                     return  # stopped (or replaced) while we yielded: the next period publishes to the new one
