@@ -17,7 +17,7 @@ SCRIPT = textwrap.dedent("""
     assert len(jax.devices()) == 2, jax.devices()
     out = {}
     for devices in (1, 2):
-        cfg = Experiment().replace(line=dict(segments=10), run=dict(devices=devices),
+        cfg = Experiment().replace(line=dict(segments=10), run=dict(devices=devices), env=dict(safety_filter="off"),
                                    ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, update_epochs=2,
                                             updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,)))
         t = Trainer(cfg)
@@ -36,8 +36,14 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+def _two_devices_env():
+    """The test process's environment with two forced host devices (its XLA flags kept: the suite's -O0)."""
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+
+
 def test_two_devices_give_the_same_training_as_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = _two_devices_env()
     proc = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.split("RESULT", 1)[1])
@@ -85,7 +91,7 @@ SEARCH_SCRIPT = textwrap.dedent("""
 
 
 def test_two_devices_score_the_warm_hold_patterns_as_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = _two_devices_env()
     bench = str(Path(__file__).resolve().parents[1] / "bench")
     proc = subprocess.run([sys.executable, "-c", SEARCH_SCRIPT, bench], env=env, capture_output=True, text=True,
                           timeout=400)

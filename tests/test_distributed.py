@@ -27,10 +27,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env(**extra):
+def _env(xla_flags="", **extra):
+    """The test process's environment for a training process: its XLA flags (the suite's -O0) and
+    ``xla_flags``, no distributed settings of its own."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID",
                                                               "JAX_COORDINATOR_ADDRESS")}
-    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **extra)
+    flags = (os.environ.get("XLA_FLAGS", "") + " " + xla_flags).strip()
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **({"XLA_FLAGS": flags} if flags else {}), **extra)
     return env
 
 
@@ -42,7 +45,7 @@ def _params(run_dir: Path):
 def test_two_processes_train_what_one_process_with_two_devices_trains(tmp_path, shard, flags):
     args = [sys.executable, str(ROOT / "train.py"), *TINY, *flags, "--shard", shard, "--runs-dir", str(tmp_path)]
     # One process, two (forced host) devices.
-    one = subprocess.Popen(args + ["--name", "one"], env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+    one = subprocess.Popen(args + ["--name", "one"], env=_env("--xla_force_host_platform_device_count=2"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     # Two processes of one CPU device each, meeting at a coordinator on the loopback address.
     port = _free_port()

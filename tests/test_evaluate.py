@@ -108,11 +108,12 @@ def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
     from jaxforge.experiment import Experiment
     from jaxforge.training import train
 
-    # The run of docs/api/training.md's first example: the suite's compilation cache compiles its training once.
+    # The run of docs/api/training.md's first example without the safety filter: the evaluation compiles a dozen
+    # programs, each twice as long with the filter (its own tests: tests/test_safety.py).
     cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(tmp_path)), line=dict(segments=10),
                                ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, update_epochs=1,
                                         updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,)),
-                               eval=dict(episodes=0))
+                               eval=dict(episodes=0), env=dict(safety_filter="off"))
     run_dir = train(cfg)
     out = tmp_path / "eval"
     assert main([str(run_dir), "--episodes", "3", "--optimum-episodes", "2", "--optimum-iterations", "2",

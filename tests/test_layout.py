@@ -37,7 +37,8 @@ def test_the_twin_cli_takes_one_power_per_controlled_zone(capsys):
 
 
 def test_the_env_recipe_and_pid_follow_the_line_file():
-    env, params = build_env(experiment(Path("/tmp")))
+    # The safety filter off (it doubles the compile; on this line's layout it runs in the training test below).
+    env, params = build_env(experiment(Path("/tmp"), safety_filter="off"))
     assert env.num_actions == 2 and env.action_space().shape == (2,)
     assert env.observation_size() == 10 + 5
     assert env.unwrapped.config.plant.name == "four-zones"

@@ -166,8 +166,7 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     assert not np.asarray(flagged).any()
     np.testing.assert_array_equal(np.asarray(power), np.asarray(safe))
     # Batched (the predictions run for a whole batch or are skipped for it): every env gets what it gets alone,
-    # in a batch with flagged envs, in one with none, and through nested vmaps.  (Reverse mode through it: the
-    # warm-hold fine-tuning of tests/test_train.py.)
+    # in a batch with flagged envs, in one with none, and through nested vmaps.
     def filtered(t, p):
         return safe_zone_power(env.line, lp_worst, ls, t, p, ctrl, lo, hi, limit)
 
@@ -183,6 +182,28 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     nested = jax.jit(jax.vmap(jax.vmap(filtered, (None, 0)), (None, 0)))(temperature, mixed.reshape(2, 2, -1))
     for got, want in zip(nested, alone(mixed)):
         np.testing.assert_allclose(np.asarray(got).reshape(want.shape), want, rtol=1e-6)
+    # Reverse mode (fine-tuning through the twin differentiates the filter, vmapped over its envs): the gradient
+    # of the applied powers is the plain filter's, whose check always runs, in a batch with flagged envs and in
+    # one without.  (Unbatched, the edge controller's form, is never differentiated.)
+    from jaxforge.env.wrappers import _filter_inputs, _filter_rounds, _may_pass_limit
+
+    def plain(t, p):
+        ops, static, c0 = _filter_inputs(env.line, lp_worst, ls, t, p, ctrl, lo, hi, limit)
+        c = _filter_rounds(static, ops, c0, 0, static["n_rounds"])
+        c = jax.tree.map(lambda a, b: jnp.where(_may_pass_limit(env.line, ops), a, b), c, c0)
+        idx = jnp.asarray(ctrl)
+        return p.at[idx].set(jnp.where(c["flagged"], p[idx] * c["scale"], p[idx]))
+
+    weights = jnp.linspace(1.0, 2.0, request.shape[0])
+    grad = jax.jit(jax.vmap(jax.grad(lambda t, p: jnp.sum(filtered(t, p)[0] * weights), argnums=(0, 1)),
+                            (None, 0)))
+    grad_plain = jax.jit(jax.vmap(jax.grad(lambda t, p: jnp.sum(plain(t, p) * weights), argnums=(0, 1)),
+                                  (None, 0)))
+    for requests in (mixed, cool):
+        got, want = grad(temperature, requests), grad_plain(temperature, requests)
+        assert np.any(np.asarray(got[1]) != 0)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-9)
 
 
 def test_bad_filter_settings_are_rejected_with_the_field_named():

@@ -27,10 +27,13 @@ _, FLAGS = build_parser()
 
 
 def tiny(tmp_path, **kw):
-    """A tiny experiment; keywords are flag names (num_envs, segments, finetune_steps, eval_episodes, ...)."""
+    """A tiny experiment; keywords are flag names (num_envs, segments, finetune_steps, eval_episodes, ...).
+    The safety filter off: what these tests check (checkpoints, resumption, seeds, fine-tuning, init-from) does
+    not depend on it, and it doubles every env program's compile; training with it on runs in
+    tests/test_docs.py (docs/api/training.md's example), reverse mode through it in tests/test_safety.py."""
     base = dict(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8, num_minibatches=2,
                 update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0,
-                finetune_steps_per_chunk=2)
+                finetune_steps_per_chunk=2, safety_filter="off")
     base.update(kw)
     per = {}
     for name, value in base.items():
@@ -256,9 +259,7 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     from jaxforge.agents.finetune import FinetuneConfig, make_finetune
     from jaxforge.agents.ppo import normalizer
 
-    # Without the safety filter: its three predictions per step, differentiated, treble the fine-tuning's compile
-    # (test_ctrl_c_during_finetuning_saves_its_last_chunk fine-tunes through the filter).
-    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off")
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
     assert cfg.finetune_resolved().steps == 4 and tiny(tmp_path).finetune_resolved().steps == 0  # normal: off
     assert tiny(tmp_path, mode="warm-hold").finetune_resolved().steps == WARM_HOLD_FINETUNE_STEPS
     run_dir = train(cfg)
@@ -272,10 +273,10 @@ def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tm
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(ft_state.params)):
         np.testing.assert_array_equal(a, b)  # the checkpoint's policy is the fine-tuned one
     # Resume with more fine-tuning steps: the step count goes on from 4.
-    train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off", resume=True))
+    train(tiny(tmp_path, finetune_steps=6, finetune_episodes=4, finetune_lr=3e-3, resume=True))
     assert load_finetune(run_dir, trainer.initial_finetune(template)).step[0] == 6
     with pytest.raises(ValueError, match="fine-tuned"):  # PPO cannot go on after the fine-tuning
-        train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, safety_filter="off", resume=True))
+        train(tiny(tmp_path, finetune_steps=6, total_timesteps=16 * 8 * 8, resume=True))
 
     # On a fixed batch of episodes the gradient steps lower the objective (the gradient is real).
     env, params = trainer.env, trainer.env_params
@@ -316,9 +317,7 @@ def test_ctrl_c_during_finetuning_saves_its_last_chunk(tmp_path, monkeypatch):
     monkeypatch.setattr(training, "Trainer", Interrupted)
     # The fine-tuning of test_finetuning_through_the_twin... (the same compiled chunks), interrupted in the
     # second of its two chunks of two steps.
-    # Without the safety filter: its three predictions per step, differentiated, treble the fine-tuning's compile
-    # (test_ctrl_c_during_finetuning_saves_its_last_chunk fine-tunes through the filter).
-    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3, safety_filter="off")
+    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
     run_dir = train(cfg)
     trainer = Trainer(cfg)
     template = trainer.initial_state()
