@@ -43,8 +43,8 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import (DEFAULT_ENDPOINT, HISTORY, MEASUREMENTS, MODE_NAMES, NAMESPACE_URI, OBJECT, SOFT_SENSOR,
-                                   setpoint_names)
+from jaxforge.deploy.nodes import (DEFAULT_ENDPOINT, HISTORY, MEASUREMENTS, MODE_NAMES, NAMESPACE_URI, OBJECT,
+                                   SOFT_SENSOR, setpoint_names)
 from jaxforge.deploy.security import ROLES, SERVER_URI, ServerSecurity, guard_none_channel, secure_server
 from jaxforge.estimate import STATUS_NAMES
 from jaxforge.twin import WARM_HOLD
