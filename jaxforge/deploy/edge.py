@@ -784,7 +784,6 @@ class EdgeController:
                     line_powers = None
                     names = self._status_values(status_nodes, rejected, flags)
                     self._status_names = list(names)
-                    self._sent_heartbeat = None
                     try:
                         refused = await self._write_setpoints(client, lease_nodes, write_nodes, powers,
                                                               {status_nodes[n]: v for n, v in names.items()})
@@ -802,7 +801,7 @@ class EdgeController:
                 latency = 1e3 * (time.perf_counter() - t0)
                 self.latencies_ms.append(latency)
                 self._row(m, self.models[which].name, powers, shielded, latency, status, std_max, rejected,
-                          line_powers, filtered, None if self.shadow else self._sent_heartbeat)
+                          line_powers, filtered, self._sent_heartbeat)
                 self._last_cycle = m["Cycle"]
                 if history is not None:  # after the row: the cycle's latency does not wait for it
                     await self._record_history(client, history, m)

@@ -54,6 +54,8 @@ log = logging.getLogger("jaxforge.deploy.plc")
 
 #: Finished bars the PLC publishes for a controller that was away (RecentBars).
 HISTORY_BARS = 16
+# What a controller reads in one request: published in one step each period (TwinPLC._publish).
+_SNAPSHOT = frozenset(MEASUREMENTS) | frozenset(SOFT_SENSOR) | frozenset(HISTORY)
 DRIFT_ADVICE = "recalibrate the twin (python -m jaxforge.calibrate)"
 DRIFT_FORMAT = "ZONE:FRACTION:ONSET_S:RAMP_S (e.g. 2:-0.10:600:3600)"
 
@@ -674,9 +676,8 @@ class TwinPLC:
         last = getattr(self, "_published", {})
         if last.get("_server") is not server:
             last = {"_server": server}  # a new server: everything once
-        snapshot = set(MEASUREMENTS) | set(SOFT_SENSOR) | set(HISTORY)
-        rest = [n for n in values if n not in snapshot]
-        measured = [n for n in values if n in snapshot and n != "Cycle"] + ["Cycle"]
+        rest = [n for n in values if n not in _SNAPSHOT]
+        measured = [n for n in values if n in _SNAPSHOT and n != "Cycle"] + ["Cycle"]
         for k, name in enumerate(rest + measured):
             value = values[name]
             if name in self._writable and name not in ("ControllerId", "ControllerHeartbeat", "AlarmIntruder"):
