@@ -11,7 +11,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import pytest
 
 from jaxforge.experiment.rundir import read_checkpoint
 
@@ -41,39 +40,45 @@ def _params(run_dir: Path):
     return [np.asarray(x) for x in jax.tree.leaves(read_checkpoint(run_dir)["state"]["params"])]
 
 
-@pytest.mark.parametrize("shard, flags", [("runs", ["--sweep", "lr=3e-4,1e-3"]), ("envs", ["--num-seeds", "2"])])
-def test_two_processes_train_what_one_process_with_two_devices_trains(tmp_path, shard, flags):
-    args = [sys.executable, str(ROOT / "train.py"), *TINY, *flags, "--shard", shard, "--runs-dir", str(tmp_path)]
-    # One process, two (forced host) devices.
-    one = subprocess.Popen(args + ["--name", "one"], env=_env("--xla_force_host_platform_device_count=2"),
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    # Two processes of one CPU device each, meeting at a coordinator on the loopback address.
-    port = _free_port()
-    procs = [subprocess.Popen(args + ["--name", "two", "--distributed"],
-                              env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
-                                       JAX_PROCESS_ID=str(i)),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-             for i in range(2)]
-    outs = []
-    for p in [one] + procs:
+def test_two_processes_train_what_one_process_with_two_devices_trains(tmp_path):
+    # Two runs (a sweep of two learning rates) trained by one process with two (forced host) devices, and by two
+    # pairs of processes of one CPU device each, meeting at a coordinator on the loopback address: one pair
+    # sharded by runs, one by environments.  All five processes at once.
+    base = [sys.executable, str(ROOT / "train.py"), *TINY, "--sweep", "lr=3e-4,1e-3", "--runs-dir", str(tmp_path)]
+    popen = lambda args, env: subprocess.Popen(args, env=env, stdout=subprocess.PIPE,  # noqa: E731
+                                               stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    one = popen(base + ["--shard", "runs", "--name", "one"], _env("--xla_force_host_platform_device_count=2"))
+    pairs = {}
+    for shard in ("runs", "envs"):
+        port = _free_port()
+        pairs[shard] = [popen(base + ["--shard", shard, "--name", f"two_{shard}", "--distributed"],
+                              _env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                                   JAX_PROCESS_ID=str(i)))
+                        for i in range(2)]
+    procs = [one, *pairs["runs"], *pairs["envs"]]
+    outs = {}
+    for p in procs:
         try:
-            outs.append(p.communicate(timeout=400))
+            outs[p] = p.communicate(timeout=500)
         except subprocess.TimeoutExpired:
-            for q in [one] + procs:
+            for q in procs:
                 q.kill()
             raise
-    for p, (_, err) in zip([one] + procs, outs):
-        assert p.returncode == 0, err[-3000:]
-    log0, log1 = outs[1][1], outs[2][1]
-    assert f"2 processes, 2 devices, sharded by {shard} (1 on this process)" in log0
-    assert "trained 512 env steps" in log0 and "trained" not in log1  # process 0 reports and writes, 1 computes
-    a, b = _params(tmp_path / "one"), _params(tmp_path / "two")
-    assert len(a) == len(b) == 9 and a[0].shape[0] == 2  # two runs stacked: two seeds, or two sweep configurations
+    for p in procs:
+        assert p.returncode == 0, outs[p][1][-3000:]
+    a = _params(tmp_path / "one")
+    assert len(a) == 9 and a[0].shape[0] == 2  # two runs stacked: the two sweep configurations
     assert not all(np.allclose(x[0], x[1]) for x in a)  # the two runs differ: the comparison has teeth
-    for x, y in zip(a, b):
-        if shard == "runs":  # each device trains whole runs, no reduction crosses a device: the same numbers
-            np.testing.assert_array_equal(y, x)
-        else:  # the update's sums over the environments are split over the processes (gloo) in another order
-            np.testing.assert_allclose(y, x, rtol=2e-4, atol=2e-5)
     rows = lambda d: (d / "progress.csv").read_text().splitlines()  # noqa: E731
-    assert len(rows(tmp_path / "two")) == len(rows(tmp_path / "one")) == 1 + 2 * 4  # header + 2 runs x 4 updates
+    for shard, (p0, p1) in pairs.items():
+        log0, log1 = outs[p0][1], outs[p1][1]
+        assert f"2 processes, 2 devices, sharded by {shard} (1 on this process)" in log0, shard
+        assert "trained 512 env steps" in log0 and "trained" not in log1  # process 0 reports and writes, 1 computes
+        b = _params(tmp_path / f"two_{shard}")
+        assert len(b) == len(a)
+        for x, y in zip(a, b):
+            if shard == "runs":  # each device trains whole runs, no reduction crosses a device: the same numbers
+                np.testing.assert_array_equal(y, x)
+            else:  # the update's sums over the environments are split over the processes (gloo) in another order
+                np.testing.assert_allclose(y, x, rtol=2e-4, atol=2e-5)
+        assert len(rows(tmp_path / f"two_{shard}")) == len(rows(tmp_path / "one")) == 1 + 2 * 4  # 2 runs x 4 updates

@@ -1,5 +1,8 @@
-"""Every ```python block of docs/api/*.md runs (each page in a fresh interpreter), so the examples
-cannot rot."""
+"""Every ```python block of docs/api/*.md runs, so the examples cannot rot.
+
+A page's blocks run one after another in one fresh interpreter, each in a namespace of its own (a block
+that uses a name only an earlier block defined fails), so a reader can paste any block alone; the page's
+blocks share the interpreter's imports and JAX's caches, which the suite would otherwise pay once per block."""
 
 import re
 import subprocess
@@ -9,6 +12,20 @@ from pathlib import Path
 import pytest
 
 PAGES = sorted((Path(__file__).parents[1] / "docs" / "api").glob("*.md"))
+
+# Runs the blocks given as arguments (file paths) in order, each in a fresh namespace; on the first failure
+# prints which block and its traceback, and exits 1.
+RUNNER = """
+import sys, traceback
+for i, path in enumerate(sys.argv[1:], 1):
+    code = open(path).read()
+    try:
+        exec(compile(code, f"<block {i}>", "exec"), {"__name__": "__main__"})
+    except BaseException:
+        print(f"block {i} failed:", file=sys.stderr)
+        traceback.print_exc()
+        sys.exit(1)
+"""
 
 
 def test_every_layer_has_a_page():
@@ -22,7 +39,12 @@ def test_docs_examples_run(page, tmp_path):
     needs = {"deployment": ["asyncua"], "ecosystem": ["gymnasium", "gymnax"]}
     for module in needs.get(page.stem, []):
         pytest.importorskip(module)
-    for i, code in enumerate(blocks):
-        proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
-                              timeout=300)
-        assert proc.returncode == 0, f"{page.name} block {i + 1} failed:\n{proc.stderr[-3000:]}"
+    files = []
+    for i, code in enumerate(blocks, 1):
+        files.append(tmp_path / f"block_{i}.py")
+        files[-1].write_text(code)
+    run = tmp_path / "run"
+    run.mkdir()
+    proc = subprocess.run([sys.executable, "-c", RUNNER, *map(str, files)], cwd=run, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, f"{page.name}: {proc.stderr[-3000:]}"

@@ -20,17 +20,23 @@ def make(cfg=CFG):
 
 
 def rollout(env, params, action, n_steps, n_envs=8, seed=0):
-    keys = jax.random.split(jax.random.PRNGKey(seed), n_envs)
-    obs, state = jax.vmap(env.reset, (0, None))(keys, params)
+    """``n_steps`` vmapped steps of ``n_envs`` envs at a constant action, from resets drawn from ``seed``: one
+    compiled call (op by op the reset alone would compile a hundred one-primitive programs)."""
 
-    def body(carry, k):
-        obs, state = carry
-        obs2, state, r, term, trunc, info = jax.vmap(env.step, (0, 0, None, None))(
-            jax.random.split(k, n_envs), state, action, params)
-        return (obs2, state), (obs2, r, term, trunc, info)
+    @jax.jit
+    def run(params, action, key_reset, key_run):
+        obs, state = jax.vmap(env.reset, (0, None))(jax.random.split(key_reset, n_envs), params)
 
-    (_, final), out = jax.lax.scan(body, (obs, state), jax.random.split(jax.random.PRNGKey(seed + 1), n_steps))
-    return obs, final, out
+        def body(carry, k):
+            obs, state = carry
+            obs2, state, r, term, trunc, info = jax.vmap(env.step, (0, 0, None, None))(
+                jax.random.split(k, n_envs), state, action, params)
+            return (obs2, state), (obs2, r, term, trunc, info)
+
+        (_, final), out = jax.lax.scan(body, (obs, state), jax.random.split(key_run, n_steps))
+        return obs, final, out
+
+    return run(params, jnp.asarray(action, jnp.float32), jax.random.PRNGKey(seed), jax.random.PRNGKey(seed + 1))
 
 
 @pytest.mark.parametrize("observation", ["full", "pyrometer"])
@@ -56,8 +62,8 @@ def test_actions_map_to_zone_powers_and_bad_actions_are_clipped_and_reported():
     power, fault = env.action_to_power(jnp.array([jnp.nan, 3.0, -7.0]), params)
     np.testing.assert_allclose(power, [0.0, 0.4 * MW, 0.0], atol=1e-3)
     assert np.all(fault)
-    _, state = env.reset(jax.random.PRNGKey(0), params)
-    obs, state2, r, *_, info = env.step(jax.random.PRNGKey(1), state, jnp.array([jnp.nan, 2.0, 0.0]), params)
+    _, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
+    obs, state2, r, *_, info = jax.jit(env.step)(jax.random.PRNGKey(1), state, jnp.array([jnp.nan, 2.0, 0.0]), params)
     assert np.all(np.isfinite(obs)) and np.isfinite(r)
     np.testing.assert_array_equal(info["power_fault"], [True, True, False])
     np.testing.assert_allclose(info["zone_power"][2:], [0.0, 0.4 * MW, 0.2 * MW], rtol=1e-6)
@@ -85,19 +91,20 @@ def test_a_fresh_episode_given_ahead_is_what_the_auto_reset_starts():
     env = make()
     params = env.default_params("train", max_steps=3)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
-    _, state = jax.vmap(env.reset, (0, None))(keys, params)
+    reset = jax.jit(jax.vmap(env.reset, (0, None)))  # compiled: op by op these compile hundreds of programs
+    step = jax.jit(jax.vmap(env.step, (0, 0, None, None)))
+    step_given = jax.jit(jax.vmap(env.step, (0, 0, None, None, 0)))
+    _, state = reset(keys, params)
     state = state.replace(step=jnp.array([0, 2, 0, 2], jnp.int32))  # envs 1 and 3 hit the time limit now
     step_keys = jax.random.split(jax.random.PRNGKey(4), 4)
     action = jnp.full(3, 0.3)
-    drawn = jax.vmap(env.step, (0, 0, None, None))(step_keys, state, action, params)
-    given = jax.vmap(env.step, (0, 0, None, None, 0))(step_keys, state, action, params,
-                                                      jax.vmap(env.reset, (0, None))(step_keys, params))
+    drawn = step(step_keys, state, action, params)
+    given = step_given(step_keys, state, action, params, reset(step_keys, params))
     for a, b in zip(jax.tree.leaves(drawn), jax.tree.leaves(given)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # A pool drawn with other keys: the ended envs start it, the others go on unchanged.
-    pool_obs, pool_state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(5), 4), params)
-    obs, nxt, *_, info = jax.vmap(env.step, (0, 0, None, None, 0))(step_keys, state, action, params,
-                                                                   (pool_obs, pool_state))
+    pool_obs, pool_state = reset(jax.random.split(jax.random.PRNGKey(5), 4), params)
+    obs, nxt, *_, info = step_given(step_keys, state, action, params, (pool_obs, pool_state))
     np.testing.assert_array_equal(np.asarray(info["done"]), [False, True, False, True])
     for i in (1, 3):
         np.testing.assert_array_equal(np.asarray(obs[i]), np.asarray(pool_obs[i]))
@@ -154,15 +161,18 @@ def test_objective_terms_sum_to_the_episode_exit_error_and_overheat():
 
     env = make()
     params = env.default_params("nominal")
-    for action, hot in ((jnp.zeros(3), False), (jnp.full(3, 0.8), True)):
-        keys = jax.random.split(jax.random.PRNGKey(3), 1)
-        _, state = jax.vmap(env.reset, (0, None))(keys, params)
+    @jax.jit
+    def episode(action):
+        _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(3), 1), params)
 
         def body(s, _):
             _, s, _, _, _, info = jax.vmap(env.step_env, (None, 0, None, None))(None, s, action, params)
             return s, {k: info[k] for k in ("exit_sq_error", "pieces_cut", "overheat_sq", "exit_temperature")}
 
-        final, info = jax.lax.scan(body, state, None, int(params.max_steps))
+        return jax.lax.scan(body, state, None, int(params.max_steps))
+
+    for action, hot in ((jnp.zeros(3), False), (jnp.full(3, 0.8), True)):
+        final, info = episode(action)
         exit_t = np.asarray(final.line.exit_temperature)[0]
         assert float(np.sum(info["pieces_cut"])) == 20.0
         np.testing.assert_allclose(float(np.sum(info["exit_sq_error"])), np.sum(((exit_t - 1070.0) / 5.0) ** 2),
@@ -196,7 +206,7 @@ def test_scenarios_randomise_within_their_ranges_and_held_out_is_wider():
     env = make()
     params = env.default_params("train")
     keys = jax.random.split(jax.random.PRNGKey(3), 256)
-    _, states = jax.vmap(env.reset, (0, None))(keys, params)
+    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(keys, params)
     d = np.asarray(states.params.diameter)
     lo, hi = np.asarray(SCENARIOS["train"].diameter_scale) * 0.13
     assert d.min() >= lo - 1e-6 and d.max() <= hi + 1e-6 and d.std() > 0

@@ -11,7 +11,7 @@ import pytest
 from jaxforge.env import EnvConfig, HeatingEnv, wrap
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, episode_loss, optimise
-from jaxforge.evaluate.rollout import cost, episode_keys, metrics, run_episodes
+from jaxforge.evaluate.rollout import cost, episode_keys, metrics, run_controllers, run_episodes
 from jaxforge.twin import MW, LineConfig
 
 ENV = wrap(HeatingEnv(EnvConfig(line=LineConfig(n_segments=10))))
@@ -86,6 +86,35 @@ def test_pid_output_stays_within_the_power_limits(nominal):
     assert p.min() >= 0.0 and p.max() <= 0.4 * MW * (1 + 1e-6)
     assert np.any(p == 0.0) and np.any(np.isclose(p, 0.4 * MW))  # it did saturate both ways
     assert int(rec["power_faults"].sum()) == 0 and bool(rec["finished"].all())
+
+
+def test_a_family_of_controllers_runs_in_one_call_and_each_gets_what_it_gets_alone(nominal, count_compiles):
+    """A policy's stochastic and deterministic controllers (one family, like every seed of a run) are one compiled
+    call; each record equals the controller's run on its own; a member with params of another shape is refused."""
+    n_obs = ENV.observation_size()
+
+    def policy_fn(net, norm, obs, key=None):  # a linear policy, with noise when it samples
+        mean = jnp.tanh((obs - norm) @ net)
+        return mean if key is None else jnp.clip(mean + 0.3 * jax.random.normal(key, mean.shape), -1, 1)
+
+    net = jax.random.normal(jax.random.PRNGKey(3), (n_obs, ENV.num_actions)) * 0.05
+    norm = jnp.zeros(n_obs)
+    family = [ctl.policy(policy_fn, net, norm, deterministic=False), ctl.policy(policy_fn, net, norm, True)]
+    controllers = family + [ctl.recipe(ENV, nominal, [0.2 * MW] * 3)]
+    keys = episode_keys(jax.random.PRNGKey(4), 2)
+    with count_compiles() as seen:
+        together = run_controllers(ENV, nominal, controllers, keys)
+    assert list(together) == ["drl", "drl_deterministic", "recipe"]
+    assert len([f for f in seen.traced if f == "one"]) == 2  # the policy family once, the recipe once
+    for c in controllers:
+        alone = run_episodes(ENV, nominal, c, keys)
+        for k, v in alone.items():
+            np.testing.assert_allclose(together[c.name][k], v, rtol=1e-6, atol=1e-3, err_msg=f"{c.name} {k}")
+    # the sampling matters (else the family's flag would not be tested)
+    assert not np.array_equal(together["drl"]["exit_temperature"], together["drl_deterministic"]["exit_temperature"])
+    odd = ctl.policy(policy_fn, net[:, :2], norm, True, name="narrow")
+    with pytest.raises(ValueError, match="'narrow'.*shape"):
+        run_controllers(ENV, nominal, family + [odd], keys)
 
 
 def test_gradient_optimum_improves_on_its_start_and_respects_the_bounds(nominal):

@@ -121,9 +121,10 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(1), s, a, params))
     full = jnp.ones(env.num_actions)
     for _ in range(int(params.max_steps)):  # to the first period the filter reduces a zone at full power
-        if np.any(step(state, full)[-1]["filter_active"]):
+        stepped = step(state, full)
+        if np.any(stepped[-1]["filter_active"]):
             break
-        state = step(state, full)[1]
+        state = stepped[1]
     lp, ls = state.params, state.line
     lp_worst = worst_case_line(lp, params.line, params.safety_uncertainty)
     lo, hi = controlled_zone_bounds(env, params.line)
@@ -131,38 +132,36 @@ def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     temperature = env.line.temperature(lp, ls)
     request = env.zone_powers(state, params, env.controlled_power(params.line.zone_max_power))
     ctrl = env.config.controlled
+    # Everything below compiled (op by op it would compile a few hundred one-primitive programs).
+    filter_at = jax.jit(lambda t, p, iterations: safe_zone_power(env.line, lp_worst, ls, t, p, ctrl, lo, hi, limit,
+                                                                 iterations), static_argnums=2)
+    hottest_peak = jax.jit(lambda p: jnp.max(jnp.where(ls.sheared, -jnp.inf,
+                                                       predicted_peaks(env.line, lp_worst, ls, temperature, p)[0])))
     for iterations in (1, 3):
-        power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, request, ctrl, lo, hi, limit,
-                                                iterations)
+        power, scale, flagged = filter_at(temperature, request, iterations)
         power, scale, flagged = np.asarray(power), np.asarray(scale), np.asarray(flagged)
         assert flagged.any() and np.all((scale >= 0) & (scale <= 1)) and np.all(scale[~flagged] == 1.0)
         asked = np.asarray(request)
         assert np.all(power <= asked) and np.all(power[list(ctrl)][flagged] < asked[list(ctrl)][flagged])
-        peak, _ = predicted_peaks(env.line, lp_worst, ls, temperature, jnp.asarray(power))
-        assert float(jnp.max(jnp.where(ls.sheared, -jnp.inf, peak))) <= limit + 1e-3
+        assert float(hottest_peak(jnp.asarray(power))) <= limit + 1e-3
         # Close to the largest safe fraction, found here by a dense scan of the reduced zone's power.
         z = int(np.flatnonzero(flagged)[0])
-
-        def hottest(f):
-            p = jnp.asarray(power).at[ctrl[z]].set(f * request[ctrl[z]])
-            peak, _ = predicted_peaks(env.line, lp_worst, ls, temperature, p)
-            return jnp.max(jnp.where(ls.sheared, -jnp.inf, peak))
-
-        grid = np.linspace(0.0, 1.0, 101)
-        ok = np.asarray(jax.vmap(hottest)(jnp.asarray(grid))) <= limit
-        best = grid[ok].max()
+        grid = jnp.linspace(0.0, 1.0, 101)
+        peaks = jax.vmap(lambda f: hottest_peak(jnp.asarray(power).at[ctrl[z]].set(f * request[ctrl[z]])))(grid)
+        best = np.asarray(grid)[np.asarray(peaks) <= limit].max()
         assert scale[z] <= best + 0.01
         assert scale[z] >= best - (0.12 if iterations == 1 else 0.03), (iterations, scale[z], best)
     # What the edge controller calls, on the same bar as measured values, gives the env's filtered powers.
-    action_safe, flagged_env, _ = safe_action(env, state, full, params)
+    action_safe, flagged_env, _ = jax.jit(lambda s: safe_action(env, s, full, params))(state)
     power_env, _ = env.action_to_power(action_safe, params)
-    power_edge, flagged_edge = safe_setpoints(env, params, env.controlled_power(params.line.zone_max_power),
-                                              temperature[0], ~ls.sheared[0], ls.tail[0], ls.time, False, 0.0)
+    power_edge, flagged_edge = jax.jit(lambda t, present, tail, time_s: safe_setpoints(
+        env, params, env.controlled_power(params.line.zone_max_power), t, present, tail, time_s, False, 0.0))(
+        temperature[0], ~ls.sheared[0], ls.tail[0], ls.time)
     np.testing.assert_array_equal(np.asarray(flagged_edge), np.asarray(flagged_env))
     np.testing.assert_allclose(np.asarray(power_edge), np.asarray(power_env), rtol=1e-3, atol=50.0)
     # A safe request comes back exactly.
     safe = env.zone_powers(state, params, jnp.zeros(env.num_actions))
-    power, scale, flagged = safe_zone_power(env.line, lp_worst, ls, temperature, safe, ctrl, lo, hi, limit)
+    power, scale, flagged = filter_at(temperature, safe, 1)
     assert not np.asarray(flagged).any()
     np.testing.assert_array_equal(np.asarray(power), np.asarray(safe))
     # Batched (the predictions run for a whole batch or are skipped for it): every env gets what it gets alone,

@@ -30,14 +30,17 @@ from jaxforge.evaluate.rollout import Controller, cost, run_episodes_jax
 
 # ------------------------------------------------------------------------------------------ policy
 def policy(policy_fn, net_params, obs_norm, deterministic: bool, name: str | None = None) -> Controller:
-    """A trained policy ``policy_fn(params, obs_norm, obs[None], key)`` as a controller."""
+    """A trained policy ``policy_fn(params, obs_norm, obs[None], key)`` as a controller.  The policies of one
+    ``policy_fn`` are one family (every seed, stochastic and deterministic: :func:`~.rollout.run_controllers`
+    runs them in one compiled call), so whether it samples is a value in its params, not a branch of the code."""
 
     def act(params, memory, obs, env_state, key):
-        net, norm = params
-        a = policy_fn(net, norm, obs[None]) if deterministic else policy_fn(net, norm, obs[None], key)
+        net, norm, det = params
+        a = jnp.where(det, policy_fn(net, norm, obs[None]), policy_fn(net, norm, obs[None], key))
         return a[0], memory
 
-    return Controller(name or ("drl_deterministic" if deterministic else "drl"), act, (net_params, obs_norm))
+    return Controller(name or ("drl_deterministic" if deterministic else "drl"), act,
+                      (net_params, obs_norm, jnp.asarray(deterministic)), family=("policy", policy_fn))
 
 
 # ------------------------------------------------------------------------------------------ recipe

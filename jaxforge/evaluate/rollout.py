@@ -34,6 +34,9 @@ class Controller:
     init: Callable = lambda params, env_state: ()  # noqa: E731  (stateless by default)
     per_episode: bool = False
     """``params`` has a leading episode axis"""
+    family: Any = None
+    """Controllers of one family (equal, hashable keys) have the same ``act`` and ``init`` and differ only in
+    ``params`` (the same tree of the same shapes): :func:`run_controllers` runs them in one compiled call."""
 
 
 def episode_keys(key, n_episodes: int):
@@ -117,6 +120,40 @@ def run_episodes(env, env_params, controller: Controller, keys, trajectory: bool
     mode, zone powers) with axes (episode, step, ...), for plots of one or a few episodes.
     """
     return run_per_key(_episode(env, env_params, controller, trajectory), controller, keys, batch)
+
+
+def run_controllers(env, env_params, controllers: list, keys) -> dict:
+    """Every controller on the episodes of ``keys``: ``{name: record}`` as :func:`run_episodes` gives it, in the
+    order given.  The controllers of one family (:attr:`Controller.family`) run in one compiled call, their params
+    stacked (every seed of a policy, stochastic and deterministic: one program instead of one each)."""
+    return run_families(lambda c: _episode(env, env_params, c, False), controllers, keys)
+
+
+def run_families(build, controllers: list, keys) -> dict:
+    """``build(controller)`` gives ``one(ctrl_params, key)``; run it for every controller and key, one compiled
+    call per family (members vmapped over their stacked params) and one per controller without a family."""
+    groups: dict = {}
+    for c in controllers:
+        groups.setdefault(("single", id(c)) if c.family is None or c.per_episode else ("family", c.family),
+                          []).append(c)
+    out = {}
+    for members in groups.values():
+        if len(members) == 1:
+            out[members[0].name] = run_per_key(build(members[0]), members[0], keys)
+            continue
+        def layout(params):
+            return jax.tree.structure(params), [(jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(params)]
+
+        for m in members[1:]:
+            if layout(m.params) != layout(members[0].params):
+                raise ValueError(f"controller {m.name!r}: its params differ in structure or shape from those of "
+                                 f"{members[0].name!r} of the same family {members[0].family!r}")
+        stacked = jax.tree.map(lambda *x: jnp.stack(x), *[m.params for m in members])
+        one = build(members[0])
+        rec = jax.tree.map(np.asarray, jax.jit(jax.vmap(jax.vmap(one, (None, 0)), (0, None)))(stacked, keys))
+        for i, m in enumerate(members):
+            out[m.name] = jax.tree.map(lambda x: x[i], rec)
+    return {c.name: out[c.name] for c in controllers}
 
 
 def run_per_key(one, controller: Controller, keys, batch: int | None = None):

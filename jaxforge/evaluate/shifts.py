@@ -20,7 +20,7 @@ import numpy as np
 
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
-from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_per_key
+from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_families, run_per_key
 from jaxforge.evaluate.seeds import seed_summary
 
 COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired",
@@ -176,11 +176,11 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
         classical = [ctl.recipe(env, env_params, recipe_w, hold_w),
                      ctl.pid(env, env_params, gains["kp"], gains["ki"], gains["kd"], recipe_w, hold_w)]
         rows, records = {}, {}
-        for c in list(policies) + classical:
-            t0 = time.time()
-            records[c.name] = run_shifts(env, env_params, c, eval_keys)
-            rows[c.name] = shift_metrics(records[c.name], env.spec)
-            log(f"{scenario}: {c.name} on {cfg.episodes} shifts ({time.time() - t0:.0f} s)")
+        t0 = time.time()
+        records.update(run_families(lambda c: _shift(env, env_params, c, False), list(policies) + classical,
+                                    eval_keys))  # a policy's seeds, stochastic and deterministic, in one call
+        rows.update({name: shift_metrics(r, env.spec) for name, r in records.items()})
+        log(f"{scenario}: {', '.join(records)} on {cfg.episodes} shifts ({time.time() - t0:.0f} s)")
         entry = {"controllers": rows, "seeds": seed_summary(rows)}
         n = min(cfg.optimum_episodes, cfg.episodes)
         if n:

@@ -24,7 +24,8 @@ import numpy as np
 from jaxforge.control import MpcConfig
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
-from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, metrics, run_episodes
+from jaxforge.evaluate.rollout import (Controller, episode_keys, format_table, metrics, run_controllers,
+                                      run_episodes)
 from jaxforge.evaluate.seeds import seed_summary
 from jaxforge.evaluate.shifts import evaluate_shifts
 from jaxforge.env.production import PRODUCTION_METRICS
@@ -169,21 +170,23 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         env, env_params = make_env(scenario)
         per = {}
         records = {}
-        runs = [(c, env, env_params, c.name) for c in list(policies) + classical(env, env_params)]
+        runs = [(env, env_params, list(policies) + classical(env, env_params))]
         if scenario in ESTIMATE_SCENARIOS and env.config.observation == "full" and policies:
             # A full-state policy on a line without its state: the same policy fed by the estimator.
             est_env, est_params = make_env(scenario, "estimated")
-            runs[len(policies):len(policies)] = [(c, est_env, est_params, f"{c.name}_on_estimate") for c in policies]
-        for c, run_env, run_params, name in runs:
+            runs.append((est_env, est_params, [dataclasses.replace(c, name=f"{c.name}_on_estimate")
+                                               for c in policies]))
+        for run_env, run_params, controllers in runs:
             t0 = time.time()
-            records[name] = run_episodes(run_env, run_params, c, eval_keys)
-            per[name] = metrics(records[name], env.spec)
-            extra = ""
-            if "estimate_rms_exit" in per[name]:
-                extra = (f"; estimate RMS error {per[name]['estimate_rms_exit']:.2f} K at the shear, "
-                         f"{per[name]['estimate_rms_upstream']:.2f} K at the end of the fixed zones, "
-                         f"{per[name]['pyrometers_rejected']} readings rejected")
-            log(f"{scenario}: {name} on {cfg.episodes} episodes ({time.time() - t0:.0f} s){extra}")
+            got = run_controllers(run_env, run_params, controllers, eval_keys)  # a policy's seeds in one call
+            for name, record in got.items():
+                records[name] = record
+                per[name] = metrics(record, env.spec)
+                if "estimate_rms_exit" in per[name]:
+                    log(f"{scenario}: {name}: estimate RMS error {per[name]['estimate_rms_exit']:.2f} K at the "
+                        f"shear, {per[name]['estimate_rms_upstream']:.2f} K at the end of the fixed zones, "
+                        f"{per[name]['pyrometers_rejected']} readings rejected")
+            log(f"{scenario}: {', '.join(got)} on {cfg.episodes} episodes ({time.time() - t0:.0f} s)")
         for name, mpc_cfg in cfg.mpc_configs():
             n = cfg.mpc_row_episodes(name)
             t0 = time.time()
