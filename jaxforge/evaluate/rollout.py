@@ -141,11 +141,8 @@ def run_families(build, controllers: list, keys) -> dict:
         if len(members) == 1:
             out[members[0].name] = run_per_key(build(members[0]), members[0], keys)
             continue
-        def layout(params):
-            return jax.tree.structure(params), [(jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(params)]
-
         for m in members[1:]:
-            if layout(m.params) != layout(members[0].params):
+            if _layout(m.params) != _layout(members[0].params):
                 raise ValueError(f"controller {m.name!r}: its params differ in structure or shape from those of "
                                  f"{members[0].name!r} of the same family {members[0].family!r}")
         stacked = jax.tree.map(lambda *x: jnp.stack(x), *[m.params for m in members])
@@ -154,6 +151,11 @@ def run_families(build, controllers: list, keys) -> dict:
         for i, m in enumerate(members):
             out[m.name] = jax.tree.map(lambda x: x[i], rec)
     return {c.name: out[c.name] for c in controllers}
+
+
+def _layout(params):
+    """What must match to stack params: the tree, and each leaf's shape and dtype."""
+    return jax.tree.structure(params), [(jnp.shape(x), jnp.result_type(x)) for x in jax.tree.leaves(params)]
 
 
 def run_per_key(one, controller: Controller, keys, batch: int | None = None):
