@@ -8,9 +8,12 @@ it came from).  What bench/RESULTS.md says about where the time goes was found t
     python bench/profile_trace.py env --num-envs 8192 [--top 25] [--json]
     python bench/profile_trace.py twin --num-envs 8192
     python bench/profile_trace.py train --num-envs 2048
+    python bench/profile_trace.py env --num-envs 2048 --line radial8.toml [--safety-filter off]
 
 ``env``: the full env step with auto-reset (what training runs); ``twin``: the twin's step alone;
 ``train``: one jitted PPO training chunk (rollout, GAE, epochs), default network and update settings.
+``--line``: another line file (the radial model: a line with ``radial_rings``); ``--safety-filter``: the
+experiment's filter setting replaced (env), to see what the filter's predictions cost.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ _RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjR
 _CONTROL_FLOW = re.compile(r"^(while|conditional|call)(\.\d+)?$")
 
 
-def _program(kind: str, num_envs: int, steps: int):
+def _program(kind: str, num_envs: int, steps: int, line_file: str = "", safety_filter: str | None = None):
     """(compiled, args, env steps per call) of the program to profile."""
     if kind == "train":
         cfg = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=1,
@@ -45,9 +48,10 @@ def _program(kind: str, num_envs: int, steps: int):
         trainer = Trainer(cfg)
         state = trainer.initial_state()
         return trainer.chunk_jit.lower(state, trainer.hp).compile(), (state, trainer.hp), num_envs * cfg.ppo.num_steps
-    env, params = build_env(Experiment())
+    exp = Experiment().replace(line=dict(file=line_file)) if line_file else Experiment()
+    env, params = build_env(exp, safety_filter=safety_filter)
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
-    zone_power = jnp.array([2e6, 4.2e6, 2e5, 2e5, 2e5])
+    zone_power = jnp.asarray(env.config.plant.recipe_power, jnp.float32)
 
     def body(s, k):
         if kind == "twin":
@@ -69,8 +73,9 @@ def _describe(hlo: str, name: str) -> tuple[str, str]:
     return line.group(1).split("{")[0], "/".join(op.group(1).split("/")[-2:]) if op else ""
 
 
-def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25) -> dict:
-    compiled, args, env_steps = _program(kind, num_envs, steps)
+def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25, line_file: str = "",
+            safety_filter: str | None = None) -> dict:
+    compiled, args, env_steps = _program(kind, num_envs, steps, line_file, safety_filter)
     jax.block_until_ready(compiled(*args))  # warm-up
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
@@ -105,10 +110,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="env steps per profiled call (env, twin)")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--line", default="", help="line file (default: the default line)")
+    ap.add_argument("--safety-filter", choices=("on", "off"), default=None, help="replace the experiment's filter")
     args = ap.parse_args(argv)
     if args.num_envs < 1 or args.steps < 1 or args.top < 1:
         raise SystemExit("--num-envs, --steps and --top must be >= 1")
-    out = profile(args.kind, args.num_envs, args.steps, args.top)
+    out = profile(args.kind, args.num_envs, args.steps, args.top, args.line, args.safety_filter)
     if args.json:
         print(json.dumps(out))
         return 0
