@@ -27,6 +27,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.physics.barrier import materialise
 from jaxforge.physics.material import KELVIN
 
 #: Permeability of free space, H/m.
@@ -269,15 +270,42 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
     on the start-of-step surface temperature chatters around the Curie point and the exit temperatures depend
     on the ring width and the time step by several K (docs/physics.md).
 
+    Ring by ring (lists of ``(...)`` arrays, one stack at the end): as stacked ``(n, ...)`` arrays XLA:CPU
+    fused the forward sweep into each ring's output and redid it for every ring, and the Curie decision with it;
+    the decision (one value per segment) is held in memory (``materialise``) and the two right-hand sides'
+    back-substitutions are one, at the chosen power (``T(P)`` is linear in ``P``).  Env step at 8 rings,
+    2048 envs: 1.5x faster (bench/NOTES.md, "The radial model").
+
     Returns ``(heat, gain)``: the heat (J) each ring gains (conserving energy as :func:`conduct_radially`), and
     the induced power (W) the step used.
     """
-    t = temperature_c
-    matrix, inflow = _conduction_system(t, heat_capacity, conductance, dt)
-    base = jnp.zeros_like(t).at[-1].add(-loss) + inflow(t)
-    y0, y1 = solve_tridiagonal(*matrix, base, share)
-    surface0 = t[-1] + y0[-1]  # surface at the end of the step without induction
-    per_watt = jnp.maximum(y1[-1], 1e-30)  # K per W of induced power (> 0: the system is an M-matrix)
+    n = temperature_c.shape[0]
+    t = [temperature_c[j] for j in range(n)]
+    g = [conductance[j] for j in range(n - 1)]  # W/K between node j and node j + 1
+    src = [share[j] for j in range(n)]
+
+    def inflow(temp):
+        """W into each node by conduction from its neighbours at temperatures ``temp``."""
+        flow = [g[j] * (temp[j + 1] - temp[j]) for j in range(n - 1)]  # from node j + 1 into node j
+        return [(flow[j] if j < n - 1 else 0.0) - (flow[j - 1] if j > 0 else 0.0) for j in range(n)]
+
+    # The tridiagonal system (C / dt + G) y = rhs, its forward sweep (Thomas) for both right-hand sides: no
+    # induction (conduction at the start temperatures, the surface's loss) and one watt shared by ``share``.
+    lower = [None] + [-g[j - 1] for j in range(1, n)]
+    upper = [-g[j] for j in range(n - 1)] + [None]
+    diag = [heat_capacity[j] / dt + (g[j - 1] if j > 0 else 0.0) + (g[j] if j < n - 1 else 0.0) for j in range(n)]
+    base = inflow(t)
+    base[-1] = base[-1] - loss
+    inv = 1.0 / diag[0]
+    c_prime = [upper[0] * inv]
+    d0, d1 = [base[0] * inv], [src[0] * inv]
+    for j in range(1, n):
+        inv = 1.0 / (diag[j] - lower[j] * c_prime[j - 1])  # one division per row
+        c_prime.append(upper[j] * inv if j < n - 1 else None)
+        d0.append((base[j] - lower[j] * d0[j - 1]) * inv)
+        d1.append((src[j] - lower[j] * d1[j - 1]) * inv)
+    surface0 = t[-1] + d0[-1]  # surface at the end of the step without induction
+    per_watt = jnp.maximum(d1[-1], 1e-30)  # K per W of induced power (> 0: the system is an M-matrix)
     below = t[-1] < curie_c
     first = jnp.where(below, gain_below, gain_above)
     other = jnp.where(below, gain_above, gain_below)
@@ -290,8 +318,13 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
     held = jnp.where(below, end_split < curie_c, end_split > curie_c)
     # Between the two powers (it is, up to rounding; and 0 where the segment gets no power at all).
     hold = jnp.clip((curie_c - surface0) / per_watt, jnp.minimum(first, other), jnp.maximum(first, other))
-    gain = jnp.where(crosses, jnp.where(held, hold, split), first)
-    t_new = t + y0 + gain * y1
-    source = gain * share
-    source = source.at[-1].add(-loss)
-    return dt * (source + inflow(t_new)), gain
+    gain = materialise(jnp.where(crosses, jnp.where(held, hold, split), first))
+    # Back-substitution of d0 + gain d1: the new temperatures at that power.
+    x = [None] * n
+    x[n - 1] = d0[n - 1] + gain * d1[n - 1]
+    for j in range(n - 2, -1, -1):
+        x[j] = d0[j] + gain * d1[j] - c_prime[j] * x[j + 1]
+    q = inflow([t[j] + x[j] for j in range(n)])
+    heat = [dt * (gain * src[j] + q[j]) for j in range(n)]
+    heat[-1] = heat[-1] - dt * loss
+    return jnp.stack(heat), gain
