@@ -209,12 +209,13 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     # The predictions only where a bound without the twin says an element could pass the limit; where skipped
     # they would have flagged nothing (factors 1).  Batched, a batch in which no env needs them skips them
     # (:func:`_only_where_needed`); the program holds one predicted step.
-    if line.config.n_radial > 1 or line.config.axial_conduction:
-        # No bound without the twin for these (heat paths :func:`peak_bound` leaves out): the request's own
+    if line.config.n_radial > 1:
+        # No bound without the twin with rings (heat paths :func:`peak_bound` leaves out): the request's own
         # prediction (round 0) is the check, for every env, and the search (rounds 1 on) runs only where it
         # flagged a zone; where nothing is flagged the later rounds change nothing (factors 1), so the result
         # is the same as all rounds run.  Two predicted steps in the program, but at the env's step one
         # prediction instead of three where no env of the batch is flagged (bench/NOTES.md, "The radial model").
+        # Axial conduction (the mismatched test plant) could take the same; left as it was.
         c = _filter_rounds(static, ops, c0, 0, 1)
         search = lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"])  # noqa: E731
         c = _only_where_needed(search, jnp.any(c["flagged"]), ops, c)
