@@ -272,9 +272,9 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
 
     Ring by ring (lists of ``(...)`` arrays, one stack at the end): as stacked ``(n, ...)`` arrays XLA:CPU
     fused the forward sweep into each ring's output and redid it for every ring, and the Curie decision with it;
-    the decision (one value per segment) is held in memory (``materialise``) and the two right-hand sides'
-    back-substitutions are one, at the chosen power (``T(P)`` is linear in ``P``).  Env step at 8 rings,
-    2048 envs: 1.5x faster (bench/NOTES.md, "The radial model").
+    the decision (one value per segment) and each ring's solution are held in memory (``materialise``), and the
+    two right-hand sides' back-substitutions are one, at the chosen power (``T(P)`` is linear in ``P``)
+    (bench/NOTES.md, "The radial model").
 
     Returns ``(heat, gain)``: the heat (J) each ring gains (conserving energy as :func:`conduct_radially`), and
     the induced power (W) the step used.
@@ -319,11 +319,12 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
     # Between the two powers (it is, up to rounding; and 0 where the segment gets no power at all).
     hold = jnp.clip((curie_c - surface0) / per_watt, jnp.minimum(first, other), jnp.maximum(first, other))
     gain = materialise(jnp.where(crosses, jnp.where(held, hold, split), first))
-    # Back-substitution of d0 + gain d1: the new temperatures at that power.
+    # Back-substitution of d0 + gain d1: the new temperatures at that power, each ring's held in memory (else
+    # the stacked heat below recomputes the chain from the surface for every ring).
     x = [None] * n
     x[n - 1] = d0[n - 1] + gain * d1[n - 1]
     for j in range(n - 2, -1, -1):
-        x[j] = d0[j] + gain * d1[j] - c_prime[j] * x[j + 1]
+        x[j] = materialise(d0[j] + gain * d1[j] - c_prime[j] * x[j + 1])
     q = inflow([t[j] + x[j] for j in range(n)])
     heat = [dt * (gain * src[j] + q[j]) for j in range(n)]
     heat[-1] = heat[-1] - dt * loss
