@@ -11,8 +11,8 @@ import pytest
 from scipy import special
 
 from jaxforge.physics.radial import (
-    conduct_radially,
     electrical_resistivity,
+    induce_and_conduct,
     relative_permeability,
     ring_geometry,
     ring_power_fractions,
@@ -80,8 +80,9 @@ def test_analytical_series_starts_uniform_and_keeps_the_energy():
 
 @pytest.mark.parametrize("dt", [2.5])
 def test_rings_agree_with_carslaw_and_jaeger_within_1K_at_16_rings_after_600s(dt):
-    """The ring solver of the twin (``ring_geometry``, ``conduct_radially``) with constant properties, a 130 mm
-    bar and 100 kW/m^2 on its surface, stepped at the twin's sub-step (2.5 s): core and surface at 600 s."""
+    """The ring solver of the twin (``ring_geometry``, ``induce_and_conduct``) with constant properties, a 130 mm
+    bar and 100 kW/m^2 on its surface (a negative loss from the surface ring, no induced power), stepped at the
+    twin's sub-step (2.5 s): core and surface at 600 s."""
     n, radius, length, flux = 16, 0.065, 0.1, 1e5
     k, rho, c = 30.0, 7850.0, 600.0
     with jax.enable_x64(True):
@@ -89,9 +90,11 @@ def test_rings_agree_with_carslaw_and_jaeger_within_1K_at_16_rings_after_600s(dt
         mass = rho * np.pi * radius**2 * length * np.asarray(area_fraction)
         capacity = jnp.asarray(mass * c)
         conductance = k * geometry
-        source = jnp.zeros(n).at[-1].set(flux * 2 * np.pi * radius * length)
+        surface_power = flux * 2 * np.pi * radius * length
+        share, none, curie = jnp.full(n, 1.0 / n), jnp.asarray(0.0), jnp.asarray(770.0)
         temp = jnp.zeros(n)
-        step = jax.jit(lambda t: t + conduct_radially(t, capacity, source, conductance, dt)[0] / (mass * c))
+        step = jax.jit(lambda t: t + induce_and_conduct(t, capacity, share, none, none, -surface_power, conductance,
+                                                        curie, dt)[0] / (mass * c))
         for _ in range(int(round(600.0 / dt))):
             temp = step(temp)
         temp = np.asarray(temp)

@@ -191,75 +191,18 @@ def ring_power_fractions(depth, radius, n: int):
     return share * (1.0 / ring_sum(share))
 
 
-def solve_tridiagonal(lower, diag, upper, *rhs):
-    """Thomas algorithm over the first axis (length ``n``, static, unrolled): solves ``lower_j x_{j-1} + diag_j
-    x_j + upper_j x_{j+1} = rhs_j`` (``lower_0`` and ``upper_{n-1}`` are ignored) for one or more right-hand
-    sides, which share the elimination.  Stable without pivoting for the diagonally dominant systems of the
-    implicit conduction step.  Returns one solution per right-hand side (a tuple if several)."""
-    n = diag.shape[0]
-    inv = [1.0 / diag[0]]
-    c_prime = [upper[0] * inv[0]]
-    for j in range(1, n):
-        inv.append(1.0 / (diag[j] - lower[j] * c_prime[j - 1]))  # one division per row
-        c_prime.append(upper[j] * inv[j] if j < n - 1 else jnp.zeros_like(inv[j]))
-    out = []
-    for b in rhs:
-        d_prime = [b[0] * inv[0]]
-        for j in range(1, n):
-            d_prime.append((b[j] - lower[j] * d_prime[j - 1]) * inv[j])
-        x = [None] * n
-        x[n - 1] = d_prime[n - 1]
-        for j in range(n - 2, -1, -1):
-            x[j] = d_prime[j] - c_prime[j] * x[j + 1]
-        out.append(jnp.stack(x, axis=0))
-    return out[0] if len(out) == 1 else tuple(out)
-
-
-def conduct_radially(temperature_c, heat_capacity, source, conductance, dt):
-    """One implicit (backward Euler, linearised) step of conduction between the rings of a segment.
-
-    ``temperature_c`` (n, ...) at the start of the step, ``heat_capacity`` (n, ...) J/K of each ring (its mass
-    times the specific heat at that temperature), ``source`` (n, ...) W put into each ring over the step
-    (induced power minus the surface losses on the outer ring), ``conductance`` (n - 1, ...) W/K between
-    neighbouring nodes.  The temperature change ``y`` solves ``C y / dt = source + div(G grad(T + y))``, a
-    symmetric diagonally dominant tridiagonal system; unconditionally stable.
-
-    Returns ``(heat, flow)``: the heat (J) each ring gains over the step, ``dt (source + inflow)``, with the
-    inflow computed from the new temperatures' fluxes, so that the heat of the rings adds up to ``dt *
-    sum(source)`` whatever the solver's rounding (conduction only moves heat between rings); and the flow
-    (W, (n - 1, ...)) from each node to the one inside it.  The caller adds ``heat / mass`` to the enthalpy,
-    so the step conserves energy exactly even though ``T(h)`` is linearised on the specific heat at the start
-    of the step.
-    """
-    t = temperature_c
-    matrix, inflow = _conduction_system(t, heat_capacity, conductance, dt)
-    y = solve_tridiagonal(*matrix, source + inflow(t))
-    t_new = t + y
-    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
-    flow = g * (t_new[1:] - t_new[:-1])
-    inflow = inflow(t_new)
-    return dt * (source + inflow), flow
-
-
-def _conduction_system(t, heat_capacity, conductance, dt):
-    """The tridiagonal matrix of :func:`conduct_radially` and the conduction inflow (W) at temperatures ``t``."""
-    g = jnp.broadcast_to(conductance, (t.shape[0] - 1,) + t.shape[1:])
-    zero = jnp.zeros_like(g[:1])
-    g_in = jnp.concatenate([zero, g], 0)
-    g_out = jnp.concatenate([g, zero], 0)
-    return (-g_in, heat_capacity / dt + g_in + g_out, -g_out), lambda temp: _inflow(g, temp)
-
-
-def _inflow(g, t):
-    flow = g * (t[1:] - t[:-1])
-    zero = jnp.zeros_like(flow[:1])
-    return jnp.concatenate([flow, zero], 0) - jnp.concatenate([zero, flow], 0)
-
-
 def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_above, loss, conductance, curie_c, dt):
-    """One implicit step of :func:`conduct_radially` with the induced power switching at the Curie point of the
-    surface: ``gain_below`` (W) while the surface is below ``curie_c``, ``gain_above`` above it, shared over the
-    rings by ``share`` (n, ...); ``loss`` (W) leaves the surface ring.
+    """One implicit (backward Euler, linearised) step of conduction between the rings of a segment, with the
+    induced power switching at the Curie point of the surface: ``gain_below`` (W) while the surface is below
+    ``curie_c``, ``gain_above`` above it, shared over the rings by ``share`` (n, ...); ``loss`` (W) leaves the
+    surface ring.  ``temperature_c`` (n, ...) at the start of the step, ``heat_capacity`` (n, ...) J/K of each
+    ring (its mass times the specific heat at that temperature), ``conductance`` (n - 1, ...) W/K between
+    neighbouring nodes.  The temperature change ``y`` solves ``C y / dt = source + div(G grad(T + y))``, a
+    symmetric diagonally dominant tridiagonal system (Thomas, stable without pivoting); unconditionally stable.
+    The heat each ring gains is ``dt (source + inflow)`` with the inflow from the new temperatures' fluxes, so the
+    rings' heat adds up to ``dt * sum(source)`` whatever the solver's rounding; the caller adds ``heat / mass``
+    to the enthalpy, so the step conserves energy exactly although ``T(h)`` is linearised on the specific heat
+    at the start of the step.
 
     The new temperatures are linear in the induced power ``P``: ``T(P) = T_0 + P T_1`` (two right-hand sides of
     one tridiagonal system).  The step takes the power of the side the surface starts on, unless that takes the
@@ -276,7 +219,7 @@ def induce_and_conduct(temperature_c, heat_capacity, share, gain_below, gain_abo
     two right-hand sides' back-substitutions are one, at the chosen power (``T(P)`` is linear in ``P``)
     (bench/NOTES.md, "The radial model").
 
-    Returns ``(heat, gain)``: the heat (J) each ring gains (conserving energy as :func:`conduct_radially`), and
+    Returns ``(heat, gain)``: the heat (J) each ring gains (conserving energy, above), and
     the induced power (W) the step used.
     """
     n = temperature_c.shape[0]

@@ -437,7 +437,7 @@ class HeatingLine:
         the logistic weight of width ``curie_width``); the induced power is shared over the rings by the
         penetration depth at the surface temperature and the segment's converter frequency; convection and
         radiation leave from the surface ring at its start-of-sub-step temperature; conduction between the
-        rings is implicit (``conduct_radially``).  Energy is conserved exactly: each ring's enthalpy changes by
+        rings is implicit (``induce_and_conduct``).  Energy is conserved exactly: each ring's enthalpy changes by
         the heat the step gives it."""
         n = self.config.n_radial
         dx = self.segment_length(params)
