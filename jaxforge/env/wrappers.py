@@ -209,19 +209,18 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     # The predictions only where a bound without the twin says an element could pass the limit; where skipped
     # they would have flagged nothing (factors 1).  Batched, a batch in which no env needs them skips them
     # (:func:`_only_where_needed`); the program holds one predicted step.
-    if line.config.n_radial > 1:
-        # No bound without the twin with rings (heat paths :func:`peak_bound` leaves out): the request's own
-        # prediction (round 0) is the check, for every env, and the search (rounds 1 on) runs only where it
-        # flagged a zone; where nothing is flagged the later rounds change nothing (factors 1), so the result
-        # is the same as all rounds run.  Two predicted steps in the program, but at the env's step one
+    if _has_peak_bound(line):
+        rounds = lambda ops, c: _filter_rounds(static, ops, c, 0, static["n_rounds"])  # noqa: E731
+        c = _only_where_needed(rounds, _may_pass_limit(line, ops), ops, c0)
+    else:
+        # No bound without the twin (rings, axial conduction: heat paths :func:`peak_bound` leaves out): the
+        # request's own prediction (round 0) is the check, for every env, and the search (rounds 1 on) runs only
+        # where it flagged a zone; where nothing is flagged the later rounds change nothing (factors 1), so the
+        # result is the same as all rounds run.  Two predicted steps in the program, but at the env's step one
         # prediction instead of three where no env of the batch is flagged (bench/NOTES.md, "The radial model").
-        # Axial conduction (the mismatched test plant) could take the same; left as it was.
         c = _filter_rounds(static, ops, c0, 0, 1)
         search = lambda ops, c: _filter_rounds(static, ops, c, 1, static["n_rounds"])  # noqa: E731
         c = _only_where_needed(search, jnp.any(c["flagged"]), ops, c)
-    else:
-        rounds = lambda ops, c: _filter_rounds(static, ops, c, 0, static["n_rounds"])  # noqa: E731
-        c = _only_where_needed(rounds, _may_pass_limit(line, ops), ops, c0)
     flagged, scale = c["flagged"], c["scale"]
     # Unflagged zones keep their request exactly (no rounding through the scale).
     safe = jnp.where(flagged, requested * scale, requested)
@@ -335,10 +334,16 @@ def peak_bound(line, ops: dict):
     return bound, checked
 
 
+def _has_peak_bound(line) -> bool:
+    """Whether :func:`peak_bound` holds for ``line``: not with rings or axial conduction (heat paths it leaves
+    out)."""
+    return line.config.n_radial == 1 and not line.config.axial_conduction
+
+
 def _may_pass_limit(line, ops: dict, slack: float = 0.05):
     """False where :func:`safe_zone_power`'s check cannot flag a zone: no element under a checked zone has a
-    :func:`peak_bound` above ``limit - slack``.  Always True with rings or axial conduction."""
-    if line.config.n_radial > 1 or line.config.axial_conduction:
+    :func:`peak_bound` above ``limit - slack``.  Always True without a bound (:func:`_has_peak_bound`)."""
+    if not _has_peak_bound(line):
         return jnp.asarray(True)
     bound, checked = peak_bound(line, ops)
     return jnp.any(checked & (bound[None] > ops["limit"] - slack))
