@@ -17,6 +17,11 @@ movement, then restarts production at the recipe until the bar has left.  Scored
 * constraints: no element above the limit (hold and restart), the bar stays inside the line, the strokes
   fit in the hold.  ``score = unevenness + exit_error`` (K, averaged over the stop positions), lower is better.
 
+On a radial line (``[heat_transfer] radial_rings > 1``) the temperatures are the surface (what the target
+profile and the pyrometers speak of), the limit applies to the hottest ring, and a piece counts in a window
+only if its core is within ``core_to_surface_c`` of its surface, the excess adding to its exit error (as in
+the env's reward).
+
 The line is the line file's (``--line``): the recipe, the windows, the fixed zones' hold powers; the grid's
 ``hold_power`` is the power of every controlled zone during the hold and ``zone2_hold_power`` that of the
 last fixed zone (zone 2 on the default line; the others keep their line-file hold power).
@@ -158,9 +163,6 @@ class WarmHoldSearch:
     def __init__(self, grid: GridSpec, n_segments: int = 40, batch_size: int = 1024, devices: int = 0,
                  line=None):
         plant = resolve_line(line)
-        if plant.radial_rings > 1:
-            raise ValueError(f"{plant.source}: heat_transfer.radial_rings must be 1 for the warm-hold search (its score "
-                             f"judges the surface only, not the through-heating criterion), got {plant.radial_rings}")
         grid.validate_for(plant)
         self.grid, self.plant, self.spec = grid, plant, plant.spec
         self.batch_size = batch_size
@@ -238,12 +240,18 @@ class WarmHoldSearch:
         def figures(t_end, c_end, exit_t, hold_mean, in_line, final):
             """The pattern's figures from one stop: the bar at the hold's end, the pieces after the restart."""
             dev = t_end - jnp.interp(c_end, grid, self.profile)
+            error, through = jnp.abs(exit_t - spec.target), True
+            if self.line.config.n_radial > 1:
+                # Rings: a piece counts in a window only heated through, and its core's excess over the
+                # criterion adds to its exit error (as the env's reward and objective judge it).
+                gap = jnp.abs(exit_t - final.exit_core[0])
+                error, through = error + jax.nn.relu(gap - spec.core_to_surface), gap <= spec.core_to_surface
             return dict(
                 unevenness=jnp.mean(jnp.abs(dev)),
                 spread=jnp.max(dev) - jnp.min(dev),
-                exit_error=jnp.mean(jnp.abs(exit_t - spec.target)),
-                exit_desired=jnp.mean((exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
-                exit_required=jnp.mean((exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
+                exit_error=jnp.mean(error),
+                exit_desired=jnp.mean(through & (exit_t >= spec.desired_low) & (exit_t <= spec.desired_high)),
+                exit_required=jnp.mean(through & (exit_t >= spec.required_low) & (exit_t <= spec.required_high)),
                 exit_min=jnp.min(exit_t),
                 exit_max=jnp.max(exit_t),
                 hold_mean_temperature=hold_mean,

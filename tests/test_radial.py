@@ -264,7 +264,6 @@ def test_env_on_a_radial_line_observes_the_surface_and_reports_the_core(tmp_path
 def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
     from jaxforge.calibrate.fit import Calibrator, parse_fit
     from jaxforge.estimate.enkf import Estimator, EstimatorConfig
-    from jaxforge.search import GridSpec, WarmHoldSearch
 
     path = tmp_path / "radial.toml"
     path.write_text(line_to_toml(default_line()).replace("radial_rings = 1", "radial_rings = 4"))
@@ -273,8 +272,6 @@ def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
         Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4)))
     with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
         Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
-    with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
-        WarmHoldSearch(GridSpec(), n_segments=4, line=str(path))
     from jaxforge.env import EnvConfig
 
     with pytest.raises(ValueError, match="EnvConfig.observation 'estimated'"):
@@ -296,5 +293,30 @@ def test_the_radial_line_meets_the_windows_and_the_through_heating_criterion_at_
 
     surface, core, peak = (np.asarray(x) for x in jax.jit(jax.vmap(run))(jnp.asarray([0.0, 0.2, 0.4]) * MW))
     assert np.all((surface[1] >= spec.desired_low) & (surface[1] <= spec.desired_high))
-    assert np.all(np.abs(surface[1] - core[1]) <= spec.core_to_surface) and peak[1] <= spec.max_temperature
+    assert np.all(np.abs(surface[1] - core[1]) <= spec.core_to_surface)
+    # Room for the scenarios' spread: the hottest ring at the recipe, and at zones 3-5 off (the end of zone 2,
+    # which no controller lowers), well below the limit (1079 C and 1029 C at 10 segments).
+    assert peak[1] <= spec.max_temperature - 15.0 and peak[0] <= spec.max_temperature - 50.0
     assert surface[0].mean() <= 1030.0 and surface[2].mean() >= 1090.0  # zones 3-5 have authority
+
+
+def test_the_warm_hold_search_on_rings_counts_only_pieces_heated_through(tmp_path):
+    """The search's score on a radial line judges the core too: with a criterion no piece meets, no piece is in
+    a window and every piece's exit error grows by its core's excess (the radial line at 4 rings)."""
+    from jaxforge.search import GridSpec, run
+
+    text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
+    grid = GridSpec(base=(60.0,), delta=(4.0,), n_turns=(8,), hold_speed=(0.04,), hold_power=(0.1,),
+                    zone2_hold_power=(0.5,), stop_heads=(22.0,))
+    scores = {}
+    for criterion in (100.0, 1.0):
+        path = tmp_path / f"radial-{criterion:g}.toml"
+        path.write_text(text.replace("radial_rings = 16", "radial_rings = 4")
+                        .replace("core_to_surface_c = 100.0", f"core_to_surface_c = {criterion}"))
+        scores[criterion] = run(grid, n_segments=8, line=str(path))[2]
+    loose, tight = scores[100.0], scores[1.0]
+    assert loose["exit_required"][0] > 0.9 and tight["exit_required"][0] == 0.0 and tight["exit_desired"][0] == 0.0
+    # Same physics (the criterion is a judgement, not a parameter): the same hold, the same peak.
+    np.testing.assert_allclose(tight["unevenness"], loose["unevenness"], rtol=1e-6)
+    np.testing.assert_allclose(tight["peak_temperature"], loose["peak_temperature"], rtol=1e-6)
+    assert tight["exit_error"][0] > loose["exit_error"][0] + 10.0  # the core lags the surface by tens of K
