@@ -81,7 +81,7 @@ def prior_innovation(estimator: Estimator, params: EstimatorParams, predicted: E
     it): the same predicted reading as the filter's ``correct`` computes for its first reading."""
     lp = params.line
     segment, _ = estimator.line.segment_at(lp, predicted.tail, lp.pyrometer_position)
-    h = predicted.bar.enthalpy[:, 0, :][:, segment]  # (members, pyrometers)
+    h = estimator.surface_enthalpy(predicted)[:, segment]  # (members, pyrometers): the surface they see
     y = temperature(h, lp.cp_scale) + predicted.bias
     n = y.shape[0]
     mean = jnp.mean(y, axis=0)

@@ -24,6 +24,12 @@ from zones the bar has passed.  Readings are screened first: NaN, inf or implaus
 (a real pyrometer's noise never repeats) -> ``STUCK``; an innovation beyond ``gate`` standard deviations
 -> ``OUTLIER``.  A screened reading is not used and is counted; the filter goes on with the others.
 
+On a radial twin (``LineConfig.n_radial > 1``) every member carries every ring of every segment; the
+pyrometers read the surface ring, and a reading corrects all rings of the segments near it (each ring at its
+segment's position along the bar): the core, never measured, is corrected through its ensemble covariance
+with the surface, which the members' conduction builds.  :meth:`Estimator.temperature` is the surface (what
+the controller's full observation is), :meth:`Estimator.core_temperature` the axis.
+
 Everything is a pure, jittable function of (estimator state, measurement): the evaluation runs it vmapped
 over episodes, the edge controller runs it once per cycle.
 """
@@ -161,10 +167,6 @@ class Estimator:
     """The ensemble filter for a static :class:`EstimatorConfig` (stateless, like the twin)."""
 
     def __init__(self, config: EstimatorConfig = EstimatorConfig()):
-        if config.line.n_radial > 1:
-            raise ValueError(f"EstimatorConfig.line.n_radial must be 1: the filter's members and its corrections are "
-                             f"lumped segments (one enthalpy each); got n_radial = {config.line.n_radial} (a line file "
-                             f"with [heat_transfer] radial_rings > 1)")
         self.config = config
         self.line = HeatingLine(config.line)
 
@@ -172,7 +174,8 @@ class Estimator:
     def init(self, params: EstimatorParams, key, tail, temperature_c=None) -> EstimatorState:
         """A fresh filter: the line's drift unknown (gains, loss, biases drawn from their priors) and a bar
         with its tail at ``tail`` (m), at the entry temperature, or around ``temperature_c`` ((n_segments,) C:
-        a filter started while a bar is already in the line)."""
+        a filter started while a bar is already in the line).  With rings every ring of a segment starts at
+        the segment's temperature."""
         m, lp = self.config.n_members, params.line
         k_gain, k_loss, k_bias, k_bar, k_next = jax.random.split(key, 5)
         n_zones, n_pyro = self.config.line.n_zones, lp.pyrometer_position.shape[-1]
@@ -215,6 +218,28 @@ class Estimator:
         head = jnp.asarray(tail, lp.bar_length.dtype) + lp.bar_length
         return jax.vmap(lambda t: self.line.initial_state(lp, temperature_c=t[None], head_position=head))(t0)
 
+    # ---------------------------------------------------------------------------------- rings
+    @property
+    def n_rings(self) -> int:
+        """Rings per segment in every member (1: the lumped twin)."""
+        return self.config.line.n_radial
+
+    def ring_enthalpy(self, state: EstimatorState):
+        """(n_members, n_rings, n_segments) J/kg, every member's ring enthalpies, core first and the surface
+        last (one ring for the lumped twin)."""
+        h = state.bar.enthalpy  # (members, 1, n_segments), or (members, n_rings, 1, n_segments) with rings
+        return h if self.n_rings == 1 else h[:, :, 0, :]
+
+    def _with_ring_enthalpy(self, bar: LineState, h) -> LineState:
+        """The members' bars with the ring enthalpies ``h`` ((n_members, n_rings, n_segments))."""
+        return bar.replace(enthalpy=h if self.n_rings == 1 else h[:, :, None, :])
+
+    def surface_enthalpy(self, state: EstimatorState):
+        """(n_members, n_segments) J/kg of the surface ring: what the pyrometers read (the segment in 1-D)."""
+        if self.n_rings == 1:
+            return state.bar.enthalpy[:, 0, :]
+        return state.bar.enthalpy[:, -1, 0, :]
+
     # ---------------------------------------------------------------------------------- step
     def update(self, params: EstimatorParams, state: EstimatorState, m: Measurement) -> EstimatorState:
         """One control period: predict every member over it with the measured powers and movement, then
@@ -237,11 +262,13 @@ class Estimator:
 
         bar = jax.vmap(member)(state.bar, state.gain, jnp.clip(state.loss, *LOSS_RANGE))
         # Model error: a fraction of what the period changed plus a little everywhere, on the segments
-        # still in the line.
-        dh = bar.enthalpy - state.bar.enthalpy
+        # still in the line.  With rings every ring draws its own error, of the size its own change sets
+        # (the core, which changes slowly, is disturbed less than the skin the coils heat).
+        h_new = self.ring_enthalpy(state.replace(bar=bar))
+        dh = h_new - self.ring_enthalpy(state)
         spread = params.process_relative * jnp.abs(dh) + params.process_std * CP_NOMINAL
-        h = bar.enthalpy + jnp.where(bar.sheared, 0.0, spread * jax.random.normal(k_h, dh.shape))
-        bar = bar.replace(enthalpy=h)
+        h = h_new + jnp.where(bar.sheared, 0.0, spread * jax.random.normal(k_h, dh.shape))
+        bar = self._with_ring_enthalpy(bar, h)
         gain = jnp.clip(state.gain + params.gain_walk * jax.random.normal(k_gain, state.gain.shape), *GAIN_RANGE)
         bias = state.bias + params.bias_walk * jax.random.normal(k_bias, state.bias.shape)
         return state.replace(bar=bar, gain=gain, bias=bias, tail=jnp.asarray(m.tail, jnp.float32), key=key)
@@ -265,6 +292,8 @@ class Estimator:
         lp = params.line
         cfg = self.config
         n_seg, n_members = cfg.line.n_segments, cfg.n_members
+        n_rings = self.n_rings
+        n_h = n_rings * n_seg  # the enthalpies in the state vector: ring by ring (core first), segments within
         n_zones = cfg.line.n_zones
         usable, status, repeats = screened
         reading = jnp.where(usable, jnp.asarray(m.pyrometer, jnp.float32), 0.0)
@@ -272,21 +301,24 @@ class Estimator:
         pos = lp.pyrometer_position
         segment, _ = self.line.segment_at(lp, state.tail, pos)
         # Localisation weights of each reading: segments by distance along the bar, the zone gains of the
-        # zones upstream of the pyrometer, the loss scale always, the biases only the reading's own.
+        # zones upstream of the pyrometer, the loss scale always, the biases only the reading's own.  Every
+        # ring of a segment lies at the segment's position along the bar.
         seg_dist = (jnp.arange(n_seg)[None, :] - segment[:, None]) * dx
-        rho_seg = gaspari_cohn(seg_dist / cfg.localization_m)
+        rho_seg = jnp.tile(gaspari_cohn(seg_dist / cfg.localization_m), (1, n_rings))
         zone_start = lp.coil_start[::cfg.line.coils_per_zone]
         rho_gain = (zone_start[None, :] < pos[:, None]).astype(jnp.float32)
         n_pyro = pos.shape[-1]
         rho = jnp.concatenate([rho_seg, rho_gain, jnp.ones((n_pyro, 1)), jnp.eye(n_pyro)], axis=1)
         variance = params.noise**2
 
-        x0 = jnp.concatenate([state.bar.enthalpy[:, 0, :], state.gain, state.loss[:, None], state.bias], axis=1)
+        h0 = self.ring_enthalpy(state)
+        x0 = jnp.concatenate([h0.reshape(n_members, n_h), state.gain, state.loss[:, None], state.bias], axis=1)
+        surface = (n_rings - 1) * n_seg  # where the surface ring's segments start in the state vector
 
         def one(carry, j, gated=True):
             x, outlier = carry
-            h_j = x[:, segment[j]]
-            y = temperature(h_j, lp.cp_scale) + x[:, n_seg + n_zones + 1 + j]
+            h_j = x[:, surface + segment[j]]  # a pyrometer sees the surface
+            y = temperature(h_j, lp.cp_scale) + x[:, n_h + n_zones + 1 + j]
             y_mean = jnp.mean(y)
             ya = y - y_mean
             s = jnp.sum(ya**2) / (n_members - 1) + variance
@@ -309,13 +341,13 @@ class Estimator:
         lost = (n_usable >= 2) & (2 * jnp.sum(outlier) > n_usable)
         x, outlier = jax.lax.cond(lost, lambda: jax.lax.scan(lambda c, j: one(c, j, False), carry0,
                                                              jnp.arange(n_pyro))[0], lambda: (x, outlier))
-        h = x[:, :n_seg]
-        h = jnp.where(state.bar.sheared[:, 0, :], state.bar.enthalpy[:, 0, :], h)
+        h = x[:, :n_h].reshape(n_members, n_rings, n_seg)
+        h = jnp.where(state.bar.sheared[:, None, 0, :], h0, h)  # a cut piece keeps its record
         status = jnp.where(outlier, OUTLIER, status)
-        bar = state.bar.replace(enthalpy=h[:, None, :])
+        bar = self._with_ring_enthalpy(state.bar, h)
         return state.replace(
-            bar=bar, gain=jnp.clip(x[:, n_seg:n_seg + n_zones], *GAIN_RANGE),
-            loss=jnp.clip(x[:, n_seg + n_zones], *LOSS_RANGE), bias=x[:, n_seg + n_zones + 1:],
+            bar=bar, gain=jnp.clip(x[:, n_h:n_h + n_zones], *GAIN_RANGE),
+            loss=jnp.clip(x[:, n_h + n_zones], *LOSS_RANGE), bias=x[:, n_h + n_zones + 1:],
             last_reading=jnp.where(jnp.isfinite(m.pyrometer) & m.present, jnp.asarray(m.pyrometer, jnp.float32),
                                    state.last_reading),
             repeats=repeats, status=status,
@@ -324,13 +356,32 @@ class Estimator:
 
     # -------------------------------------------------------------------------------- output
     def temperature(self, params: EstimatorParams, state: EstimatorState):
-        """(mean, standard deviation) of the segment temperatures over the ensemble, C and K, (n_segments,)."""
-        t = temperature(state.bar.enthalpy[:, 0, :], params.line.cp_scale)
+        """(mean, standard deviation) of the segment temperatures over the ensemble, C and K, (n_segments,):
+        the surface with rings (what the pyrometers see and the controller's full observation is)."""
+        t = temperature(self.surface_enthalpy(state), params.line.cp_scale)
+        return jnp.mean(t, axis=0), jnp.std(t, axis=0, ddof=1)
+
+    def core_temperature(self, params: EstimatorParams, state: EstimatorState):
+        """(mean, standard deviation) over the ensemble of the temperature on the bar's axis, C and K,
+        (n_segments,): never measured, inferred through the twin's conduction (the segment in 1-D)."""
+        t = temperature(self.ring_enthalpy(state)[:, 0, :], params.line.cp_scale)
+        return jnp.mean(t, axis=0), jnp.std(t, axis=0, ddof=1)
+
+    def ring_temperature(self, params: EstimatorParams, state: EstimatorState):
+        """(mean, standard deviation) over the ensemble of every ring's temperature, C and K,
+        (n_segments, n_rings), core first (as ``HeatingLine.ring_temperature``)."""
+        t = jnp.moveaxis(temperature(self.ring_enthalpy(state), params.line.cp_scale), 1, -1)
         return jnp.mean(t, axis=0), jnp.std(t, axis=0, ddof=1)
 
     def exit_temperature(self, state: EstimatorState):
-        """(n_segments,) C, the ensemble mean of each piece's temperature at the shear (NaN before its cut)."""
+        """(n_segments,) C, the ensemble mean of each piece's (surface) temperature at the shear (NaN before
+        its cut)."""
         return jnp.mean(state.bar.exit_temperature[:, 0, :], axis=0)
+
+    def exit_core(self, state: EstimatorState):
+        """(n_segments,) C, the ensemble mean of each piece's core temperature at the shear (NaN before its
+        cut; the exit temperature in 1-D)."""
+        return jnp.mean(state.bar.exit_core[:, 0, :], axis=0)
 
     def on_line(self, state: EstimatorState):
         """(n_segments,) segments not yet cut (the same in every member: the movement is measured)."""
