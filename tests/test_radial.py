@@ -263,19 +263,94 @@ def test_env_on_a_radial_line_observes_the_surface_and_reports_the_core(tmp_path
 
 def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
     from jaxforge.calibrate.fit import Calibrator, parse_fit
+    from jaxforge.env import EnvConfig
     from jaxforge.estimate.enkf import Estimator, EstimatorConfig
 
     path = tmp_path / "radial.toml"
     path.write_text(line_to_toml(default_line()).replace("radial_rings = 1", "radial_rings = 4"))
     radial = load_line(path)
-    with pytest.raises(ValueError, match="EstimatorConfig.line.n_radial"):
-        Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4)))
     with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
         Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
-    from jaxforge.env import EnvConfig
+    # The estimator has rings now (the tests below): it and the env's estimated observation accept them.
+    assert Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4))).n_rings == 4
+    EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
 
-    with pytest.raises(ValueError, match="EnvConfig.observation 'estimated'"):
-        EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
+
+def _radial_line(tmp_path, rings: int):
+    """jaxforge/data/lines/radial.toml with ``rings`` rings (its calibration is at 16)."""
+    text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
+    path = tmp_path / f"radial-{rings}.toml"
+    path.write_text(text.replace("radial_rings = 16", f"radial_rings = {rings}"))
+    return load_line(path)
+
+
+def test_the_estimator_on_rings_infers_the_core_from_the_surface_readings(tmp_path):
+    """A bar through the radial twin (4 rings, 8 segments) at the recipe, read by pyrometers with 3 K noise;
+    the filter (16 members) starts 60 K too warm.  Corrected by the readings, its surface and its core (never
+    measured: the correction reaches it through the members' conduction) end far closer to the truth than
+    the same filter run open loop (no readings), which carries the wrong start through the line."""
+    from jaxforge.estimate import Estimator, EstimatorConfig, Measurement, estimator_params
+
+    radial = _radial_line(tmp_path, 4)
+    cfg = line_config(radial, n_segments=8)
+    twin, lp = HeatingLine(cfg), line_params(radial, cfg)
+    recipe = jnp.asarray(radial.recipe_power, jnp.float32)
+    est = Estimator(EstimatorConfig(line=cfg, n_members=16))
+    params = estimator_params(lp, entry_temperature=80.0)  # the bar enters at 20 C
+
+    @jax.jit
+    def run(key):
+        k_noise, k_est = jax.random.split(key)
+        s = twin.initial_state(lp, temperature_c=20.0, head_position=2.0)
+        e = est.init(params, k_est, s.tail[0])
+
+        def body(c, k):
+            s, e, blind = c
+            s, rec = twin.step(lp, s, recipe)
+            t = twin.temperature(lp, s)[0]
+            true, present, _ = twin.pyrometer_view(lp, s.tail[0], t, s.sheared[0])
+            m = Measurement(jnp.where(present, true + 3.0 * jax.random.normal(k, true.shape), true), present,
+                            rec.zone_power, s.tail[0], s.mode)
+            e = est.update(params, e, m)
+            blind = est.update(params, blind, m._replace(present=jnp.zeros_like(present)))
+            core = twin.core_temperature(lp, s)[0]
+            errors = [est.temperature(params, x)[0] - t for x in (e, blind)]
+            errors += [est.core_temperature(params, x)[0] - core for x in (e, blind)]
+            return (s, e, blind), (jnp.stack(errors), ~s.sheared[0])
+
+        (_, e, _), (err, on) = jax.lax.scan(body, (s, e, e), jax.random.split(k_noise, 130))
+        return err, on, est.ring_temperature(params, e)[0]
+
+    err, on, rings = (np.asarray(x) for x in run(jax.random.PRNGKey(0)))
+    assert rings.shape == (8, 4)
+    # From the head's passing zone 2 (period 40, tail 6.8 m) to the bar under the finishing zones.
+    err, on = err[40:], on[40:]
+    rms = np.sqrt(np.array([np.mean(e[on] ** 2) for e in np.moveaxis(err, 1, 0)]))
+    surface, surface_blind, core, core_blind = rms
+    assert surface < 0.6 * surface_blind and surface < 2.5
+    assert core < 0.4 * core_blind and core < 3.0
+
+
+def test_the_estimated_observation_on_a_radial_line_runs_an_episode(tmp_path):
+    """The env with faulty pyrometers and a radial estimator in the loop: the observation is the estimated
+    surface, finite; the estimate at the shear (surface and core) within a few K of the truth."""
+    from jaxforge.env import EnvConfig, HeatingEnv, wrap
+    from jaxforge.evaluate import controllers as ctl
+    from jaxforge.evaluate.rollout import episode_keys, estimate_metrics, run_episodes
+
+    radial = _radial_line(tmp_path, 4)
+    env = wrap(HeatingEnv(EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated",
+                                    sensors="faulty", estimator_members=16)))
+    assert env.estimator.n_rings == 4
+    params = env.default_params("train")
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
+    assert np.all(np.isfinite(np.asarray(obs)))
+    rec = run_episodes(env, params, ctl.recipe(env, params, 0.2 * MW), episode_keys(jax.random.PRNGKey(0), 2))
+    assert rec["finished"].all()
+    m = estimate_metrics(rec)
+    assert m["estimate_samples_exit"] == 8 and m["estimate_samples_exit_core"] == 8
+    # Train-scenario physics drawn around the twin: the unmeasured core is off by more (4.8 K over these 8 pieces).
+    assert m["estimate_rms_exit"] < 3.0 and m["estimate_rms_exit_core"] < 10.0
 
 
 def test_the_radial_line_meets_the_windows_and_the_through_heating_criterion_at_the_recipe():

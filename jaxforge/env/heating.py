@@ -143,10 +143,6 @@ class EnvConfig:
             if max(self.line.n_radial, self.plant.radial_rings) > 1:
                 raise ValueError("EnvConfig.mode 'production' needs a lumped twin (radial_rings = 1) for now, got "
                                  f"{max(self.line.n_radial, self.plant.radial_rings)} rings")
-        if self.observation == "estimated" and max(self.line.n_radial, self.plant.radial_rings) > 1:
-            raise ValueError("EnvConfig.observation 'estimated' needs a lumped twin: the estimator has no radial "
-                             f"model (LineConfig.n_radial = {self.line.n_radial}, the line's radial_rings = "
-                             f"{self.plant.radial_rings}); use another observation or radial_rings = 1")
         layout = (self.plant.n_zones, self.plant.coils_per_zone)
         if (self.line.n_zones, self.line.coils_per_zone) != layout:
             raise ValueError(f"EnvConfig.line has {self.line.n_zones} zones x {self.line.coils_per_zone} coils, the "
@@ -257,10 +253,9 @@ class HeatingEnv:
         self.config = config
         self.line = HeatingLine(config.line)
         self.spec = config.plant.spec
-        # The estimator has no radial model: with rings it is built lumped, and used only by the "estimated"
-        # observation, which EnvConfig refuses with rings.
-        self.estimator = Estimator(EstimatorConfig(line=dataclasses.replace(config.model, n_radial=1),
-                                                   n_members=config.estimator_members))
+        # The estimator's members are the controller's twin, rings included (its temperature is the surface,
+        # what the "full" observation of a radial line is too).
+        self.estimator = Estimator(EstimatorConfig(line=config.model, n_members=config.estimator_members))
         self._pyrometer_zones = config.plant.pyrometer_zones()
 
     # ------------------------------------------------------------------------------------ params
@@ -668,7 +663,8 @@ class HeatingEnv:
     def estimate_errors(self, state_old: EnvState, state: EnvState, params: EnvParams) -> dict:
         """How far the estimate is from the truth this period (K, NaN where there is nothing to compare):
         at the shear (``estimate_error_exit``, per piece cut in the period: estimated minus true exit
-        temperature) and at the end of the last fixed zone (``estimate_error_upstream``: the segment
+        temperature; on a radial line with a radial estimator also ``estimate_error_exit_core``, of the
+        core) and at the end of the last fixed zone (``estimate_error_upstream``: the segment's surface
         there), with the readings the estimator rejected (``pyrometers_rejected``)."""
         est = state.sensing.estimator
         ls, lp = state.line, state.params
@@ -681,7 +677,11 @@ class HeatingEnv:
         t_true = self.line.temperature(lp, ls)[0]
         err_up = jnp.where(inside & ~ls.sheared[0, i], mean[i] - t_true[i], jnp.nan)
         rejected = jnp.sum(est.rejected - state_old.sensing.estimator.rejected)
-        return {"estimate_error_exit": err_exit, "estimate_error_upstream": err_up, "pyrometers_rejected": rejected}
+        errors = {"estimate_error_exit": err_exit, "estimate_error_upstream": err_up, "pyrometers_rejected": rejected}
+        if self.line.config.n_radial > 1 and self.estimator.n_rings > 1:  # the core, never measured, at the shear
+            errors["estimate_error_exit_core"] = jnp.where(cut, self.estimator.exit_core(est) - ls.exit_core[0],
+                                                           jnp.nan)
+        return errors
 
     def episode_metrics(self, info) -> dict:
         """Per-episode figures to log at an episode's end (the EpisodeMetrics wrapper reads them from the

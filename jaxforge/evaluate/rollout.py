@@ -49,6 +49,10 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
     n_seg = env.config.line.n_segments
     estimated = env.config.observation == "estimated"
     radial = env.config.line.n_radial > 1  # the twin has a core: the records judge it too
+    # The estimator's errors it records: at the shear, upstream, and the core at the shear where both the
+    # twin and the estimator have rings.
+    estimate_names = ("exit", "upstream") + (("exit_core",) if estimated and radial and env.estimator.n_rings > 1
+                                             else ())
 
     def one(ctrl_params, key):
         k_reset, k_run = jax.random.split(key)
@@ -74,7 +78,7 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
                 record["filter_kwh"] = record["filter_kwh"] + live * jnp.sum(info["filter_power_cut"]) * \
                     state.params.control_period / 3.6e6
             if estimated:  # the estimator's error against the truth (K^2 summed, and counted)
-                for name in ("exit", "upstream"):
+                for name in estimate_names:
                     e = info[f"estimate_error_{name}"]
                     ok = jnp.isfinite(e) & live
                     record[f"estimate_sq_{name}"] += jnp.sum(jnp.where(ok, e, 0.0) ** 2)
@@ -102,6 +106,8 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
             record.update(estimate_sq_exit=jnp.asarray(0.0), estimate_n_exit=jnp.asarray(0, jnp.int32),
                           estimate_sq_upstream=jnp.asarray(0.0), estimate_n_upstream=jnp.asarray(0, jnp.int32),
                           pyrometers_rejected=jnp.asarray(0, jnp.int32))
+            if "exit_core" in estimate_names:
+                record.update(estimate_sq_exit_core=jnp.asarray(0.0), estimate_n_exit_core=jnp.asarray(0, jnp.int32))
         carry = (obs, state, memory, jnp.asarray(False), record)
         (_, _, _, done, record), traj = jax.lax.scan(body, carry, jax.random.split(k_run, n_steps))
         record["finished"] = done
@@ -266,11 +272,14 @@ def filter_metrics(record: dict) -> dict:
 
 def estimate_metrics(record: dict) -> dict:
     """RMS error of the estimated temperatures (K) at the shear (per piece) and at the end of the fixed
-    zones (per period), and the pyrometer readings the estimator rejected; empty without an estimator."""
+    zones (per period), of the core at the shear with rings (``estimate_rms_exit_core``), and the pyrometer
+    readings the estimator rejected; empty without an estimator."""
     if "estimate_sq_exit" not in record:
         return {}
     out = {}
-    for name in ("exit", "upstream"):
+    for name in ("exit", "upstream", "exit_core"):
+        if f"estimate_sq_{name}" not in record:
+            continue
         n = int(np.sum(record[f"estimate_n_{name}"]))
         out[f"estimate_rms_{name}"] = float(np.sqrt(np.sum(record[f"estimate_sq_{name}"]) / max(n, 1)))
         out[f"estimate_samples_{name}"] = n
