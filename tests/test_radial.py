@@ -395,3 +395,37 @@ def test_the_warm_hold_search_on_rings_counts_only_pieces_heated_through(tmp_pat
     np.testing.assert_allclose(tight["unevenness"], loose["unevenness"], rtol=1e-6)
     np.testing.assert_allclose(tight["peak_temperature"], loose["peak_temperature"], rtol=1e-6)
     assert tight["exit_error"][0] > loose["exit_error"][0] + 10.0  # the core lags the surface by tens of K
+
+
+def test_the_safety_filter_on_rings_starts_from_the_bars_own_temperatures_whatever_the_specific_heat_it_is_told(
+        tmp_path):
+    """The filter predicts at the hottest corner of its uncertainty, the lowest specific heat among it; the rings'
+    enthalpy is re-expressed under it, so the prediction starts where the bar is (read as it was, the same
+    enthalpy under 10 % less specific heat is a bar about 100 K hotter, and the filter cut zones far below the
+    limit).  A plant at the nominal physics told a specific heat of 0.9-1.1: an action that keeps the hottest ring
+    70 K below the limit is left alone, full power is still held at the limit."""
+    from jaxforge.env import EnvConfig, HeatingEnv, Scenario, wrap
+    from jaxforge.env.scenarios import Uncertainty
+
+    text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
+    path = tmp_path / "radial-4.toml"
+    path.write_text(text.replace("radial_rings = 16", "radial_rings = 4"))
+    plant = load_line(path)
+    env = wrap(HeatingEnv(EnvConfig(line=line_config(plant, n_segments=8), plant=plant, safety_filter="on")))
+    params = env.default_params(Scenario.fixed(), safety_uncertainty=Uncertainty.ranges(cp_scale=(0.9, 1.1)))
+    limit = env.spec.max_temperature - float(params.safety_margin)
+
+    @jax.jit
+    def episode(action):
+        """The hottest ring and the filter's flags at every step of an episode at a constant action."""
+        def body(state, key):
+            _, state, _, _, _, info = env.step_env(key, state, action, params)
+            return state, (info["peak_temperature"], info["filter_active"])
+
+        _, state = env.reset(jax.random.PRNGKey(0), params)
+        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(1), int(params.max_steps)))[1]
+
+    peak, active = (np.asarray(x) for x in episode(env.power_to_action(jnp.full((3,), 0.1 * MW), params)))
+    assert peak.max() < limit - 70.0 and not active.any()
+    peak, active = (np.asarray(x) for x in episode(jnp.ones(env.num_actions)))
+    assert active.any() and peak.max() <= limit + 1e-3

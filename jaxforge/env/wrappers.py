@@ -156,13 +156,23 @@ def predicted_peaks(line, lp, line_state, temperature, zone_power):
     estimated ones) at the zone powers ``zone_power`` (W); and the bars' tails at its end (m).  Only
     ``line_state``'s positions, modes and clocks are used: the heat content is ``temperature`` under ``lp``."""
     if line.config.n_radial > 1:
-        # Rings: one temperature per segment cannot give the core, so the state's own rings (the radial twin is
-        # simulation only: the estimator, and so deployment, is 1-D), the hottest ring as the start of the peak.
+        # Rings: one temperature per segment cannot give the core, so the state's own rings, whose enthalpy the
+        # caller has expressed under ``lp``'s specific heat (:func:`rings_under`), the hottest ring as the start
+        # of the peak.
         start = line_state.replace(max_temperature=jnp.max(line.ring_temperature(lp, line_state), axis=-1))
     else:
         start = line_state.replace(enthalpy=enthalpy(temperature, lp.cp_scale), max_temperature=temperature)
     end, _ = line.step(lp, start, zone_power)
     return end.max_temperature, end.tail
+
+
+def rings_under(line_state, cp_scale, cp_scale_model):
+    """``line_state`` with its ring enthalpies (J/kg, taken under the specific heat ``cp_scale``: the twin's own)
+    re-expressed under ``cp_scale_model`` (the prediction's): the same ring temperatures.  The prediction then
+    starts where the bar is; read under a lower specific heat the same enthalpy is a hotter bar (at 1050 C
+    about 50 K hotter for 5 % less), and the filter cut zones whose hottest ring was 50 K below the limit."""
+    ring_t = temperature_of(line_state.enthalpy, cp_scale)
+    return line_state.replace(enthalpy=enthalpy(ring_t, cp_scale_model))
 
 
 def zone_reach(line, lp, tail_start, tail_end, sheared, zone_lo, zone_hi):
@@ -431,9 +441,11 @@ def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_
     else:
         zones = env.config.controlled
         lo, hi = controlled_zone_bounds(env, params.line)
+    temperature = env.line.temperature(lp, ls)
+    if env.line.config.n_radial > 1:
+        ls = rings_under(ls, lp.cp_scale, lp_worst.cp_scale)
     safe_power, scale, flagged = safe_zone_power(
-        env.line, lp_worst, ls, env.line.temperature(lp, ls), zone_power, zones, lo, hi, limit,
-        env.config.safety_iterations)
+        env.line, lp_worst, ls, temperature, zone_power, zones, lo, hi, limit, env.config.safety_iterations)
     if not with_fixed:
         return env.controlled_power(safe_power), flagged
     fixed = np.asarray(env.config.fixed, int)
