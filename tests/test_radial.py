@@ -271,6 +271,13 @@ def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
     radial = load_line(path)
     with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
         Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
+    from jaxforge.env import HeatingEnv
+    from jaxforge.env.wrappers import safe_setpoints
+
+    env = HeatingEnv(EnvConfig(line=line_config(radial, n_segments=4), plant=radial, safety_filter="on"))
+    with pytest.raises(ValueError, match="LineConfig.n_radial = 4 rings"):  # the edge's filter: surface only
+        safe_setpoints(env, env.default_params("train"), jnp.zeros(3), jnp.full(4, 900.0), jnp.ones(4, bool),
+                       10.0, 300.0, False, 0.0)
     # The estimator has rings now (the tests below): it and the env's estimated observation accept them.
     assert Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4))).n_rings == 4
     EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")

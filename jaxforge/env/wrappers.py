@@ -474,6 +474,12 @@ def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_ho
     (:class:`~jaxforge.env.scenarios.Uncertainty`; default ``params.safety_uncertainty``, the training
     scenario's).  The period is predicted with the line's own movement: line speed, or the warm-hold pattern
     from ``hold_time`` (no automatic hold: the line reports it).  Returns ``(safe powers W, flagged zones)``."""
+    if env.line.config.n_radial > 1:
+        # One temperature per segment is the surface on a radial line; rings started at it are no bound on a
+        # hottest ring that lies under the surface (12-34 K above it after a finishing coil), so refuse.
+        raise ValueError(f"safe_setpoints takes one temperature per segment and the env's twin has "
+                         f"LineConfig.n_radial = {env.line.config.n_radial} rings: on a radial line the filter "
+                         f"needs the rings (the estimator's ring_temperature), which it does not take yet")
     lp = params.line.replace(hold_start=jnp.asarray(jnp.inf, params.line.hold_start.dtype))
     temperature = jnp.asarray(temperature, jnp.float32)
     ls = env.line.initial_state(lp, temperature_c=temperature[None])
