@@ -154,7 +154,8 @@ def predicted_peaks(line, lp, line_state, temperature, zone_power):
     """Each element's highest temperature (C) over the coming control period, predicted by the twin ``line``
     with the parameters ``lp`` from the temperatures ``temperature`` ((n_bars, n_segments), C: the measured or
     estimated ones) at the zone powers ``zone_power`` (W); and the bars' tails at its end (m).  Only
-    ``line_state``'s positions, modes and clocks are used: the heat content is ``temperature`` under ``lp``."""
+    ``line_state``'s positions, modes and clocks are used: the heat content is ``temperature`` under ``lp``
+    (with rings: ``line_state``'s ring enthalpies, expressed under ``lp``'s specific heat)."""
     if line.config.n_radial > 1:
         # Rings: one temperature per segment cannot give the core, so the state's own rings, whose enthalpy the
         # caller has expressed under ``lp``'s specific heat (:func:`rings_under`), the hottest ring as the start
@@ -170,7 +171,7 @@ def rings_under(line_state, cp_scale, cp_scale_model):
     """``line_state`` with its ring enthalpies (J/kg, taken under the specific heat ``cp_scale``: the twin's own)
     re-expressed under ``cp_scale_model`` (the prediction's): the same ring temperatures.  The prediction then
     starts where the bar is; read under a lower specific heat the same enthalpy is a hotter bar (at 1050 C
-    about 50 K hotter for 5 % less), and the filter cut zones whose hottest ring was 50 K below the limit."""
+    about 50 K hotter for 5 % less), and the filter cut zones whose hottest ring was 45 K below the limit."""
     ring_t = temperature_of(line_state.enthalpy, cp_scale)
     return line_state.replace(enthalpy=enthalpy(ring_t, cp_scale_model))
 
