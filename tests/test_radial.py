@@ -283,11 +283,15 @@ def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
     EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
 
 
-def _radial_line(tmp_path, rings: int):
-    """jaxforge/data/lines/radial.toml with ``rings`` rings (its calibration is at 16)."""
+def _radial_line(tmp_path, rings: int, core_to_surface: float | None = None):
+    """jaxforge/data/lines/radial.toml with ``rings`` rings (its calibration is at 16), and another
+    through-heating criterion (K) if given."""
     text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
-    path = tmp_path / f"radial-{rings}.toml"
-    path.write_text(text.replace("radial_rings = 16", f"radial_rings = {rings}"))
+    text = text.replace("radial_rings = 16", f"radial_rings = {rings}")
+    if core_to_surface is not None:
+        text = text.replace("core_to_surface_c = 100.0", f"core_to_surface_c = {core_to_surface}")
+    path = tmp_path / f"radial-{rings}-{core_to_surface}.toml"
+    path.write_text(text)
     return load_line(path)
 
 
@@ -387,15 +391,11 @@ def test_the_warm_hold_search_on_rings_counts_only_pieces_heated_through(tmp_pat
     a window and every piece's exit error grows by its core's excess (the radial line at 4 rings)."""
     from jaxforge.search import GridSpec, run
 
-    text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
     grid = GridSpec(base=(60.0,), delta=(4.0,), n_turns=(8,), hold_speed=(0.04,), hold_power=(0.1,),
                     zone2_hold_power=(0.5,), stop_heads=(22.0,))
     scores = {}
     for criterion in (100.0, 1.0):
-        path = tmp_path / f"radial-{criterion:g}.toml"
-        path.write_text(text.replace("radial_rings = 16", "radial_rings = 4")
-                        .replace("core_to_surface_c = 100.0", f"core_to_surface_c = {criterion}"))
-        scores[criterion] = run(grid, n_segments=8, line=str(path))[2]
+        scores[criterion] = run(grid, n_segments=8, line=_radial_line(tmp_path, 4, criterion))[2]
     loose, tight = scores[100.0], scores[1.0]
     assert loose["exit_required"][0] > 0.9 and tight["exit_required"][0] == 0.0 and tight["exit_desired"][0] == 0.0
     # Same physics (the criterion is a judgement, not a parameter): the same hold, the same peak.
@@ -411,28 +411,17 @@ def test_the_safety_filter_on_rings_starts_from_the_bars_own_temperatures_whatev
     enthalpy under 10 % less specific heat is a bar about 100 K hotter, and the filter cut zones far below the
     limit).  A plant at the nominal physics told a specific heat of 0.9-1.1: an action that keeps the hottest ring
     70 K below the limit is left alone, full power is still held at the limit."""
+    from test_safety import episodes
+
     from jaxforge.env import EnvConfig, HeatingEnv, Scenario, wrap
     from jaxforge.env.scenarios import Uncertainty
 
-    text = (Path(__file__).parents[1] / "jaxforge" / "data" / "lines" / "radial.toml").read_text()
-    path = tmp_path / "radial-4.toml"
-    path.write_text(text.replace("radial_rings = 16", "radial_rings = 4"))
-    plant = load_line(path)
+    plant = _radial_line(tmp_path, 4)
     env = wrap(HeatingEnv(EnvConfig(line=line_config(plant, n_segments=8), plant=plant, safety_filter="on")))
     params = env.default_params(Scenario.fixed(), safety_uncertainty=Uncertainty.ranges(cp_scale=(0.9, 1.1)))
     limit = env.spec.max_temperature - float(params.safety_margin)
 
-    @jax.jit
-    def episode(action):
-        """The hottest ring and the filter's flags at every step of an episode at a constant action."""
-        def body(state, key):
-            _, state, _, _, _, info = env.step_env(key, state, action, params)
-            return state, (info["peak_temperature"], info["filter_active"])
-
-        _, state = env.reset(jax.random.PRNGKey(0), params)
-        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(1), int(params.max_steps)))[1]
-
-    peak, active = (np.asarray(x) for x in episode(env.power_to_action(jnp.full((3,), 0.1 * MW), params)))
-    assert peak.max() < limit - 70.0 and not active.any()
-    peak, active = (np.asarray(x) for x in episode(jnp.ones(env.num_actions)))
-    assert active.any() and peak.max() <= limit + 1e-3
+    info = episodes(env, params, env.power_to_action(jnp.full((3,), 0.1 * MW), params), 1)
+    assert info["peak_temperature"].max() < limit - 70.0 and not info["filter_active"].any()
+    info = episodes(env, params, jnp.ones(env.num_actions), 1)
+    assert info["filter_active"].any() and info["peak_temperature"].max() <= limit + 1e-3
