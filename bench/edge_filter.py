@@ -59,7 +59,8 @@ def bar_inputs(model, bars: int, seed: int = 0):
             if bool(term) or bool(trunc):
                 break
     return [lambda offset, c=c: _args(c[0] + np.where(c[1], offset, 0.0), c[1], c[2], c[3], False, 0.0,
-                                      c[4] + np.where(c[5], offset, 0.0), c[5]) for c in cycles]
+                                      c[4] + np.where(c[5], offset, 0.0), c[5],
+                                      (c[0] + np.where(c[1], offset, 0.0))[:, None]) for c in cycles]
 
 
 def time_decisions(model, inputs, offset: float) -> dict:

@@ -176,3 +176,50 @@ def test_the_results_table_reproduces_the_mpc_rows_flags():
                 "mpc_episodes": {name: cfg.mpc_row_episodes(name) for name, _ in cfg.mpc_configs()}}
     flags = _eval_flags({"episodes": 1000, "settings": settings})
     assert flags.split() == ["--mpc", "--mpc-robust", "--mpc-robust-episodes", "200", "--mpc-iterations", "3"]
+
+
+def test_the_planner_on_a_radial_line_starts_from_the_bars_rings(tmp_path):
+    """On a radial twin the planner starts from every ring of the bar (the surface alone is no start: the core
+    lags it and the hottest ring lies under it): its horizon cost of the recipe equals the env's own objective
+    over the same periods, a surface-only bar is refused naming the rings, and a period's solve improves on the
+    recipe."""
+    from test_radial import _radial_line
+
+    from jaxforge.env import episode_objective
+    from jaxforge.env.heating import OBJECTIVE_TERMS
+    from jaxforge.twin import line_config
+
+    plant = _radial_line(tmp_path, 4)
+    env = wrap(HeatingEnv(EnvConfig(line=line_config(plant, n_segments=8), plant=plant)))
+    params = env.default_params("nominal")
+    planner = Planner(env, params, MpcConfig(horizon=12, iterations=5))
+    reset = jax.jit(lambda k: env.reset(k, params)[1])
+    step = jax.jit(lambda k, s, a: env.step_env(k, s, a, params)[1])
+    recipe = planner.initial_plan()
+    key = jax.random.PRNGKey(0)
+    state = reset(key)
+    for _ in range(int(params.max_steps) - 32):  # the first pieces are cut within the horizon from here
+        state = step(key, state, recipe[0])
+    bar = planner.bar_from_env(state)
+    assert bar.temperature.shape == (8, 4)
+    rings = np.asarray(bar.temperature)
+    assert np.min(rings[:, -1] - rings[:, 0]) > 50.0  # the core behind the surface: the rings matter
+    # The horizon cost of the recipe from the bar's rings is the env's objective over those periods (no terminal
+    # term: it is the planner's own).  Started from the surface alone it would be a hotter core (checked: 4.0
+    # against 5.0 here).
+    terms, s = [0.0, 0.0, 0.0], state
+    objective = jax.jit(lambda a, b: env.objective_terms(a, b, params))
+    for a in recipe:
+        new = step(key, s, a)
+        terms = [t + float(objective(s, new)[k]) for t, k in zip(terms, OBJECTIVE_TERMS)]
+        s = new
+    want = float(episode_objective(*terms, overheat_weight=planner.cfg.overheat_weight))
+    exact = Planner(env, params, dataclasses.replace(planner.cfg, terminal_weight=0.0))
+    track, _ = jax.jit(exact.member_cost)(recipe, jax.tree.map(lambda x: x[0], exact.members), exact.upstream[0],
+                                          bar)
+    assert want > 1.0 and float(track) == pytest.approx(want, rel=1e-3)
+    with pytest.raises(ValueError, match=r"shape \(8, 4\).*n_radial = 4"):
+        planner.cost(recipe, bar.replace(temperature=bar.temperature[:, -1]))
+    # One period's solve from there: a plan within the power bounds, cheaper than the recipe's.
+    action, _, best = jax.jit(planner.act)(bar, recipe)
+    assert np.all(np.abs(np.asarray(action)) <= 1.0) and float(best) < float(jax.jit(planner.cost)(recipe, bar))

@@ -271,13 +271,6 @@ def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
     radial = load_line(path)
     with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
         Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
-    from jaxforge.env import HeatingEnv
-    from jaxforge.env.wrappers import safe_setpoints
-
-    env = HeatingEnv(EnvConfig(line=line_config(radial, n_segments=4), plant=radial, safety_filter="on"))
-    with pytest.raises(ValueError, match="LineConfig.n_radial = 4 rings"):  # the edge's filter: surface only
-        safe_setpoints(env, env.default_params("train"), jnp.zeros(3), jnp.full(4, 900.0), jnp.ones(4, bool),
-                       10.0, 300.0, False, 0.0)
     # The estimator has rings now (the tests below): it and the env's estimated observation accept them.
     assert Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4))).n_rings == 4
     EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
@@ -425,3 +418,71 @@ def test_the_safety_filter_on_rings_starts_from_the_bars_own_temperatures_whatev
     assert info["peak_temperature"].max() < limit - 70.0 and not info["filter_active"].any()
     info = episodes(env, params, jnp.ones(env.num_actions), 1)
     assert info["filter_active"].any() and info["peak_temperature"].max() <= limit + 1e-3
+    # The edge's filter (safe_setpoints) on the same bar given as the rings it is estimated as (every ring of
+    # every segment) gives the env's filter's powers; one temperature per segment is refused there.
+    from jaxforge.env.wrappers import safe_action, safe_setpoints
+
+    step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(1), s, a, params))
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    full = jnp.ones(env.num_actions)
+    while not np.any(step(state, full)[-1]["filter_active"]):  # to the first period the filter reduces
+        state = step(state, full)[1]
+    lp, ls = state.params, state.line
+    action_safe, flagged_env, _ = jax.jit(lambda s: safe_action(env, s, full, params))(state)
+    power_env, _ = env.action_to_power(action_safe, params)
+    edge = jax.jit(lambda rings, present, tail, time_s: safe_setpoints(
+        env, params, env.controlled_power(params.line.zone_max_power), rings, present, tail, time_s, False, 0.0))
+    rings = env.line.ring_temperature(lp, ls)[0]
+    assert rings.shape == (8, 4)
+    power_edge, flagged_edge = edge(rings, ~ls.sheared[0], ls.tail[0], ls.time)
+    assert np.asarray(flagged_edge).any()
+    np.testing.assert_array_equal(np.asarray(flagged_edge), np.asarray(flagged_env))
+    np.testing.assert_allclose(np.asarray(power_edge), np.asarray(power_env), rtol=1e-3, atol=50.0)
+    with pytest.raises(ValueError, match=r"shape \(8, 4\).*ring_temperature"):
+        safe_setpoints(env, params, jnp.zeros(3), rings[:, -1], ~ls.sheared[0], ls.tail[0], ls.time, False, 0.0)
+
+
+def test_the_edge_controller_on_a_radial_twin_filters_from_the_estimators_rings(tmp_path):
+    """On a radial twin the edge's safety filter starts from every ring of the estimate (the LineObserver's
+    ``rings``): a ring under the surface at the limit gets its zone cut where the same surface with the rings
+    behind it does not; an estimate without rings, and the soft sensor (the surface alone), are refused."""
+    from jaxforge.deploy.edge import EdgeController, LineObserver, PolicyModel
+    from jaxforge.deploy.nodes import SetupError
+    from jaxforge.env.wrappers import controlled_zone_bounds
+    from jaxforge.experiment import Experiment, describe
+    from jaxforge.experiment.rundir import save_checkpoint, save_config
+    from jaxforge.training import Trainer
+
+    plant = _radial_line(tmp_path, 4)
+    cfg = Experiment().replace(run=dict(name="radial", runs_dir=str(tmp_path)), line=dict(file=plant.source, segments=8),
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
+                               env=dict(scenario="nominal"))
+    run_dir = tmp_path / "radial"
+    run_dir.mkdir()
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    model = PolicyModel.load(run_dir)
+    assert model.needs_rings and model.n_radial == 4
+    n = plant.n_pyrometers
+    lo, hi = controlled_zone_bounds(model.env, model.env_params.line)
+    tail = float(hi[-1]) - 4.0  # the whole bar under the controlled zones
+    m = {"Cycle": 3, "BarNumber": 0, "TailPosition": tail, "HeadPosition": tail + 4.0, "Mode": "normal",
+         "ZonePower": list(plant.recipe_power), "PyrometerTemperature": [1060.0] * n,
+         "PyrometerBarPresent": [True] * n, "BarTime": 500.0, "HoldTime": 0.0}
+    observer = LineObserver(model)
+    mean, std, on_line, status = observer.observe(m)
+    assert observer.rings.shape == (8, 4) and np.all(np.isfinite(observer.rings))
+    ok = status == 0
+    with pytest.raises(SetupError, match="4 rings per segment"):  # no rings given
+        model.setpoints(m, (mean, on_line, ok))
+    on = np.ones(8, bool)
+    surface = np.full(8, 1060.0, np.float32)
+    behind = np.stack([surface - 60.0, surface - 40.0, surface - 20.0, surface], axis=-1)
+    _, _, filtered = model.decide_measured(m, (surface, on, ok, behind))
+    assert not filtered.any()
+    under = behind.copy()
+    under[:, 2] = 1099.0  # a ring under the surface past the filter's limit
+    power, _, filtered = model.decide_measured(m, (surface, on, ok, under))
+    assert filtered.any() and np.all(power[filtered] == 0.0)
+    with pytest.raises(SetupError, match="soft sensor"):
+        EdgeController(model, soft_sensor=True)

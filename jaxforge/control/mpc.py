@@ -29,9 +29,10 @@ next period's warm start.
   drift), vmapped: the expected cost (mean over members) plus the limit's penalty on the worst member.
 
 What the planner knows: the twin (nominal parameters: ``env_params.estimator.line``, the controller's
-twin), the bar's segment temperatures, its position and the line's mode.  It learns of a downstream stop
-when the line reports it (as the PID does: :meth:`~jaxforge.env.HeatingEnv.is_holding`); in a warm hold
-the pattern and its end are known (they are the line's).
+twin), the bar's segment temperatures (every ring of them on a radial twin), its position and the line's
+mode.  It learns of a downstream stop when the line reports it (as the PID does:
+:meth:`~jaxforge.env.HeatingEnv.is_holding`); in a warm hold the pattern and its end are known (they are the
+line's).
 
 The control layer knows the env and the twin, never the evaluation or an application: the evaluation wraps
 :class:`Planner` as a controller (:func:`jaxforge.evaluate.controllers.mpc`), the edge controller calls
@@ -100,7 +101,8 @@ class MpcConfig:
 class MeasuredBar:
     """What the planner starts from: the bar and the line's mode now (one bar, the env's layout)."""
 
-    temperature: jnp.ndarray  # (n_segments,) C, every segment (the twin's, or the estimator's mean)
+    temperature: jnp.ndarray  # (n_segments,) C, every segment (the twin's, or the estimator's mean); on a radial
+    # twin (n_segments, n_radial), every ring of every segment, core first
     on_line: jnp.ndarray  # (n_segments,) bool, not yet cut at the shear
     tail: jnp.ndarray  # m, the bar's tail
     time: jnp.ndarray  # s since the episode (bar) began
@@ -154,12 +156,15 @@ class Planner:
 
     def bar_from_env(self, env_state, estimated: bool = False) -> MeasuredBar:
         """The bar of an env state: the twin's segment temperatures, or (``estimated``) the estimator's mean
-        of them; position, mode and a stop from the line (a stop as soon as the env's controllers learn of it)."""
+        of them (on a radial twin every ring's); position, mode and a stop from the line (a stop as soon as the
+        env's controllers learn of it)."""
         env, lp, ls = self.env, env_state.params, env_state.line
+        radial = self.model.config.n_radial > 1
         if estimated:
-            temps = env.estimator.temperature(self.env_params.estimator, env_state.sensing.estimator)[0]
+            est = env.estimator.ring_temperature if radial else env.estimator.temperature
+            temps = est(self.env_params.estimator, env_state.sensing.estimator)[0]
         else:
-            temps = env.line.temperature(lp, ls)[0]
+            temps = (env.line.ring_temperature if radial else env.line.temperature)(lp, ls)[0]
         hold_start = jnp.where(env.is_holding(env_state), lp.hold_start, jnp.inf)
         return MeasuredBar(temperature=temps, on_line=~ls.sheared[0], tail=ls.tail[0], time=ls.time, mode=ls.mode,
                            mode_time=ls.mode_time, hold_done=ls.hold_done, hold_start=hold_start)
@@ -167,7 +172,8 @@ class Planner:
     @staticmethod
     def measured(temperature, on_line, tail, time_s, in_hold, hold_time, hold_done=None, hold_start=np.inf):
         """A :class:`MeasuredBar` from host values (what the edge controller has each cycle): segment
-        temperatures (C) and whether each is still on the line (the estimator's mean and ``on_line``), the
+        temperatures (C; on a radial twin every ring, (n_segments, n_radial)) and whether each is still on the
+        line (the estimator's mean and ``on_line``), the
         tail (m), time since the bar began (s), whether the line is in a warm hold and for how long (s)."""
         in_hold = bool(in_hold)
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
@@ -180,9 +186,17 @@ class Planner:
     # -------------------------------------------------------------------------------- cost
     def _line_state(self, lp, bar: MeasuredBar):
         """The twin's state of the measured bar for one member (its enthalpy from the member's specific heat;
-        every element's running maximum restarted at its temperature now: the limit binds from now on)."""
-        ls = self.model.initial_state(lp, temperature_c=bar.temperature[None],
-                                      head_position=bar.tail + lp.bar_length)
+        every element's running maximum restarted at its (hottest ring's) temperature now: the limit binds from
+        now on)."""
+        n_radial = self.model.config.n_radial
+        want = (self.model.config.n_segments,) + ((n_radial,) if n_radial > 1 else ())
+        if bar.temperature.shape != want:
+            raise ValueError(f"MeasuredBar.temperature must have shape {want}" + (
+                f" (every ring of every segment, core first: the twin has LineConfig.n_radial = {n_radial})"
+                if n_radial > 1 else "") + f", got {bar.temperature.shape}")
+        rings = dict(ring_temperature_c=bar.temperature[None]) if n_radial > 1 else dict(
+            temperature_c=bar.temperature[None])
+        ls = self.model.initial_state(lp, head_position=bar.tail + lp.bar_length, **rings)
         return ls.replace(time=jnp.asarray(bar.time, ls.time.dtype), mode=bar.mode,
                           mode_time=jnp.asarray(bar.mode_time, ls.mode_time.dtype), hold_done=bar.hold_done,
                           sheared=~bar.on_line[None])

@@ -171,11 +171,13 @@ class ControllerLog:
         """Nothing to do: every row and piece is written when it is given."""
 
 
-def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
-    """The policy's inputs with the dtypes the compiled function was traced with (no recompile per cycle)."""
+def _args(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok, rings):
+    """The policy's inputs with the dtypes the compiled function was traced with (no recompile per cycle).
+    ``rings``: (n_segments, n_radial) C, every ring of every segment (the estimator's; the segment temperature
+    itself on a lumped twin, one ring)."""
     return (np.asarray(temperature, np.float32), np.asarray(present, bool), np.float32(tail), np.float32(time_s),
             np.bool_(in_hold), np.float32(hold_time), np.asarray(pyrometers, np.float32),
-            np.asarray(pyrometer_ok, bool))
+            np.asarray(pyrometer_ok, bool), np.asarray(rings, np.float32))
 
 
 def _shield(env, lp, limit: float, segments: bool):
@@ -196,16 +198,19 @@ def _shield(env, lp, limit: float, segments: bool):
 
 def _safety_filter(env, params, enabled: bool):
     """The env's predictive safety filter (:func:`jaxforge.env.wrappers.safe_setpoints`) on the powers about to
-    be written, from the segment temperatures the controller has (the estimator's mean, or the soft sensor):
-    ``(power, temperature, present, tail, time_s, in_hold, hold_time) -> (safe power W, filtered zones)``.
-    Off (``enabled`` False, or a pyrometer policy, which has no segment temperatures to predict from): the
-    powers as they are, no zone filtered.  Traceable (used inside jit)."""
+    be written, from the segment temperatures the controller has (the estimator's mean, or the soft sensor;
+    on a radial twin every ring of them, ``rings``: the estimator's, since the surface is no bound on a hottest
+    ring under it): ``(power, temperature, rings, present, tail, time_s, in_hold, hold_time) -> (safe power W,
+    filtered zones)``.  Off (``enabled`` False, or a pyrometer policy, which has no segment temperatures to
+    predict from): the powers as they are, no zone filtered.  Traceable (used inside jit)."""
     n = len(env.config.plant.controlled_zones)
+    radial = env.line.config.n_radial > 1
 
-    def check(power, temperature, present, tail, time_s, in_hold, hold_time):
+    def check(power, temperature, rings, present, tail, time_s, in_hold, hold_time):
         if not enabled:
             return power, jnp.zeros(n, bool)
-        return safe_setpoints(env, params, power, temperature, present, tail, time_s, in_hold, hold_time)
+        return safe_setpoints(env, params, power, rings if radial else temperature, present, tail, time_s, in_hold,
+                              hold_time)
 
     return check
 
@@ -223,6 +228,7 @@ class PolicyModel:
     env: object = None  # the policy's env (its estimator and twin)
     env_params: object = None
     safety_filter: bool = False  # the predictive safety filter runs on every cycle's setpoints
+    needs_rings: bool = False  # the filter or the planner starts from every ring (a radial twin): the estimator's
 
     @staticmethod
     def load(run_dir: Path, shield_margin: float = 10.0, safety_filter: bool = True) -> "PolicyModel":
@@ -238,18 +244,19 @@ class PolicyModel:
         check = _safety_filter(env, params, safety_filter and segments)
 
         @jax.jit
-        def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
+        def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok, rings):
             obs = env.observation_from_measurements(params, lp, temperature, present, tail, time_s, in_hold,
                                                     hold_time)
             action = art.act(obs[None])[0]
             power, _ = env.action_to_power(action, params)
             power, shielded = shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
-            power, filtered = check(power, temperature, present, tail, time_s, in_hold, hold_time)
+            power, filtered = check(power, temperature, rings, present, tail, time_s, in_hold, hold_time)
             return power, shielded, filtered
 
         model = PolicyModel(run_dir.name, decide, env.config.observation,
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), plant,
-                            env.config.line.n_segments, env, params, safety_filter and segments)
+                            env.config.line.n_segments, env, params, safety_filter and segments,
+                            needs_rings=safety_filter and segments and env.line.config.n_radial > 1)
         model.warm_up()
         return model
 
@@ -274,19 +281,21 @@ class PolicyModel:
         check = jax.jit(_safety_filter(env, params, safety_filter))
         carried = {"plan": planner.initial_plan(), "time": np.inf}
 
-        def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok):
+        radial = env.line.config.n_radial > 1
+
+        def decide(temperature, present, tail, time_s, in_hold, hold_time, pyrometers, pyrometer_ok, rings):
             if float(time_s) < carried["time"]:  # a new bar (its time starts again): plan from the recipe
                 carried["plan"] = planner.initial_plan()
             carried["time"] = float(time_s)
-            bar = Planner.measured(temperature, present, tail, time_s, bool(in_hold), hold_time)
+            bar = Planner.measured(rings if radial else temperature, present, tail, time_s, bool(in_hold), hold_time)
             power, carried["plan"], _ = next_powers(bar, carried["plan"])
             power, shielded = shield(power, temperature, present, tail, pyrometers, pyrometer_ok)
-            power, filtered = check(power, temperature, present, tail, time_s, in_hold, hold_time)
+            power, filtered = check(power, temperature, rings, present, tail, time_s, in_hold, hold_time)
             return power, shielded, filtered
 
         model = PolicyModel(f"mpc({run_dir.name})", decide, "full",
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
-                            env.config.line.n_segments, env, params, safety_filter)
+                            env.config.line.n_segments, env, params, safety_filter, needs_rings=radial)
         model.warm_up()
         carried.update(plan=planner.initial_plan(), time=np.inf)  # the warm-up's call is not a bar
         return model
@@ -296,28 +305,44 @@ class PolicyModel:
         n = self.plant.n_pyrometers if self.observation == "pyrometer" else self.n_segments
         n_pyro = self.plant.n_pyrometers
         jax.block_until_ready(self.decide(*_args(np.zeros(n), np.zeros(n, bool), 0.0, 0.0, False, 0.0,
-                                                 np.zeros(n_pyro), np.zeros(n_pyro, bool))))
+                                                 np.zeros(n_pyro), np.zeros(n_pyro, bool),
+                                                 np.zeros((n, self.n_radial)))))
+
+    @property
+    def n_radial(self) -> int:
+        """Rings per segment of the policy's twin (1: lumped)."""
+        return 1 if self.env is None else self.env.line.config.n_radial
+
 
     def setpoints(self, m: dict, estimate=None):
         """Powers (W) and shielded zones for the measurements ``m``; ``estimate``: (segment temperatures,
-        on line, pyrometers accepted) from the :class:`LineObserver`, or None (soft sensor / pyrometers)."""
+        on line, pyrometers accepted, ring temperatures (n_segments, n_radial)) from the :class:`LineObserver`,
+        or None (soft sensor / pyrometers)."""
         power, shielded, _ = self.decide_measured(m, estimate)
         return power, shielded
 
     def decide_measured(self, m: dict, estimate=None):
         """:meth:`setpoints` with the zones the safety filter reduced: ``(powers W, shielded, filtered)``."""
         pyro = np.asarray(m["PyrometerTemperature"], np.float32)
+        rings = None
         if estimate is not None:
-            temperature, present, pyro_ok = estimate
+            temperature, present, pyro_ok, *rest = estimate
+            rings = rest[0] if rest else None
         elif self.observation == "pyrometer":
             temperature, present = pyro, np.asarray(m["PyrometerBarPresent"], bool) & np.isfinite(pyro)
             pyro_ok = present
         else:
             temperature, present = m["SegmentTemperature"], m["SegmentOnLine"]
             pyro_ok = np.asarray(m["PyrometerBarPresent"], bool) & np.isfinite(pyro)
+        if rings is None and self.needs_rings:
+            raise SetupError(f"{self.name}: its twin has {self.n_radial} rings per segment and its safety filter "
+                             f"(or planner) starts from every ring: only the estimator has them (its estimate's "
+                             f"ring temperatures; not the soft sensor)")
+        if rings is None:  # one ring per segment (a lumped twin), or nothing reads the rings
+            rings = np.broadcast_to(np.asarray(temperature, np.float32)[:, None], (len(temperature), self.n_radial))
         power, shielded, filtered = self.decide(*_args(temperature, present, m["TailPosition"], m["BarTime"],
                                                        m["Mode"] == "warm hold", m["HoldTime"], np.nan_to_num(pyro),
-                                                       pyro_ok))
+                                                       pyro_ok, rings))
         return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
 
 
@@ -331,7 +356,8 @@ def _observer_functions(env, params, cfg):
 
     return (jax.jit(lambda p, st, m: drift_detector.update_with_innovation(estimator, p, st, m)),
             jax.jit(estimator.init), jax.jit(nominal), jax.jit(estimator.new_bar),
-            jax.jit(lambda st: (*estimator.temperature(est_params, st), estimator.on_line(st))),
+            jax.jit(lambda st: (*estimator.temperature(est_params, st), estimator.on_line(st),
+                                estimator.ring_temperature(est_params, st)[0])),
             jax.jit(lambda thr, d, inn: drift_detector.cycle(cfg, thr, d, inn)),
             jax.jit(lambda thr, d, st: drift_detector.bar_end(cfg, thr, d, jnp.mean(st.gain, 0))),
             jax.jit(lambda thr, d: drift_detector.statistic(cfg, thr, d)))
@@ -356,6 +382,7 @@ class LineObserver:
         n_pyro = model.plant.n_pyrometers
         self.n_zones = model.plant.n_zones
         self.status = np.full(n_pyro, 1, np.int32)
+        self.rings = None  # after observe: (n_segments, n_radial) C, the ensemble mean of every ring
         # The drift detector: thresholds from a no-drift run (bench/drift.py), by default the shipped ones;
         # ``drift_config``: its static settings (jaxforge.estimate.drift.DriftConfig, default: the line's).
         self.drift_config = drift_config or drift_detector.DriftConfig.for_line(model.plant)
@@ -402,8 +429,9 @@ class LineObserver:
                                                   measurement(reading, present, power, tail, mode))
             self.drift = self._drift_cycle(self.drift_thresholds, self.drift, innovation)
         self._bar, self._cycle = bar, cycle
-        mean, std, on_line = jax.device_get(self._output(self.state))
+        mean, std, on_line, rings = jax.device_get(self._output(self.state))
         self.status = np.asarray(self.state.status)
+        self.rings = np.asarray(rings)  # (n_segments, n_radial) C, the mean of every ring (core first)
         return np.asarray(mean), np.asarray(std), np.asarray(on_line), self.status
 
     def rejected_text(self) -> str:
@@ -463,6 +491,10 @@ class EdgeController:
         # detector runs on it (``drift_thresholds``: jaxforge.estimate.drift.DriftThresholds, None: the
         # shipped ones; ``drift_config``: its DriftConfig, None: the line's).
         needs_segments = any(m is not None and m.observation != "pyrometer" for m in (normal, hold))
+        if self.soft_sensor and any(m is not None and m.needs_rings for m in (normal, hold)):
+            raise SetupError("soft_sensor: the soft sensor gives one (surface) temperature per segment, and on this "
+                             "radial twin the safety filter (or the planner) starts from every ring, which only the "
+                             "estimator has: control without --soft-sensor (or with --safety-filter off)")
         self.observer = (LineObserver(normal, drift_thresholds=drift_thresholds, drift_config=drift_config)
                          if needs_segments and not self.soft_sensor else None)
         self.endpoint = endpoint
@@ -766,7 +798,7 @@ class EdgeController:
                     mean, std, on_line, flags = self.observer.observe(m)
                     # The shield also trusts a reading the gate called an outlier (a hot bar is hot), not an
                     # invalid or stuck one.
-                    estimate = (mean, on_line, (flags == USED) | (flags == OUTLIER))
+                    estimate = (mean, on_line, (flags == USED) | (flags == OUTLIER), self.observer.rings)
                     std_max = float(np.max(np.where(on_line, std, 0.0)))
                     rejected = self.observer.rejected_text()
                     self.rejected_readings += int(np.sum(flags > 1))

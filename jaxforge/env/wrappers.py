@@ -471,21 +471,27 @@ def safe_action(env, state, action, params, uncertainty=None):
 def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_hold, hold_time, uncertainty=None):
     """The filter on what a real line gives the edge controller (pure, jit-able): the controlled zones'
     powers ``power`` (W) about to be written, the segment temperatures ``temperature`` (C; the estimator's
-    mean, or mean + k std for a margin on the estimate) and whether each segment is on the line
-    (``present``), the bar's tail (m), the time since it entered (s), the warm-hold flag and the time into the
-    hold (s).  ``uncertainty``: the calibration's or the estimator's physics ranges
+    mean, or mean + k std for a margin on the estimate; on a radial twin every ring of every segment,
+    (n_segments, n_radial) core first, the estimator's ``ring_temperature``) and whether each segment is on
+    the line (``present``), the bar's tail (m), the time since it entered (s), the warm-hold flag and the time
+    into the hold (s).  ``uncertainty``: the calibration's or the estimator's physics ranges
     (:class:`~jaxforge.env.scenarios.Uncertainty`; default ``params.safety_uncertainty``, the training
     scenario's).  The period is predicted with the line's own movement: line speed, or the warm-hold pattern
     from ``hold_time`` (no automatic hold: the line reports it).  Returns ``(safe powers W, flagged zones)``."""
-    if env.line.config.n_radial > 1:
-        # One temperature per segment is the surface on a radial line; rings started at it are no bound on a
-        # hottest ring that lies under the surface (12-34 K above it after a finishing coil), so refuse.
-        raise ValueError(f"safe_setpoints takes one temperature per segment and the env's twin has "
-                         f"LineConfig.n_radial = {env.line.config.n_radial} rings: on a radial line the filter "
-                         f"needs the rings (the estimator's ring_temperature), which it does not take yet")
-    lp = params.line.replace(hold_start=jnp.asarray(jnp.inf, params.line.hold_start.dtype))
+    n_radial = env.line.config.n_radial
     temperature = jnp.asarray(temperature, jnp.float32)
-    ls = env.line.initial_state(lp, temperature_c=temperature[None])
+    want = (env.line.config.n_segments, n_radial) if n_radial > 1 else (env.line.config.n_segments,)
+    if temperature.shape != want:
+        # A radial line's surface alone is no bound: the hottest ring lies under it (12-34 K above it after a
+        # finishing coil), so one temperature per segment is refused there.
+        raise ValueError(f"safe_setpoints: temperature must have shape {want} (" + (
+            "every ring of every segment, core first: the estimator's ring_temperature; LineConfig.n_radial = "
+            f"{n_radial}" if n_radial > 1 else "one per segment") + f"), got {temperature.shape}")
+    lp = params.line.replace(hold_start=jnp.asarray(jnp.inf, params.line.hold_start.dtype))
+    if n_radial > 1:
+        ls = env.line.initial_state(lp, ring_temperature_c=temperature[None])
+    else:
+        ls = env.line.initial_state(lp, temperature_c=temperature[None])
     in_hold = jnp.asarray(in_hold, bool)
     ls = ls.replace(tail=jnp.reshape(jnp.asarray(tail, ls.tail.dtype), ls.tail.shape),
                     sheared=~jnp.asarray(present, bool)[None], time=jnp.asarray(time_s, ls.time.dtype),

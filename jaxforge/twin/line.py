@@ -184,25 +184,41 @@ class HeatingLine:
         i = jnp.floor((position - tail) / self.segment_length(params)).astype(jnp.int32)
         return jnp.clip(i, 0, n - 1), (i >= 0) & (i < n)
 
-    def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0) -> LineState:
-        """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.
+    def initial_state(self, params: LineParams, temperature_c=None, head_position=0.0,
+                      ring_temperature_c=None) -> LineState:
+        """Bars at rest at ``temperature_c`` (scalar, or (n_bars, n_segments)), C; ambient by default.  Every
+        ring of a segment starts at its temperature; or, with ``ring_temperature_c`` instead ((n_bars,
+        n_segments, n_radial) C, core first, the layout of :meth:`ring_temperature`: an estimate of the rings),
+        each ring at its own.
 
         The first bar's head is at ``head_position`` (0 = at the line entry); the following bars queue
         behind it, ``params.bar_gap`` apart (continuous production).
         """
         cfg = self.config
         dtype = params.bar_length.dtype
-        if temperature_c is None:
-            temperature_c = params.ambient_temperature
-        t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), (cfg.n_bars, cfg.n_segments))
+        shape = (cfg.n_bars, cfg.n_segments)
+        if ring_temperature_c is not None:
+            if temperature_c is not None:
+                raise ValueError("initial_state takes temperature_c or ring_temperature_c, not both")
+            rings = jnp.asarray(ring_temperature_c, dtype)
+            if rings.ndim < 1 or rings.shape[-1] != cfg.n_radial:
+                raise ValueError(f"ring_temperature_c must end in the ring axis of LineConfig.n_radial = "
+                                 f"{cfg.n_radial}, got shape {rings.shape}")
+            rings = jnp.moveaxis(jnp.broadcast_to(rings, shape + (cfg.n_radial,)), -1, 0)  # ring axis first
+            t0 = jnp.max(rings, axis=0)  # each element's running maximum starts at its hottest ring
+        else:
+            if temperature_c is None:
+                temperature_c = params.ambient_temperature
+            t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), shape)
+            rings = jnp.broadcast_to(t0, (cfg.n_radial,) + shape)
         pitch = params.bar_length + params.bar_gap
         tail = head_position - params.bar_length - pitch * jnp.arange(cfg.n_bars, dtype=dtype)
         segment_mass = params.mass_per_metre * self.segment_length(params)
         if cfg.n_radial == 1:
-            h0 = enthalpy(t0, params.cp_scale)
+            h0 = enthalpy(rings[0], params.cp_scale)
             initial_heat = jnp.sum(h0) * segment_mass
-        else:  # every ring of a segment at the segment's temperature
-            h0 = enthalpy(jnp.broadcast_to(t0, (cfg.n_radial,) + t0.shape), params.cp_scale)
+        else:
+            h0 = enthalpy(rings, params.cp_scale)
             initial_heat = jnp.sum(h0 * self._ring_area_fraction(dtype)) * segment_mass
         zero = jnp.zeros((), dtype)
         return LineState(
