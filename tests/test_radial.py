@@ -454,7 +454,8 @@ def test_the_edge_controller_on_a_radial_twin_filters_from_the_estimators_rings(
     from jaxforge.training import Trainer
 
     plant = _radial_line(tmp_path, 4)
-    cfg = Experiment().replace(run=dict(name="radial", runs_dir=str(tmp_path)), line=dict(file=plant.source, segments=8),
+    cfg = Experiment().replace(run=dict(name="radial", runs_dir=str(tmp_path)),
+                               line=dict(file=plant.source, segments=8),
                                ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
                                env=dict(scenario="nominal"))
     run_dir = tmp_path / "radial"
