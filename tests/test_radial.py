@@ -262,15 +262,19 @@ def test_env_on_a_radial_line_observes_the_surface_and_reports_the_core(tmp_path
 
 
 def test_modules_without_a_radial_model_refuse_one_naming_the_field(tmp_path):
-    from jaxforge.calibrate.fit import Calibrator, parse_fit
+    from jaxforge.calibrate.fit import Calibrator, FitParameter, parse_fit
     from jaxforge.env import EnvConfig
     from jaxforge.estimate.enkf import Estimator, EstimatorConfig
 
     path = tmp_path / "radial.toml"
     path.write_text(line_to_toml(default_line()).replace("radial_rings = 1", "radial_rings = 4"))
     radial = load_line(path)
-    with pytest.raises(ValueError, match="heat_transfer.radial_rings"):
-        Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
+    # The calibration fits a radial twin (the test below), but not the conduction along the bar it lacks.
+    Calibrator(radial, parse_fit("efficiency_below_curie", radial), n_segments=4)
+    for build in (lambda: parse_fit("efficiency_above_curie[3],axial_conductivity", radial),
+                  lambda: Calibrator(radial, (FitParameter("axial_conductivity", None, 0.0, 60.0),), n_segments=4)):
+        with pytest.raises(ValueError, match=r"axial_conductivity: .*heat_transfer.radial_rings = 4"):
+            build()
     # The estimator has rings now (the tests below): it and the env's estimated observation accept them.
     assert Estimator(EstimatorConfig(line=LineConfig(n_segments=4, n_radial=4))).n_rings == 4
     EnvConfig(line=line_config(radial, n_segments=4), plant=radial, observation="estimated")
@@ -286,6 +290,39 @@ def _radial_line(tmp_path, rings: int, core_to_surface: float | None = None):
     path = tmp_path / f"radial-{rings}-{core_to_surface}.toml"
     path.write_text(text)
     return load_line(path)
+
+
+def test_calibration_on_rings_recovers_the_plant_and_predicts_its_exits(tmp_path):
+    """Logs of a radial plant (4 rings, 8 segments; zone 2's and zone 3's efficiency above the Curie point and the
+    open-air emissivity off the base line; 3 K pyrometer noise, 1 % dropouts; no warm holds: this synthetic plant
+    holds at production power, past the log's 1500 C at 8 segments): the fit on 4 bars from the base line finds
+    the truth within 3 of its standard deviations and 2 %, and the fitted twin predicts the exits of 4 bars it
+    never saw (entry profiles from their pyrometers only) within 1 K, where the base twin is 10 K off."""
+    from jaxforge.calibrate import (CalibrationConfig, Calibrator, PlantRun, exit_errors, parse_fit, replays_from_logs,
+                                    rms, write_log)
+    from jaxforge.twin.description import with_param_values
+    from jaxforge.twin.linelog import read_log
+
+    base = _radial_line(tmp_path, 4)
+    eff = [z.efficiency_above_curie for z in base.zones]
+    truth = np.asarray([eff[1] * 0.95, eff[2] * 1.04, 0.72])
+    plant = with_param_values(base, {"efficiency_above_curie": [eff[0], truth[0], truth[1], eff[3], eff[4]],
+                                     "emissivity": truth[2]}, "plant")
+    segments = 8
+    write_log(plant, tmp_path / "log.csv", PlantRun(n_segments=segments, n_bars=8, hold_probability=0.0, seed=2))
+    bars = replays_from_logs([read_log(tmp_path / "log.csv", base)], base.line_speed, base.control_period, segments)
+    fit, held_out = bars.select(range(4)), bars.select(range(4, 8))  # one shape: one compile for both
+    cal = Calibrator(base, parse_fit("efficiency_above_curie[2],efficiency_above_curie[3],emissivity", base),
+                     CalibrationConfig(n_starts=1, iterations=8), n_segments=segments)  # converged by the 4th
+    assert cal.twin.config.n_radial == 4
+    result = cal.calibrate(fit)
+    assert np.all(np.abs(result.base - truth) / truth > 0.03)  # it had somewhere to go
+    assert np.all(np.abs(result.estimate - truth) < 3 * result.std)
+    assert np.all(np.abs(result.estimate - truth) / truth < 0.02)
+    assert 0.7 < result.s2 < 1.5  # the residuals are the pyrometers' 3 K
+    fitted, unfitted = (rms(exit_errors(cal.predict(theta, held_out, iterations=5), held_out))
+                        for theta in (result.estimate, cal.base_values))
+    assert fitted < 1.0 < 5.0 < unfitted
 
 
 def test_the_estimator_on_rings_infers_the_core_from_the_surface_readings(tmp_path):

@@ -25,6 +25,11 @@ is not what was assumed.  Readings of one bar are not independent (they share it
 so the cluster-robust (sandwich) covariance with the bars as units is computed too, and each standard
 deviation is the larger of the two.  The per-bar unknowns are marginalised out of the physical parameters'
 block.
+
+On a radial line (``heat_transfer.radial_rings > 1``) the same fit runs on the ring twin: the pyrometers and the
+exit temperatures are the surface ring (``HeatingLine.temperature``, ``exit_temperature``), each bar's entry
+profile is every ring of its segment (the stock comes through-soaked from the yard), and the Jacobian is taken in
+forward mode through the ring solve as in 1-D.  ``axial_conductivity`` is refused there (:func:`refuse_on_rings`).
 """
 
 from __future__ import annotations
@@ -98,6 +103,7 @@ def parse_fit(text, line) -> tuple:
                              f"(aliases {', '.join(ALIASES)}; one zone: efficiency_above_curie[3])")
         if zone is not None and field != "efficiency_above_curie":
             raise ValueError(f"--fit {name!r}: only efficiency_above_curie has one value per zone")
+        refuse_on_rings(line, [FitParameter(field, zone, 0.0, 0.0)])
         low, high, relative, _ = BOUNDS[field]
         zones = range(line.n_zones) if field == "efficiency_above_curie" and zone is None else [zone]
         for z in zones:
@@ -111,6 +117,16 @@ def parse_fit(text, line) -> tuple:
                                  f"[{lo:g}, {hi:g}]")
             out.append(p)
     return tuple(out)
+
+
+def refuse_on_rings(line, fit) -> None:
+    """ValueError naming the field if ``fit`` holds a parameter a radial twin (``radial_rings > 1``) does not
+    have: ``axial_conductivity`` (the radial model has no conduction along the bar; ``LineConfig`` refuses the two
+    together)."""
+    if line.radial_rings > 1 and any(p.field == "axial_conductivity" for p in fit):
+        raise ValueError(f"--fit axial_conductivity: {line.source} has heat_transfer.radial_rings = "
+                         f"{line.radial_rings}, and the radial model has no conduction along the bar (axial_conductivity "
+                         f"needs radial_rings = 1)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,9 +183,7 @@ class Calibrator:
     ENTRY_SCALE = 10.0  # K per unit of the optimiser's per-bar unknowns (conditioning)
 
     def __init__(self, line, fit: tuple, config: CalibrationConfig = CalibrationConfig(), n_segments: int = 40):
-        if line.radial_rings > 1:
-            raise ValueError(f"{line.source}: heat_transfer.radial_rings must be 1 for the calibration (it fits the "
-                             f"lumped twin's parameters), got {line.radial_rings}")
+        refuse_on_rings(line, fit)
         self.line_desc, self.fit, self.config = line, tuple(fit), config
         conduction = line.axial_conductivity > 0 or any(p.field == "axial_conductivity" for p in self.fit)
         self.twin = HeatingLine(line_config(line, n_segments=n_segments, axial_conduction=conduction))

@@ -16,6 +16,9 @@ that had passed the shear by its last row.  Each bar starts at its first row's h
 temperature profile fitted per bar (:mod:`jaxforge.calibrate.fit`): ``ambient + sum_k c_k phi_k(u)`` (u: 0 at
 the tail, 1 at the head) with phi_0 = 1 (the offset), phi_1 = u - 1/2 (the head-to-tail gradient) and
 phi_k = cos(k pi u) for k >= 2 (what a real bar's profile has besides: a ripple, a cold end).
+
+On a radial twin (``LineConfig.n_radial > 1``) the entry profile is every ring of its segment (stock from the yard
+is through-soaked), and what a pyrometer and the shear see is the surface ring.
 """
 
 from __future__ import annotations
@@ -157,7 +160,8 @@ def entry_profile(params: LineParams, n_segments: int, entry):
 
 def replay_bar(line: HeatingLine, params: LineParams, bar: Replays, entry) -> Prediction:
     """One bar (a :class:`Replays` without the leading axis) through the twin with measured movement, from
-    the entry profile ``entry`` ((n_modes,) K, :func:`entry_profile`)."""
+    the entry profile ``entry`` ((n_modes,) K, :func:`entry_profile`; on rings uniform over each segment's rings).
+    The pyrometers and the exits are the surface (``HeatingLine.temperature``, ``exit_temperature``)."""
     n = line.config.n_segments
     start = line.initial_state(params, entry_profile(params, n, entry)[None], head_position=bar.head)
     margin = END_MARGIN_SEGMENTS * line.segment_length(params)

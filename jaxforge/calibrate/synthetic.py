@@ -6,7 +6,9 @@ head-to-tail gradient, a ripple), the fixed zones at their production powers, th
 between random levels around the recipe (a controller at work excites the line; a constant recipe would
 leave the zones' efficiencies indistinguishable from each other), now and then a warm hold, and
 pyrometers with noise, dropouts and biases (:mod:`jaxforge.twin.pyrometers`).  :func:`write_log` writes
-what a line's logger would: one row per control period and one per piece.
+what a line's logger would: one row per control period and one per piece.  A radial plant (``radial_rings > 1``)
+takes the stock through-soaked (every ring of a segment at its entry temperature) and its pyrometers and exits
+read the surface.
 """
 
 from __future__ import annotations
