@@ -125,8 +125,8 @@ def refuse_on_rings(line, fit) -> None:
     together)."""
     if line.radial_rings > 1 and any(p.field == "axial_conductivity" for p in fit):
         raise ValueError(f"--fit axial_conductivity: {line.source} has heat_transfer.radial_rings = "
-                         f"{line.radial_rings}, and the radial model has no conduction along the bar (axial_conductivity "
-                         f"needs radial_rings = 1)")
+                         f"{line.radial_rings}, and the radial model has no conduction along the bar "
+                         f"(axial_conductivity needs radial_rings = 1)")
 
 
 @dataclasses.dataclass(frozen=True)
