@@ -100,9 +100,9 @@ SCENARIOS["wide"] = SCENARIOS["train"].replace(
     efficiency_scale=jnp.asarray((0.92, 1.04), jnp.float32), diameter_scale=jnp.asarray((0.985, 1.03), jnp.float32),
     emissivity=jnp.asarray((0.65, 0.9), jnp.float32))
 # The training ranges with the fixed zones' converters drifting +-6 % instead of +-1 %: the bars reach zone 3 from
-# 47 K below to 52 K above the target profile (10,000 episodes at the recipe; the training ranges alone: -31 to
-# +38 K, held-out: -42 to +52 K), a spread of entry
-# temperatures that the controlled zones must take out.  A policy trained on "train" met bars entering more than
+# 45 K below to 54 K above the target profile (bench/entry_spread.py: 10,000 episodes at the recipe; the training
+# ranges alone: -32 to +36 K, held-out: -45 to +53 K), a spread of entry temperatures that the controlled zones
+# must take out.  A policy trained on "train" met bars entering more than
 # 41 K hot (held-out's hot corner: up to 52 K) by raising zones 4-5 in 2 of 5 seeds (docs/training.md, "Bars that
 # enter hot").
 SCENARIOS["upstream-drift"] = SCENARIOS["train"].replace(
