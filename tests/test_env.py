@@ -255,10 +255,11 @@ def test_the_wrapped_env_reproduces_the_reference_rollouts_bit_for_bit():
 
     ref = np.load(REFERENCE)
     # ideal pyrometers: the reference predates the sensor model ("auto" sensors are faulty for a pyrometer policy)
-    # and no safety filter: it is on by default in an experiment, and the reference predates it
+    # and no safety filter: it is on by default in an experiment, and the reference predates it; the training
+    # scenario of the time ('train'; the default is 'upstream-drift' since 2026-12-22)
     configs = {"normal_full": {}, "normal_pyrometer": dict(observation="pyrometer", sensors="ideal"),
                "warm_hold_full": dict(mode="warm-hold"), "normal_shield_on": dict(shield="on")}
-    configs = {tag: dict(kw, safety_filter="off") for tag, kw in configs.items()}
+    configs = {tag: dict(kw, safety_filter="off", scenario="train") for tag, kw in configs.items()}
     for tag, kw in configs.items():
         env, params = build_env(Experiment().replace(env=kw))
         n_envs, n_steps = 4, 260

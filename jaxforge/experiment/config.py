@@ -121,9 +121,9 @@ class EnvSection:
                               "the scenario), 'auto' (faulty when the policy reads pyrometers: 'pyrometer', "
                               "'estimated')", choices=("auto",) + SENSORS)
     scenario: str = _f("upstream-drift", "scenario distribution of the training episodes ('upstream-drift': the "
-                                         "'train' ranges with zones 1-2 drifting +-6 %, so that bars reach the "
-                                         "controlled zones as far off the profile as they can on a line; 'train' "
-                                         "before 2026-12-22)", choices=tuple(SCENARIOS))
+                                         "'train' ranges with zones 1-2 drifting by up to 6 per cent, so that bars "
+                                         "reach the controlled zones as far off the profile as a line hands them; "
+                                         "'train' before 2026-12-22)", choices=tuple(SCENARIOS))
     shield: str = _f("auto", "safety shield: 'auto' (bars > 10 m), 'on', 'off'", choices=SHIELDS)
     safety_filter: str = _f("on", "predictive safety filter: before each action the twin predicts the period at the "
                                   "hottest corner of the scenario's physics ranges and scales down a zone that "
