@@ -313,7 +313,6 @@ class PolicyModel:
         """Rings per segment of the policy's twin (1: lumped)."""
         return 1 if self.env is None else self.env.line.config.n_radial
 
-
     def setpoints(self, m: dict, estimate=None):
         """Powers (W) and shielded zones for the measurements ``m``; ``estimate``: (segment temperatures,
         on line, pyrometers accepted, ring temperatures (n_segments, n_radial)) from the :class:`LineObserver`,
