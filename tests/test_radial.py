@@ -313,7 +313,7 @@ def test_calibration_on_rings_recovers_the_plant_and_predicts_its_exits(tmp_path
     bars = replays_from_logs([read_log(tmp_path / "log.csv", base)], base.line_speed, base.control_period, segments)
     fit, held_out = bars.select(range(4)), bars.select(range(4, 8))  # one shape: one compile for both
     cal = Calibrator(base, parse_fit("efficiency_above_curie[2],efficiency_above_curie[3],emissivity", base),
-                     CalibrationConfig(n_starts=1, iterations=8), n_segments=segments)  # converged by the 4th
+                     CalibrationConfig(n_starts=1, iterations=5), n_segments=segments)  # converged by the 4th
     assert cal.twin.config.n_radial == 4
     result = cal.calibrate(fit)
     assert np.all(np.abs(result.base - truth) / truth > 0.03)  # it had somewhere to go
@@ -457,16 +457,17 @@ def test_the_safety_filter_on_rings_starts_from_the_bars_own_temperatures_whatev
     assert info["filter_active"].any() and info["peak_temperature"].max() <= limit + 1e-3
     # The edge's filter (safe_setpoints) on the same bar given as the rings it is estimated as (every ring of
     # every segment) gives the env's filter's powers; one temperature per segment is refused there.
-    from jaxforge.env.wrappers import safe_action, safe_setpoints
+    from jaxforge.env.wrappers import safe_setpoints
 
     step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(1), s, a, params))
     _, state = env.reset(jax.random.PRNGKey(0), params)
     full = jnp.ones(env.num_actions)
-    while not np.any(step(state, full)[-1]["filter_active"]):  # to the first period the filter reduces
-        state = step(state, full)[1]
+    _, after, *_, info = step(state, full)
+    while not np.any(info["filter_active"]):  # to the first period the filter reduces
+        state = after
+        _, after, *_, info = step(state, full)
     lp, ls = state.params, state.line
-    action_safe, flagged_env, _ = jax.jit(lambda s: safe_action(env, s, full, params))(state)
-    power_env, _ = env.action_to_power(action_safe, params)
+    flagged_env, power_env = info["filter_active"], env.controlled_power(info["zone_power"])
     edge = jax.jit(lambda rings, present, tail, time_s: safe_setpoints(
         env, params, env.controlled_power(params.line.zone_max_power), rings, present, tail, time_s, False, 0.0))
     rings = env.line.ring_temperature(lp, ls)[0]
