@@ -131,21 +131,27 @@ def free_endpoint():
     return _free_endpoint
 
 
+def untrained_run(root, name: str, **line):
+    """``(run_dir, cfg)``: the run directory ``root/name`` of a tiny nominal-scenario experiment on ``line`` (the
+    experiment's line section: file, segments) with its untrained policy saved: the deployment's plumbing
+    without learning."""
+    from jaxforge.experiment import Experiment, describe
+    from jaxforge.experiment.rundir import save_checkpoint, save_config
+    from jaxforge.training import Trainer
+
+    cfg = Experiment().replace(run=dict(name=name, runs_dir=str(root)), line=line,
+                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
+                               env=dict(scenario="nominal"))
+    run_dir = root / name
+    run_dir.mkdir()
+    save_config(run_dir, cfg, describe(cfg))
+    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    return run_dir, cfg
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """``(run_dir, cfg)``: a run directory whose policy is untrained: its mean action is about 0, i.e. 0.2 MW
     per zone, which on the nominal line is the calibrated recipe.  For the deployment tests, which test the
     plumbing, not learning; made once per test process and only read (each test writes into its own tmp_path)."""
-    from jaxforge.experiment import Experiment, describe
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
-
-    root = tmp_path_factory.mktemp("runs")
-    cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(root)), line=dict(segments=10),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    run_dir = root / "tiny"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
-    return run_dir, cfg
+    return untrained_run(tmp_path_factory.mktemp("runs"), "tiny", segments=10)

@@ -487,19 +487,10 @@ def test_the_edge_controller_on_a_radial_twin_filters_from_the_estimators_rings(
     from jaxforge.deploy.edge import EdgeController, LineObserver, PolicyModel
     from jaxforge.deploy.nodes import SetupError
     from jaxforge.env.wrappers import controlled_zone_bounds
-    from jaxforge.experiment import Experiment, describe
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
+    from conftest import untrained_run
 
     plant = _radial_line(tmp_path, 4)
-    cfg = Experiment().replace(run=dict(name="radial", runs_dir=str(tmp_path)),
-                               line=dict(file=plant.source, segments=8),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
-    run_dir = tmp_path / "radial"
-    run_dir.mkdir()
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
+    run_dir, _ = untrained_run(tmp_path, "radial", file=plant.source, segments=8)
     model = PolicyModel.load(run_dir)
     assert model.needs_rings and model.n_radial == 4
     n = plant.n_pyrometers
