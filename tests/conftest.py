@@ -131,17 +131,17 @@ def free_endpoint():
     return _free_endpoint
 
 
-def untrained_run(root, name: str, **line):
+def untrained_run(root, name: str, env: dict | None = None, **line):
     """``(run_dir, cfg)``: the run directory ``root/name`` of a tiny nominal-scenario experiment on ``line`` (the
     experiment's line section: file, segments) with its untrained policy saved: the deployment's plumbing
-    without learning."""
+    without learning.  ``env``: more of the experiment's env section (mode, observation)."""
     from jaxforge.experiment import Experiment, describe
     from jaxforge.experiment.rundir import save_checkpoint, save_config
     from jaxforge.training import Trainer
 
     cfg = Experiment().replace(run=dict(name=name, runs_dir=str(root)), line=line,
                                ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,)),
-                               env=dict(scenario="nominal"))
+                               env=dict(scenario="nominal", **(env or {})))
     run_dir = root / name
     run_dir.mkdir()
     save_config(run_dir, cfg, describe(cfg))

@@ -51,8 +51,12 @@ def build_parser():
     g.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="a host name or address the PLC is reached at, for its certificate (repeatable)")
     s.add_argument("--speedup", type=float, default=1.0, help="line seconds per wall second (default 1: real time)")
-    s.add_argument("--mode", choices=("normal", "warm-hold"), default="normal",
-                   help="'warm-hold': every bar goes through a downstream stop and warm hold")
+    s.add_argument("--mode", choices=("normal", "warm-hold", "production"), default="normal",
+                   help="'warm-hold': every bar goes through a downstream stop and warm hold; 'production': bars end "
+                        "to end, with stops nobody announces (--stops)")
+    s.add_argument("--stops", choices=("on", "off"), default="on",
+                   help="with --mode production: stops of any length at any moment, drawn from the line file's "
+                        "[production] (default on)")
     s.add_argument("--scenario", default="train", help="distribution the bars are drawn from (default train)")
     s.add_argument("--line", default="default", metavar="FILE",
                    help="line description file of the line the twin plays (default: the shipped line)")
@@ -365,6 +369,8 @@ def _serve(args) -> int:
     # The drift flag first: a typo is an error at once, not after the env is built.
     drift = EfficiencyDrift.parse(args.drift, resolve_line(args.line).n_zones) if args.drift else None
     security = _server_security(args)  # and no users: an error before the env is built
+    if args.mode != "production" and args.stops != "on":
+        raise ValueError("--stops: only --mode production has stops nobody announces")
     exp = Experiment().replace(line={"file": args.line}, env={"mode": args.mode, "scenario": args.scenario})
     faults = dict(noise=args.pyrometer_noise, zone_bias=args.pyrometer_bias, dropout=args.pyrometer_dropout,
                   stuck_rate=args.pyrometer_stuck, scale_fraction=args.scale)
@@ -375,7 +381,8 @@ def _serve(args) -> int:
                             plant=args.plant, pyrometer_faults=faults if faulty else None, safety_filter="off")
     plc = TwinPLC(env, params, endpoint=args.endpoint, speedup=args.speedup, seed=args.seed,
                   recipe_w=_mw(args.recipe), soft_sensor=args.soft_sensor, drift=drift,
-                  security=security, retain=args.retain)
+                  security=security, retain=args.retain,
+                  stops=args.stops == "on" if args.mode == "production" else None)
 
     async def main():
         await plc.start_server()

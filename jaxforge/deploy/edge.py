@@ -55,8 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY, LEASE, MEASUREMENTS, NAMESPACE_URI,
-                                   OBJECT, SOFT_SENSOR, SetupError, setpoint_names)
+from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY, LEASE, LINE_STATE, MEASUREMENTS,
+                                   NAMESPACE_URI, OBJECT, SOFT_SENSOR, SetupError, setpoint_names)
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
@@ -229,6 +229,7 @@ class PolicyModel:
     env_params: object = None
     safety_filter: bool = False  # the predictive safety filter runs on every cycle's setpoints
     needs_rings: bool = False  # the filter or the planner starts from every ring (a radial twin): the estimator's
+    production: bool = False  # a continuous-production policy: it observes the line's state (LINE_STATE nodes)
 
     @staticmethod
     def load(run_dir: Path, shield_margin: float = 10.0, safety_filter: bool = True) -> "PolicyModel":
@@ -238,6 +239,12 @@ class PolicyModel:
         env, params = art.env, art.env_params
         lp = params.line
         plant = env.config.plant
+        production = env.config.mode == "production"
+        if production and env.config.observation != "pyrometer":
+            raise SetupError(f"{run_dir} is a continuous-production run on the {env.config.observation!r} observation "
+                             f"(the twin's temperatures along the whole line, every bar): the edge estimates one bar, "
+                             f"so a production policy must read the pyrometers (train it with --observation "
+                             f"pyrometer)")
         limit = plant.spec.max_temperature - shield_margin
         segments = env.config.observation != "pyrometer"
         shield = _shield(env, lp, limit, segments=segments)
@@ -256,7 +263,8 @@ class PolicyModel:
         model = PolicyModel(run_dir.name, decide, env.config.observation,
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), plant,
                             env.config.line.n_segments, env, params, safety_filter and segments,
-                            needs_rings=safety_filter and segments and env.line.config.n_radial > 1)
+                            needs_rings=safety_filter and segments and env.line.config.n_radial > 1,
+                            production=production)
         model.warm_up()
         return model
 
@@ -271,6 +279,9 @@ class PolicyModel:
 
         art = load_policy(run_dir)
         env, params = art.env, art.env_params
+        if env.config.mode == "production":
+            raise SetupError(f"--controller mpc plans one bar; {run_dir} is a continuous-production run (several bars "
+                             f"in the heater): control it with its policy")
         if env.config.observation == "pyrometer":
             raise SetupError(f"--controller mpc plans on the segment temperatures; {run_dir} is a pyrometer-only run "
                              f"(train it with --observation full or estimated, whose env carries the estimator)")
@@ -320,6 +331,15 @@ class PolicyModel:
         power, shielded, _ = self.decide_measured(m, estimate)
         return power, shielded
 
+    def line_state(self, m: dict):
+        """``(time s, in hold, hold time s)`` of the policy's observation from the measurements ``m``: the bar's
+        time, the warm hold and the time into it; for a continuous-production policy the line's state: s into
+        the shift, stopped, and s into the stop or (running) since the restart."""
+        if self.production:
+            stopped = m["Mode"] != "normal"
+            return m["ShiftTime"], stopped, m["HoldTime"] if stopped else m["RunTime"]
+        return m["BarTime"], m["Mode"] == "warm hold", m["HoldTime"]
+
     def decide_measured(self, m: dict, estimate=None):
         """:meth:`setpoints` with the zones the safety filter reduced: ``(powers W, shielded, filtered)``."""
         pyro = np.asarray(m["PyrometerTemperature"], np.float32)
@@ -339,9 +359,8 @@ class PolicyModel:
                              f"ring temperatures; not the soft sensor)")
         if rings is None:  # one ring per segment (a lumped twin), or nothing reads the rings
             rings = np.broadcast_to(np.asarray(temperature, np.float32)[:, None], (len(temperature), self.n_radial))
-        power, shielded, filtered = self.decide(*_args(temperature, present, m["TailPosition"], m["BarTime"],
-                                                       m["Mode"] == "warm hold", m["HoldTime"], np.nan_to_num(pyro),
-                                                       pyro_ok, rings))
+        power, shielded, filtered = self.decide(*_args(temperature, present, m["TailPosition"], *self.line_state(m),
+                                                       np.nan_to_num(pyro), pyro_ok, rings))
         return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
 
 
@@ -498,6 +517,10 @@ class EdgeController:
                          if needs_segments and not self.soft_sensor else None)
         self.endpoint = endpoint
         self.plant = normal.plant
+        self.production = normal.production
+        if hold is not None and (normal.production or hold.production):
+            raise ValueError("--hold-run: a continuous-production policy drives production, the stops and the "
+                             "restarts itself (one policy, the line's state in its observation)")
         if hold is not None and (hold.plant.controlled_zones, hold.plant.n_pyrometers) != (
                 self.plant.controlled_zones, self.plant.n_pyrometers):
             raise ValueError(f"--hold-run was trained for another line ({hold.plant.summary()}) than the normal run "
@@ -676,6 +699,8 @@ class EdgeController:
         needed = MEASUREMENTS + self.setpoint_names + ("ControlPeriod", "Speedup")
         if self.soft_sensor:
             needed += SOFT_SENSOR
+        if self.production:
+            needed += LINE_STATE
         nodes, missing = {}, []
         for n in needed + CONTROLLER_STATUS + LEASE + HISTORY:
             try:
@@ -685,7 +710,9 @@ class EdgeController:
                     missing.append(n)
         if missing:
             hint = (" (the soft sensor: start serve-twin with --soft-sensor, or control without --soft-sensor to "
-                    "run on the estimator)" if set(missing) <= set(SOFT_SENSOR) else "")
+                    "run on the estimator)" if set(missing) <= set(SOFT_SENSOR) else
+                    " (the line's state in continuous production: a production policy needs serve-twin --mode "
+                    "production)" if set(missing) <= set(LINE_STATE) else "")
             raise SetupError(f"{self.endpoint} has no node(s) {missing} under {OBJECT}{hint}")
         return nodes
 
@@ -742,7 +769,8 @@ class EdgeController:
             self._event(f"reconnected to {self.endpoint} (connection {self.connections})")
         try:
             nodes = await self._nodes(client)
-            read_names = MEASUREMENTS + (SOFT_SENSOR if self.soft_sensor else ())
+            read_names = (MEASUREMENTS + (SOFT_SENSOR if self.soft_sensor else ())
+                          + (LINE_STATE if self.production else ()))
             if self.shadow:
                 read_names += self.setpoint_names  # the line's own setpoints, logged beside ours
             history = [nodes[n] for n in HISTORY] if all(n in nodes for n in HISTORY) else None

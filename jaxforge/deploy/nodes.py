@@ -11,11 +11,19 @@ ControlPeriod              Double                  R      s of line time per cyc
 Speedup                    Double                  R      line time / wall time (1 on a real line)
 SimTime                    Double                  R      s since the server started the line (the line
                                                           time at the end of the last period)
-BarNumber                  Int64                   R      bar now in the oven (0, 1, ...)
+BarNumber                  Int64                   R      bar now in the oven (0, 1, ...); in continuous
+                                                          production the front bar, the next to be cut (the
+                                                          positions, PiecesCut and BarTime are its)
 BarTime                    Double                  R      s since this bar entered the line
 Mode                       String                  R      "normal", "warm hold" or "stopped"
 HoldTime                   Double                  R      s into the current warm hold (0 outside one)
 HeadPosition, TailPosition Double                  R      m from the line entry
+ShiftTime                  Double                  R      continuous production only: s into the current shift
+                                                          (shifts of the line file's ``[production] shift_s``
+                                                          back to back from the PLC's start)
+RunTime                    Double                  R      continuous production only: s since the line last
+                                                          started after a stop (0 in a stop; HoldTime is the
+                                                          time into it)
 PyrometerTemperature       Double[n_pyrometers]    R      C, the line file's pyrometers (ambient if no bar)
 PyrometerBarPresent        Boolean[n_pyrometers]   R      a bar is under the pyrometer
 SegmentTemperature         Double[n_segments]      R      C, the twin's own segment temperatures (soft sensor:
@@ -106,6 +114,8 @@ MODE_NAMES = {0: "normal", 1: "warm hold", 2: "stopped"}  # the twin's NORMAL, W
 MEASUREMENTS = ("Cycle", "SimTime", "BarNumber", "BarTime", "Mode", "HoldTime", "HeadPosition", "TailPosition",
                 "PyrometerTemperature", "PyrometerBarPresent", "ZonePower", "PiecesCut",
                 "PieceExitTemperature", "AlarmOverTemperature", "AlarmWatchdog")
+#: The line's state in continuous production (``serve-twin --mode production``), read by a production policy.
+LINE_STATE = ("ShiftTime", "RunTime")
 #: The twin's soft sensor (``serve-twin --soft-sensor``), read only by ``control --soft-sensor``.
 SOFT_SENSOR = ("SegmentTemperature", "SegmentOnLine")
 #: What the controller writes beside the setpoints (nothing in shadow mode); a line may offer none of them.

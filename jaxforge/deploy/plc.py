@@ -43,11 +43,11 @@ import time
 import jax
 import numpy as np
 
-from jaxforge.deploy.nodes import (DEFAULT_ENDPOINT, HISTORY, MEASUREMENTS, MODE_NAMES, NAMESPACE_URI, OBJECT,
-                                   SOFT_SENSOR, setpoint_names)
+from jaxforge.deploy.nodes import (DEFAULT_ENDPOINT, HISTORY, LINE_STATE, MEASUREMENTS, MODE_NAMES, NAMESPACE_URI,
+                                   OBJECT, SOFT_SENSOR, setpoint_names)
 from jaxforge.deploy.security import ROLES, SERVER_URI, ServerSecurity, guard_none_channel, secure_server
 from jaxforge.estimate import STATUS_NAMES
-from jaxforge.twin import WARM_HOLD
+from jaxforge.twin import NORMAL, WARM_HOLD
 from jaxforge.twin.linelog import TEMPERATURE_RANGE_C
 
 log = logging.getLogger("jaxforge.deploy.plc")
@@ -55,7 +55,7 @@ log = logging.getLogger("jaxforge.deploy.plc")
 #: Finished bars the PLC publishes for a controller that was away (RecentBars).
 HISTORY_BARS = 16
 # What a controller reads in one request: published in one step each period (TwinPLC._publish).
-_SNAPSHOT = frozenset(MEASUREMENTS) | frozenset(SOFT_SENSOR) | frozenset(HISTORY)
+_SNAPSHOT = frozenset(MEASUREMENTS) | frozenset(LINE_STATE) | frozenset(SOFT_SENSOR) | frozenset(HISTORY)
 DRIFT_ADVICE = "recalibrate the twin (python -m jaxforge.calibrate)"
 DRIFT_FORMAT = "ZONE:FRACTION:ONSET_S:RAMP_S (e.g. 2:-0.10:600:3600)"
 
@@ -217,7 +217,22 @@ class TwinPLC:
     def __init__(self, env, env_params, endpoint: str = DEFAULT_ENDPOINT, speedup: float = 1.0, seed: int = 0,
                  recipe_w=None, watchdog_periods: float = 3.0, soft_sensor: bool = False,
                  drift: EfficiencyDrift | None = None, security: ServerSecurity | None = None,
-                 retain=None, history_bars: int = HISTORY_BARS):
+                 retain=None, history_bars: int = HISTORY_BARS, stops: bool | None = None):
+        self.production = getattr(env.config, "mode", "normal") == "production"
+        if stops is not None and not self.production:
+            raise ValueError("stops: only continuous production has stops nobody announces (an env of mode "
+                             "'production': serve-twin --mode production); a single bar's warm hold is the scenario's")
+        self.stops = True if stops is None else bool(stops)
+        if self.production:
+            if soft_sensor:
+                raise ValueError("soft_sensor: the soft sensor publishes one bar's segments, and in continuous "
+                                 "production several bars are in the heater (a production policy reads the "
+                                 "pyrometers)")
+            if retain is not None:
+                raise ValueError("retain: the retentive memory keeps the one bar in the heater and continuous "
+                                 "production has several; serve-twin --retain is for the single-bar modes")
+            # A line runs on past one shift: no time limit (the shifts' stops go on: continue_stops).
+            env_params = env_params.replace(max_steps=np.asarray(2 ** 31 - 1, np.int32))
         if not (math.isfinite(speedup) and speedup > 0):
             raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
         if watchdog_periods <= 0:
@@ -245,7 +260,7 @@ class TwinPLC:
         self.watchdog_s = watchdog_periods * self.period / self.speedup
         self.setpoints = self.recipe_w.copy()
         self._last_write = time.monotonic()
-        self._step = jax.jit(env.step_env)
+        self._step = jax.jit(self._production_step if self.production else env.step_env)
         self._reset = jax.jit(env.reset)
         self._measure = jax.jit(self._measurements)
         self._key = jax.random.PRNGKey(seed)
@@ -289,10 +304,36 @@ class TwinPLC:
 
     # ------------------------------------------------------------------------------------- twin
     def _new_bar(self):
+        """A new bar (single-bar modes) or, in continuous production, the line's first shift: the heater full of
+        bars (those with pieces that left before the PLC started are not its bars: no history of them)."""
         self._key, k = jax.random.split(self._key)
         state = self._reset(k, self.params)[1]
+        if self.production:
+            if not self.stops:
+                state = self.env.unwrapped.without_stops(state)
+            self._bar_base = self.bar  # published bar numbers: this + the shift's serial numbers
+            sheared = np.asarray(state.line.sheared)
+            serial = np.asarray(state.production.bar_number)
+            self._partial = {int(b) for b in serial[sheared.any(axis=1)]}
+            self._slot_done = sheared.all(axis=1)
+            self.bar = self._bar_base + int(np.min(serial[~self._slot_done]))
         self._bar_efficiency = np.asarray(state.params.efficiency_above_curie)  # this bar's, before any drift
         return state
+
+    def _production_step(self, key, state, action, params):
+        """One period of continuous production: the line's interlock on the fixed zones (the controlled zones'
+        setpoints applied as written; :func:`~jaxforge.env.wrappers.fixed_zone_interlock`), the period, and the
+        stops after one under way drawn afresh (:meth:`~jaxforge.env.production.ProductionEnv.continue_stops`)."""
+        from jaxforge.env.wrappers import fixed_zone_interlock
+
+        core = self.env.unwrapped
+        requested, _ = self.env.action_to_power(action, params)
+        scale, _ = fixed_zone_interlock(self.env, params, state, requested)
+        state = state.replace(production=state.production.replace(fixed_scale=scale))
+        obs, state, reward, term, trunc, info = self.env.step_env(key, state, action, params)
+        if self.stops:
+            state = core.continue_stops(jax.random.fold_in(key, 0x5709), state)
+        return obs, state, reward, term, trunc, info
 
     def drift_scale(self) -> np.ndarray:
         """(n_zones,) the drift's factor on each zone's efficiency above the Curie point now (1: none)."""
@@ -319,7 +360,9 @@ class TwinPLC:
         self._state = state
         self._info = jax.device_get(info)
         finished = None
-        if bool(term) or bool(trunc):
+        if self.production:
+            finished = self._finished_bars(state)
+        elif bool(term) or bool(trunc):
             self._last_exit = np.asarray(state.line.exit_temperature, np.float64)[0]  # host side: no JAX op
             self.finished.append(self._last_exit)
             finished = (self.bar, self._last_exit)
@@ -330,6 +373,27 @@ class TwinPLC:
         if self.memory is not None:  # before the period is published: what a client sees is retained
             self.memory.commit(self.cycle, self.sim_time, self.bar, finished, self._pending_writes)
         self._pending_writes = []
+
+    def _finished_bars(self, state):
+        """Continuous production: the bars whose last piece was cut this period, into the history (their
+        published numbers, in the order they left); the front bar (the next to be cut) is ``bar``.  Returns the
+        last one finished, or None."""
+        sheared = np.asarray(state.line.sheared)
+        serial = np.asarray(state.production.bar_number)
+        done = sheared.all(axis=1)
+        finished = None
+        for slot in sorted(np.flatnonzero(done & ~self._slot_done), key=lambda i: serial[i]):
+            if int(serial[slot]) in self._partial:
+                continue  # pieces of it left before this PLC started
+            self._last_exit = np.asarray(state.line.exit_temperature[slot], np.float64)  # host side: no JAX op
+            finished = (self._bar_base + int(serial[slot]), self._last_exit)
+            self.finished.append(self._last_exit)
+            self.history.append(finished)
+        if finished is not None:
+            self._recent = self.recent_values()
+        self._slot_done = done
+        self.bar = self._bar_base + int(np.min(serial[~done]))
+        return finished
 
     def recent_values(self) -> dict:
         """``RecentBars`` (Int64[history_bars], oldest first, -1 where empty) and ``RecentBarExitTemperature``
@@ -350,14 +414,36 @@ class TwinPLC:
     def _measurements(self, state):
         lp, ls = state.params, state.line
         readings, present = self.env.measured_pyrometers(state)  # through the plant's own (faulty) sensors
+        if self.production:  # several bars: the front one (the next to be cut) is "the bar"
+            serial = state.production.bar_number
+            done = jax.numpy.all(ls.sheared, axis=1)
+            front = jax.numpy.argmin(jax.numpy.where(done, jax.numpy.iinfo(serial.dtype).max, serial))
+            return dict(readings=readings, present=present,
+                        max_temperature=jax.numpy.max(jax.numpy.where(ls.sheared, -jax.numpy.inf, ls.max_temperature)),
+                        sheared=ls.sheared[front], tail=ls.tail[front], head=ls.tail[front] + lp.bar_length,
+                        heads=ls.tail + lp.bar_length, serial=serial, time=ls.time, mode=ls.mode,
+                        mode_time=ls.mode_time)
         return dict(readings=readings, present=present, temperature=self.env.line.temperature(lp, ls)[0],
                     max_temperature=jax.numpy.max(ls.max_temperature[0]), sheared=ls.sheared[0], tail=ls.tail[0],
                     head=ls.tail[0] + lp.bar_length, time=ls.time, mode=ls.mode, mode_time=ls.mode_time)
 
+    def _bar_time(self, m) -> float:
+        """Continuous production: s since the front bar's head entered the line (from its head position at the
+        line speed when first seen in: a new bar is seen within a period of entering)."""
+        entered = self.__dict__.setdefault("_entered", {})
+        for serial, head in zip(np.asarray(m["serial"]), np.asarray(m["heads"], np.float64)):
+            bar = self._bar_base + int(serial)
+            if head >= 0.0 and bar not in entered:
+                entered[bar] = self.sim_time - head / float(self.params.line.line_speed)
+        for bar in [b for b in entered if b < self.bar]:
+            del entered[bar]  # left the line
+        return float(self.sim_time - entered.get(self.bar, self.sim_time))
+
     def values(self) -> dict:
         """The published values (name -> python value)."""
         m = jax.device_get(self._measure(self._state))
-        readings, present, temps = m["readings"], m["present"], np.asarray(m["temperature"], np.float64)
+        readings, present = m["readings"], m["present"]
+        temps = None if self.production else np.asarray(m["temperature"], np.float64)
         mode = int(m["mode"])
         over = bool(m["max_temperature"] > self.spec.max_temperature)
         alarms = [a for a, on in (("over-temperature", over), ("watchdog: recipe powers", self.watchdog_tripped),
@@ -368,10 +454,17 @@ class TwinPLC:
         zone_power = getattr(self, "_info", {}).get("zone_power", np.zeros(self.env.config.plant.n_zones))
         soft = {"SegmentTemperature": temps.tolist(),
                 "SegmentOnLine": [not bool(x) for x in np.asarray(m["sheared"])]} if self.soft_sensor else {}
+        if self.production:  # the line's state, not one bar's: stopped or running, and for how long
+            stopped = mode != NORMAL
+            line_state = {"BarTime": self._bar_time(m), "HoldTime": float(m["mode_time"]) if stopped else 0.0,
+                          "ShiftTime": float(self.sim_time % self.env.config.plant.shift_duration),
+                          "RunTime": 0.0 if stopped else float(m["mode_time"])}
+        else:
+            line_state = {"BarTime": float(m["time"]),
+                          "HoldTime": float(m["mode_time"]) if mode == WARM_HOLD else 0.0}
         return {
             "Cycle": self.cycle, "ControlPeriod": self.period, "Speedup": self.speedup, "SimTime": self.sim_time,
-            "BarNumber": self.bar, "BarTime": float(m["time"]), "Mode": MODE_NAMES.get(mode, str(mode)),
-            "HoldTime": float(m["mode_time"]) if mode == WARM_HOLD else 0.0,
+            "BarNumber": self.bar, "Mode": MODE_NAMES.get(mode, str(mode)), **line_state,
             "HeadPosition": float(m["head"]), "TailPosition": float(m["tail"]),
             "PyrometerTemperature": np.asarray(readings, np.float64).tolist(),
             "PyrometerBarPresent": [bool(x) for x in np.asarray(present)],
@@ -553,7 +646,8 @@ class TwinPLC:
         out["ZonePower"] = ("WTT", 0.0, float(np.max(plant.zone_max_power)))
         for i, z in enumerate(plant.controlled_zones):
             out[self.setpoint_names[i]] = out[f"RecipePower{z + 1}"] = ("WTT", 0.0, float(self.p_max[i]))
-        out.update({n: ("SEC", 0.0, 1e9) for n in ("SimTime", "BarTime", "HoldTime", "ControlPeriod")})
+        out.update({n: ("SEC", 0.0, 1e9) for n in ("SimTime", "BarTime", "HoldTime", "ControlPeriod", "ShiftTime",
+                                                    "RunTime")})
         return out
 
     async def _add_variable(self, server, obj, idx, name, value, vtype, analog):

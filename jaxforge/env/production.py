@@ -202,17 +202,59 @@ class ProductionEnv(HeatingEnv):
         else:
             positions = self.grid_positions(lp)
         temps, present = self._at_points(lp, ls, positions)
+        return self._observe(params, lp, positions, temps, present, ls.time, ls.mode != NORMAL, ls.mode_time)
+
+    def _observe(self, params: EnvParams, lp: LineParams, positions, temps, present, shift_time, stopped, mode_time):
+        """The observation from the temperatures at ``positions`` and the line's state: ``shift_time`` s into the
+        shift, ``stopped``, ``mode_time`` s into the stop (stopped) or since the restart (running)."""
         dev = jnp.clip((temps - self.target_at(positions, lp, params)) / OBS_TEMPERATURE_SCALE, -OBS_CLIP, OBS_CLIP)
-        stopped = ls.mode != NORMAL
+        stopped = jnp.asarray(stopped, bool)
         horizon = params.max_steps.astype(jnp.float32) * lp.control_period
         longest = self.config.plant.stop_duration[1]
         extra = jnp.stack([
-            jnp.clip(ls.time / horizon, 0.0, 1.0),
+            jnp.clip(shift_time / horizon, 0.0, 1.0),
             stopped.astype(jnp.float32),
-            jnp.where(stopped, jnp.clip(ls.mode_time / longest, 0.0, 1.0), 0.0),
-            jnp.where(stopped, 0.0, jnp.clip(ls.mode_time / RESTART_SCALE, 0.0, 1.0)),
+            jnp.where(stopped, jnp.clip(mode_time / longest, 0.0, 1.0), 0.0),
+            jnp.where(stopped, 0.0, jnp.clip(mode_time / RESTART_SCALE, 0.0, 1.0)),
         ])
         return jnp.concatenate([jnp.where(present, dev, 0.0), present.astype(jnp.float32), extra]).astype(jnp.float32)
+
+    def observation_from_measurements(self, params: EnvParams, lp: LineParams, temperature, present, tail, time,
+                                      in_hold, hold_time):
+        """The observation from what the line measures (the edge controller builds it from OPC-UA values; the
+        same function as :meth:`observation`): ``temperature``/``present`` the pyrometer readings (C) and whether
+        a bar is under each (a non-finite reading is no reading), ``time`` s into the shift (``ShiftTime``),
+        ``in_hold`` the line is stopped, ``hold_time`` s in the line's state: into the stop (``HoldTime``) while
+        stopped, since the restart (``RunTime``) while running.  ``tail`` is not used: several bars are in the
+        heater.  Only for a ``"pyrometer"`` observation: the ``"full"`` one is the twin's grid along the line,
+        which nothing on a real line measures."""
+        if self.config.observation != "pyrometer":
+            raise ValueError(f"a production observation {self.config.observation!r} is the twin's temperatures on a "
+                             f"grid along the line: only 'pyrometer' is built from measurements")
+        temperature = jnp.asarray(temperature, jnp.float32)
+        present = jnp.asarray(present, bool) & jnp.isfinite(temperature)
+        temps = jnp.where(present, temperature, lp.ambient_temperature)
+        return self._observe(params, lp, self.line.pyrometer_positions(lp), temps, present,
+                             jnp.asarray(time, jnp.float32), in_hold, jnp.asarray(hold_time, jnp.float32))
+
+    # ------------------------------------------------------------------------ a line that runs on
+    def without_stops(self, state: EnvState) -> EnvState:
+        """The shift ``state`` with no stop ever (``serve-twin --stops off``)."""
+        lp, sh = state.params, state.production
+        return state.replace(params=lp.replace(hold_start=jnp.full_like(lp.hold_start, jnp.inf)),
+                             production=sh.replace(stop_gap=jnp.full_like(sh.stop_gap, jnp.inf)))
+
+    def continue_stops(self, key, state: EnvState) -> EnvState:
+        """For a line that runs on past one shift (the twin PLC): while a stop is under way, the stops after it
+        are drawn afresh from ``key`` (the same distributions as a shift's), so that the restart takes its next
+        production time and stop length from them and the stops never run out (a shift draws ``n_stops``)."""
+        sh = state.production
+        gap, duration = self._stops(key, self.config.plant)
+        renew = (state.line.mode != NORMAL) & (sh.stop_index > 0)
+        return state.replace(production=sh.replace(
+            stop_gap=jnp.where(renew, gap, sh.stop_gap).astype(sh.stop_gap.dtype),
+            stop_duration=jnp.where(renew, duration, sh.stop_duration).astype(sh.stop_duration.dtype),
+            stop_index=jnp.where(renew, 0, sh.stop_index).astype(sh.stop_index.dtype)))
 
     # -------------------------------------------------------------------------------------- step
     def in_heater(self, lp: LineParams, tail):

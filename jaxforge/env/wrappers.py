@@ -420,27 +420,31 @@ def _only_where_needed(f, needed, ops: dict, c: dict):
     return differentiable(jnp.asarray(needed, bool), ops, c)
 
 
-def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False):
+def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False,
+                        fixed_only: bool = False):
     """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
     requested powers (W): ``(safe controlled powers W, flagged)``.  ``with_fixed`` (static): the fixed zones are
     filtered in the same predictions (the line's interlock: in continuous production, where a warm-hold stroke
     takes pieces that have passed a fixed zone back under it, and with ``EnvConfig.safety_zones = "all"``); then
-    also ``(fixed zones' factors, their flags)``."""
+    also ``(fixed zones' factors, their flags)``.  ``fixed_only`` (static): only the fixed zones may be reduced,
+    the controlled zones kept at ``controlled_power`` in the prediction; returns ``(fixed zones' factors, their
+    flags)`` (:func:`fixed_zone_interlock`)."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
     drift = jnp.asarray(env.config.plant.power_drift)
     worst_drift = jnp.where(drift, u.upstream_power_scale[..., 1], 1.0).astype(jnp.float32)
     unscaled = state.replace(upstream_scale=worst_drift)
-    if with_fixed and state.production is not None:
+    if (with_fixed or fixed_only) and state.production is not None:
         unscaled = unscaled.replace(production=state.production.replace(
             fixed_scale=jnp.ones_like(state.production.fixed_scale)))
     zone_power = env.zone_powers(unscaled, params, controlled_power)
     limit = env.spec.max_temperature - params.safety_margin
-    if with_fixed:
-        zones = tuple(range(env.config.plant.n_zones))
+    if with_fixed or fixed_only:
+        zones = tuple(env.config.fixed) if fixed_only else tuple(range(env.config.plant.n_zones))
         cpz = env.config.line.coils_per_zone
         lo, hi = params.line.coil_start[::cpz], params.line.coil_end[cpz - 1::cpz]
+        lo, hi = lo[np.asarray(zones, int)], hi[np.asarray(zones, int)]
     else:
         zones = env.config.controlled
         lo, hi = controlled_zone_bounds(env, params.line)
@@ -449,11 +453,26 @@ def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_
         ls = rings_under(ls, lp.cp_scale, lp_worst.cp_scale)
     safe_power, scale, flagged = safe_zone_power(
         env.line, lp_worst, ls, temperature, zone_power, zones, lo, hi, limit, env.config.safety_iterations)
+    if fixed_only:
+        return scale, flagged
     if not with_fixed:
         return env.controlled_power(safe_power), flagged
     fixed = np.asarray(env.config.fixed, int)
     ctrl = np.asarray(env.config.controlled, int)
     return env.controlled_power(safe_power), flagged[ctrl], scale[fixed], flagged[fixed]
+
+
+def fixed_zone_interlock(env, params, state, controlled_power, uncertainty=None):
+    """The line's interlock on its fixed zones alone: ``(factors, reduced)``, each (n_fixed,), the factor on each
+    fixed zone's power this period that keeps every element under it at or below the filter's limit (the same
+    prediction as the filter's, at the worst corner of ``uncertainty``) with the controlled zones at
+    ``controlled_power`` (W) as they are.  What the twin PLC applies in continuous production, where the
+    controller's setpoints reach the line as written and a warm-hold stroke takes pieces that have passed a
+    fixed zone back under it (docs/production.md)."""
+    if not env.config.fixed:
+        return jnp.ones(0, jnp.float32), jnp.zeros(0, bool)
+    return _filter_zone_powers(env, params, state, jnp.asarray(controlled_power, jnp.float32), uncertainty,
+                               fixed_only=True)
 
 
 def safe_action(env, state, action, params, uncertainty=None):

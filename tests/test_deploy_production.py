@@ -1,0 +1,154 @@
+"""Continuous production deployed: ``serve-twin --mode production`` (bars end to end, stops nobody announces) and
+the edge controller on a production policy over OPC-UA on loopback.  Needs the deploy extra (asyncua)."""
+
+import asyncio
+import sqlite3
+
+import jax
+import numpy as np
+import pytest
+
+pytest.importorskip("asyncua")
+
+from conftest import untrained_run  # noqa: E402
+
+from jaxforge.deploy.edge import EdgeController, PolicyModel  # noqa: E402
+from jaxforge.deploy.nodes import SetupError  # noqa: E402
+from jaxforge.deploy.plc import TwinPLC  # noqa: E402
+from jaxforge.experiment import build_env  # noqa: E402
+from jaxforge.twin import default_line  # noqa: E402
+from jaxforge.twin.description import line_to_toml  # noqa: E402
+
+SEGMENTS = 8
+
+
+@pytest.fixture(scope="module")
+def production_run(tmp_path_factory):
+    """An untrained production policy on the pyrometers, on a line whose shifts are 10 minutes with a stop every
+    200 s on average (30-90 s long): many stops, and more than one shift draws, in a short test."""
+    root = tmp_path_factory.mktemp("production")
+    text = line_to_toml(default_line())
+    for old, new in (("shift_s = 3600.0", "shift_s = 600.0"),
+                     ("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [30.0, 90.0]"),
+                     ("mean_time_between_stops_s = 1200.0", "mean_time_between_stops_s = 200.0")):
+        assert old in text
+        text = text.replace(old, new)
+    line = root / "short_stops.toml"
+    line.write_text(text)
+    return untrained_run(root, "production", env=dict(mode="production", observation="pyrometer"),
+                         file=str(line), segments=SEGMENTS)
+
+
+def _plc(cfg, endpoint="opc.tcp://127.0.0.1:4840/unused/", speedup=200.0, **kw):
+    env, params = build_env(cfg, "nominal", safety_filter="off")
+    return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0, **kw)
+
+
+def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_would(production_run):
+    """Over several shifts of line time the stops never run out (more than one shift draws), every bar that left is in
+    the history once with all its pieces, and the observation the edge builds from the published values is the
+    env's own on the PLC's state through the first shift (stops and restarts included)."""
+    run_dir, cfg = production_run
+    plc = _plc(cfg)
+    model = PolicyModel.load(run_dir)
+    assert model.production and not model.safety_filter  # a pyrometer policy: the shield, the PLC's interlock
+    env, params = model.env, model.env_params
+    lp = params.line
+    observe = jax.jit(lambda st: env.observation(st, params))
+    from_values = jax.jit(lambda t, p, *ls: env.observation_from_measurements(params, lp, t, p, 0.0, *ls))
+    shift = int(round(env.config.plant.shift_duration / float(lp.control_period)))
+    compared, in_stop, after_restart, stops, last_mode = 0, 0, 0, 0, "normal"
+    n_stops = env.unwrapped.n_stops  # what one shift draws (3x its expected stops): the PLC's line goes past it
+    for cycle in range(10 * shift):
+        if stops > n_stops:
+            break
+        plc.step()
+        m = plc.values()
+        stops += last_mode == "normal" and m["Mode"] != "normal"
+        last_mode = m["Mode"]
+        if plc.cycle < shift:  # the env's episode is one shift (its time feature saturates after it)
+            mine = from_values(np.asarray(m["PyrometerTemperature"], np.float32),
+                               np.asarray(m["PyrometerBarPresent"]), *model.line_state(m))
+            # to 2 mK (1e-4 of 20 K): the readings went through another compiled program (float32 at ~1000 C)
+            np.testing.assert_allclose(np.asarray(mine), np.asarray(observe(plc._state)), atol=1e-4,
+                                       err_msg=f"cycle {plc.cycle}")
+            compared += 1
+            in_stop += m["Mode"] != "normal"
+            after_restart += m["Mode"] == "normal" and 0 < m["RunTime"] < 600
+    assert compared == shift - 1 and in_stop > 10 and after_restart > 10
+    assert stops > n_stops, (stops, n_stops)
+    bars = [b for b, _ in plc.history]
+    assert bars == list(range(bars[0], bars[0] + len(bars))) and len(plc.finished) >= 3
+    assert all(np.all(np.isfinite(t)) and t.shape == (SEGMENTS,) for t in plc.finished)
+    assert plc.bar == bars[-1] + 1  # the front bar is the next to be cut
+
+
+def test_the_production_plc_refuses_what_it_cannot_do(production_run, tiny_run):
+    _, cfg = production_run
+    with pytest.raises(ValueError, match="soft_sensor"):
+        _plc(cfg, soft_sensor=True)
+    with pytest.raises(ValueError, match="retain"):
+        _plc(cfg, retain="/tmp/never.sqlite")
+    with pytest.raises(ValueError, match="stops: only continuous production"):
+        _plc(tiny_run[1], stops=False)
+
+
+def test_the_edge_controls_a_production_line_with_stops_and_records_every_bar(production_run, tmp_path,
+                                                                                free_endpoint):
+    """The edge controller with the production policy on ``serve-twin --mode production``: the line stops and
+    restarts under it, and the record has every bar that left the line while it ran, each piece as the PLC cut
+    it."""
+    run_dir, cfg = production_run
+    endpoint = free_endpoint()
+    plc = _plc(cfg, endpoint, speedup=200.0)
+    model = PolicyModel.load(run_dir)
+    record = tmp_path / "record.sqlite"
+    ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=1.0, max_backoff=0.2)
+    assert ctl.observer is None  # the pyrometers, not the one-bar estimator
+
+    async def main():
+        await plc.start_server()
+        loop = asyncio.create_task(plc.run())
+        try:
+            return await asyncio.wait_for(ctl.run(bars=6), 120)
+        finally:
+            loop.cancel()
+            await plc.stop_server()
+
+    summary = asyncio.run(main())
+    assert summary["bars"] >= 6 and summary["faults"] == 0, summary
+    assert plc.setpoint_writes > 50
+    db = sqlite3.connect(record)
+    modes = {m for (m,) in db.execute("SELECT DISTINCT mode FROM cycles")}
+    assert modes == {"normal", "warm hold"}, modes
+    first = min(b for (b,) in db.execute("SELECT bar FROM cycles"))
+    recorded = {}
+    for bar, piece, t in db.execute("SELECT bar, piece, exit_temperature_c FROM pieces"):
+        recorded.setdefault(bar, {})[piece] = t
+    plc_bars = {b: t for b, t in plc.history if b >= first}
+    assert set(recorded) <= set(plc_bars) and len(recorded) >= 6
+    newest = max(recorded)
+    assert set(recorded) == {b for b in plc_bars if b <= newest}  # every bar that left, none skipped
+    for bar, pieces in recorded.items():
+        np.testing.assert_allclose([pieces[k] for k in range(SEGMENTS)], plc_bars[bar][::-1], atol=0.05)
+
+
+def test_a_production_policy_needs_the_production_line(production_run, free_endpoint):
+    run_dir, cfg = production_run
+    endpoint = free_endpoint()
+    env, params = build_env(cfg.replace(env={"mode": "normal", "observation": "full"}).validate(), "nominal",
+                            safety_filter="off")
+    plc = TwinPLC(env, params, endpoint=endpoint, speedup=200.0)
+    ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, request_timeout=1.0)
+
+    async def main():
+        await plc.start_server()
+        loop = asyncio.create_task(plc.run())
+        try:
+            await asyncio.wait_for(ctl.run(bars=1), 60)
+        finally:
+            loop.cancel()
+            await plc.stop_server()
+
+    with pytest.raises(SetupError, match="serve-twin --mode production"):
+        asyncio.run(main())
