@@ -4,7 +4,10 @@ The twin advances one control period per cycle, in (accelerated) real time, with
 powers last written to their ``ZonePowerSetpoint<k>`` nodes (one per controlled zone of the line file), and
 publishes what the line's PLC would (see
 :mod:`jaxforge.deploy.nodes`).  Bars follow each other: when one has left the line the next one starts,
-drawn from the scenario.
+drawn from the scenario.  With a production env (``serve-twin --mode production``) bars run end to end and the
+line stops and restarts by itself (``stops``: drawn without end from the line file's ``[production]``), the
+line's interlock on the fixed zones in the PLC; the front bar is "the bar" and every bar that leaves goes into
+the history (docs/production.md, "Deployed").
 
 By default it publishes what a real line measures (pyrometers, powers, position, mode); its own segment
 temperatures (``SegmentTemperature``, ``SegmentOnLine``) only with ``soft_sensor=True``, for the paper's

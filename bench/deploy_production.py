@@ -1,0 +1,167 @@
+"""``python bench/deploy_production.py RUN_DIR``: a continuous-production policy deployed on the twin PLC, hours of
+line time with stops nobody announces, and what came out (docs/production.md, "Deployed").
+
+The twin PLC (``serve-twin --mode production``: bars end to end, stops drawn without end from the line file's
+``[production]``, the line's interlock on the fixed zones) and the edge controller (``control RUN_DIR``: the
+policy on the pyrometers, the shield; one process, OPC-UA on loopback, no security: a measurement of the
+control, not of the channel) for ``--hours`` of line time at ``--speedup``.  The figures are the PLC's own running
+counts over every piece it cut after the controller took the line (the env's bookkeeping: desired and required
+windows, pieces in the heater during a stop), the hottest element, the stops, and the controller's latency; the
+controller's record is checked to hold every bar that left the line while it ran, each piece as the PLC cut it.
+
+Prints JSON, writes bench/deploy_production.json and its section of bench/RESULTS.md.  About 2 minutes of wall time
+per 10 hours of line time at speed-up 500 (the edge's cycle takes ~10 ms of the 10 ms period there: it keeps up
+only if the machine is otherwise idle; speed-up 200 is safe).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import re
+import sqlite3
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+MARK = "<!-- bench/deploy_production.py -->"
+COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired", "pieces_stop_required",
+          "stops_started")
+
+
+def free_endpoint() -> str:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"opc.tcp://127.0.0.1:{s.getsockname()[1]}/jaxforge/"
+
+
+def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, record: Path) -> dict:
+    from jaxforge.deploy.edge import EdgeController, PolicyModel
+    from jaxforge.deploy.plc import TwinPLC
+    from jaxforge.experiment import build_env, load_config
+
+    exp = load_config(run_dir)
+    if exp.env.mode != "production":
+        raise SystemExit(f"{run_dir} is a {exp.env.mode!r} run: this benchmark deploys a production policy")
+    env, params = build_env(exp, scenario, observation="full", safety_filter="off")
+    endpoint = free_endpoint()
+    plc = TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=seed)
+    model = PolicyModel.load(run_dir)
+    ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=2.0, max_backoff=0.5)
+    cycles = int(round(hours * 3600.0 / float(params.line.control_period)))
+    start = {}
+
+    async def main():
+        await plc.start_server()
+        line = asyncio.create_task(plc.run())
+        control = asyncio.create_task(ctl.run())
+        try:
+            while len(ctl.latencies_ms) < 2:  # the controller writes every cycle: the line is its from here
+                await asyncio.sleep(0.01)
+            start.update({k: float(plc._info[k]) for k in COUNTS}, cycle=plc.cycle, bar=plc.bar)
+            while plc.cycle - start["cycle"] < cycles and not control.done():
+                await asyncio.sleep(0.1)
+        finally:
+            line.cancel()
+            ctl.stop()
+            await asyncio.wait_for(control, 30)
+            await plc.stop_server()
+
+    t0 = time.monotonic()
+    asyncio.run(main())
+    wall = time.monotonic() - t0
+    info, spec = plc._info, env.spec
+    d = {k: float(info[k]) - start[k] for k in COUNTS}
+    db = sqlite3.connect(record)
+    recorded = {}
+    for bar, piece, t in db.execute("SELECT bar, piece, exit_temperature_c FROM pieces"):
+        recorded.setdefault(bar, {})[piece] = t
+    # Every bar the PLC finished (it finishes them in bar order, numbers consecutive), from the controller's first.
+    last = plc.history[-1][0]
+    finished = dict(zip(range(last - len(plc.finished) + 1, last + 1), plc.finished))
+    checked = [b for b in finished if b >= start["bar"]]
+    missing = [b for b in checked if b not in recorded]
+    wrong = [b for b in checked if b in recorded and not np.allclose(
+        [recorded[b][k] for k in range(len(finished[b]))], finished[b][::-1], atol=0.05)]
+    all_pieces = [t for b in sorted(recorded) for t in recorded[b].values()]
+    no_stop = d["pieces"] - d["pieces_stop"]
+    lat = np.asarray(ctl.latencies_ms)
+    return {
+        "run": str(run_dir), "scenario": scenario, "seed": seed, "hours": hours, "speedup": speedup,
+        "cycles": plc.cycle - start["cycle"], "wall_seconds": wall, "stops": int(d["stops_started"]),
+        "pieces": int(d["pieces"]), "pieces_stop": int(d["pieces_stop"]),
+        "fraction_desired": d["pieces_desired"] / max(d["pieces"], 1),
+        "fraction_desired_no_stop": (d["pieces_desired"] - d["pieces_stop_desired"]) / max(no_stop, 1),
+        "fraction_desired_stop": d["pieces_stop_desired"] / max(d["pieces_stop"], 1),
+        "fraction_required": d["pieces_required"] / max(d["pieces"], 1),
+        "outside_required": int(d["pieces"] - d["pieces_required"]),
+        "peak_element_c": float(info["peak_temperature"]), "above_limit": bool(info["peak_temperature"] >
+                                                                               spec.max_temperature),
+        "recorded_bars": len(recorded), "recorded_pieces": len(all_pieces),
+        "bars_checked": len(checked), "bars_missing": missing, "bars_wrong": wrong,
+        "controller": {"cycles": int(lat.size), "latency_ms_median": float(np.median(lat)),
+                       "latency_ms_p95": float(np.percentile(lat, 95)), "faults": len(ctl.events)},
+    }
+
+
+def write_section(results: dict, path: Path) -> None:
+    m, r = results["machine"], results
+    lines = [MARK, f"## A production policy deployed (`python bench/deploy_production.py {r['run']} --hours "
+                   f"{r['hours']:g} --scenario {r['scenario']}`, {m['cpu']}, {m['cores']} cores, {m['date']})", "",
+             f"The twin PLC in continuous production ({r['scenario']} scenario, seed {r['seed']}) and the edge "
+             f"controller over OPC-UA on loopback, {r['hours']:g} h of line time at speed-up {r['speedup']:g} "
+             f"({r['wall_seconds']:.0f} s wall); figures from the PLC's counts of every piece cut after the "
+             f"controller took the line.", "",
+             "| pieces | in a stop | stops | never in a stop, 1060-1080 C | in a stop, 1060-1080 C | 1010-1090 C | "
+             "outside 1010-1090 C | hottest element (C) | bars recorded | missing | latency median / p95 (ms) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+             f"| {r['pieces']} | {r['pieces_stop']} | {r['stops']} | {100 * r['fraction_desired_no_stop']:.2f} % | "
+             f"{100 * r['fraction_desired_stop']:.2f} % | {100 * r['fraction_required']:.2f} % | "
+             f"{r['outside_required']} | {r['peak_element_c']:.1f} | {r['recorded_bars']} | "
+             f"{len(r['bars_missing'])} of {r['bars_checked']} | "
+             f"{r['controller']['latency_ms_median']:.1f} / {r['controller']['latency_ms_p95']:.1f} |", MARK, ""]
+    text = path.read_text() if path.is_file() else "# Benchmark results\n"
+    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
+    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dir", type=Path, help="a production run on the pyrometers (train.py --mode production "
+                                               "--observation pyrometer)")
+    ap.add_argument("--hours", type=float, default=10.0, help="hours of line time (default 10)")
+    ap.add_argument("--speedup", type=float, default=200.0, help="line seconds per wall second (default 200)")
+    ap.add_argument("--scenario", default="held-out", help="what the PLC's bars are drawn from (default held-out)")
+    ap.add_argument("--seed", type=int, default=1000003, help="the PLC's draws (default: the evaluation's seed)")
+    ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file)")
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_production.json"))
+    ap.add_argument("--results", type=Path, default=Path(__file__).with_name("RESULTS.md"))
+    args = ap.parse_args()
+    if not (0 < args.hours <= 1000):
+        raise SystemExit(f"--hours must be in (0, 1000], got {args.hours}")
+    if not (0 < args.speedup <= 2000):
+        raise SystemExit(f"--speedup must be in (0, 2000], got {args.speedup}")
+    from throughput import machine
+
+    with tempfile.TemporaryDirectory() as d:
+        record = args.record or Path(d) / "record.sqlite"
+        results = {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
+                                               record)}
+    args.out.write_text(json.dumps(results, indent=2))
+    write_section(results, args.results)
+    print(json.dumps(results, indent=2))
+    return 1 if results["bars_missing"] or results["bars_wrong"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
