@@ -46,8 +46,12 @@ def test_one_ring_reproduces_the_lumped_twin_of_ae08b8c_bit_for_bit():
         np.testing.assert_array_equal(np.asarray(history.temperature), ref[f"{name}/temperature"])
         for field in ("enthalpy", "exit_temperature", "max_temperature", "peak_temperature", "peak_position"):
             np.testing.assert_array_equal(np.asarray(getattr(final, field)), ref[f"{name}/{field}"], err_msg=field)
+        # The energy account is a sum over the line, and XLA's CPU code for a sum follows the machine's vector
+        # instructions (on an AVX2-only EPYC the electrical energy came out 2e-7 off the reference, one ulp); the
+        # state above is elementwise and bit for bit there too.
         for field in ("electrical", "absorbed", "convection", "radiation"):
-            np.testing.assert_array_equal(np.asarray(getattr(final.energy, field)), ref[f"{name}/energy_{field}"])
+            np.testing.assert_allclose(np.asarray(getattr(final.energy, field)), ref[f"{name}/energy_{field}"],
+                                       rtol=1e-6, err_msg=field)
         # In 1-D the core and the mean are the segment temperature.
         np.testing.assert_array_equal(np.asarray(final.exit_core), np.asarray(final.exit_temperature))
         np.testing.assert_array_equal(np.asarray(final.exit_mean), np.asarray(final.exit_temperature))
