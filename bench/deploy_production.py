@@ -56,7 +56,7 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
     env, params = build_env(exp, scenario, observation="full", safety_filter="off")
     endpoint = free_endpoint()
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=seed)
-    model = PolicyModel.load(run_dir)
+    model = PolicyModel.load(run_dir, safety_filter=False)  # the edge has none for production (the figure)
     ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=2.0, max_backoff=0.5)
     cycles = int(round(hours * 3600.0 / float(params.line.control_period)))
     start = {}

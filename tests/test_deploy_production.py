@@ -50,7 +50,7 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
     env's own on the PLC's state through the first shift (stops and restarts included)."""
     run_dir, cfg = production_run
     plc = _plc(cfg)
-    model = PolicyModel.load(run_dir)
+    model = PolicyModel.load(run_dir, safety_filter=False)
     assert model.production and not model.safety_filter  # a pyrometer policy: the shield, the PLC's interlock
     env, params = model.env, model.env_params
     lp = params.line
@@ -83,8 +83,11 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
     assert plc.bar == bars[-1] + 1  # the front bar is the next to be cut
 
 
-def test_the_production_plc_refuses_what_it_cannot_do(production_run, tiny_run):
-    _, cfg = production_run
+def test_the_production_plc_and_the_edge_refuse_what_they_cannot_do(production_run, tiny_run):
+    run_dir, cfg = production_run
+    # The edge has no predictive filter for several bars: a production policy only with it explicitly off.
+    with pytest.raises(SetupError, match="--safety-filter off"):
+        PolicyModel.load(run_dir)
     with pytest.raises(ValueError, match="soft_sensor"):
         _plc(cfg, soft_sensor=True)
     with pytest.raises(ValueError, match="retain"):
@@ -101,7 +104,7 @@ def test_the_edge_controls_a_production_line_with_stops_and_records_every_bar(pr
     run_dir, cfg = production_run
     endpoint = free_endpoint()
     plc = _plc(cfg, endpoint, speedup=200.0)
-    model = PolicyModel.load(run_dir)
+    model = PolicyModel.load(run_dir, safety_filter=False)
     record = tmp_path / "record.sqlite"
     ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=1.0, max_backoff=0.2)
     assert ctl.observer is None  # the pyrometers, not the one-bar estimator
@@ -139,7 +142,7 @@ def test_a_production_policy_needs_the_production_line(production_run, free_endp
     env, params = build_env(cfg.replace(env={"mode": "normal", "observation": "full"}).validate(), "nominal",
                             safety_filter="off")
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=200.0)
-    ctl = EdgeController(PolicyModel.load(run_dir), endpoint=endpoint, request_timeout=1.0)
+    ctl = EdgeController(PolicyModel.load(run_dir, safety_filter=False), endpoint=endpoint, request_timeout=1.0)
 
     async def main():
         await plc.start_server()

@@ -242,6 +242,14 @@ class PolicyModel:
         lp = params.line
         plant = env.config.plant
         production = env.config.mode == "production"
+        if production and safety_filter:
+            raise SetupError(
+                f"{run_dir} is a continuous-production policy and the edge has no predictive safety filter for it: "
+                f"the filter predicts from the temperatures of every bar in the heater, and the edge's estimator "
+                f"follows one bar. Without the filter the policy took an element to 1144.5 C on the twin PLC "
+                f"(bench/deploy_production.py, 10 h of held-out line time; 0 shifts above 1100 C in the evaluation, "
+                f"where the env's filter runs). Not for a real line; on the twin PLC, to measure it: "
+                f"--safety-filter off (docs/production.md, 'Deployed')")
         if production and env.config.observation != "pyrometer":
             raise SetupError(f"{run_dir} is a continuous-production run on the {env.config.observation!r} observation "
                              f"(the twin's temperatures along the whole line, every bar): the edge estimates one bar, "
