@@ -22,7 +22,6 @@ import argparse
 import asyncio
 import json
 import os
-import re
 import socket
 import subprocess
 import sys
@@ -244,9 +243,9 @@ def write_section(results: dict, path: Path) -> None:
                      f"{r['faults']} | {r.get('reader_errors', 0)} | {r.get('reader_reads_per_s', 0):.0f} | "
                      f"{' -> '.join(f'{x:.1f}' for x in r['load_1min'])} |")
     lines += [MARK, ""]
-    text = path.read_text() if path.is_file() else "# Benchmark results\n"
-    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
-    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+    from throughput import replace_section
+
+    replace_section(path, MARK, lines)
 
 
 def main():

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import re
 import sqlite3
 import sys
 import tempfile
@@ -130,9 +129,9 @@ def write_section(results: dict, path: Path) -> None:
              f"{r['outside_required']} | {r['peak_element_c']:.1f} | {r['recorded_bars']} | "
              f"{len(r['bars_missing'])} of {r['bars_checked']} | "
              f"{r['controller']['latency_ms_median']:.1f} / {r['controller']['latency_ms_p95']:.1f} |", MARK, ""]
-    text = path.read_text() if path.is_file() else "# Benchmark results\n"
-    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
-    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+    from throughput import replace_section
+
+    replace_section(path, MARK, lines)
 
 
 def main():

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import tempfile
 import time
@@ -94,9 +93,9 @@ def write_section(results: dict, path: Path) -> None:
                      f"{r['p95_ms']:.2f} | {r['max_ms']:.2f} | {r['filtered_cycles']} | {r['shielded_cycles']} |")
     lines += ["", f"Filter's cost (p95, on minus off, offset 0): {results['filter_cost_p95_ms']:.2f} ms, "
               f"{100 * results['filter_cost_p95_ms'] / 250:.1f} % of the 250 ms period at speed-up 20.", MARK, ""]
-    text = path.read_text() if path.is_file() else "# Benchmark results\n"
-    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
-    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+    from throughput import replace_section
+
+    replace_section(path, MARK, lines)
 
 
 def main():

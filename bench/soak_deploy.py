@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import signal
 import socket
 import sqlite3
@@ -166,9 +165,9 @@ def write_section(out: dict, path: Path) -> None:
              f"{out['bars_lost_in_plc_kills']} | {out['setpoint_requests']} | {out['requests_without_row']} | "
              f"{out['stale_data_writes']} | {len(out['failures'])} |", ""]
     lines += [f"- {f}" for f in out["failures"]] + ([""] if out["failures"] else []) + [MARK, ""]
-    text = path.read_text() if path.is_file() else "# Benchmark results\n"
-    text = re.sub(rf"{re.escape(MARK)}.*?{re.escape(MARK)}\n*", "", text, flags=re.S)
-    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+    from throughput import replace_section
+
+    replace_section(path, MARK, lines)
 
 
 def main():

@@ -105,6 +105,14 @@ def bench_env(num_envs: int, steps: int, repeats: int, rollout: int = 16, device
             "n_radial": env.config.line.n_radial, "devices": mesh_size(mesh)}
 
 
+def replace_section(path: Path, mark: str, lines: list) -> None:
+    """Put a benchmark's section (``lines``, opening and closing with its ``mark`` comment) into the results
+    file ``path``, in place of the section of the same mark (at the end when it has none)."""
+    text = path.read_text() if path.is_file() else "# Benchmark results\n"
+    text = re.sub(rf"{re.escape(mark)}.*?{re.escape(mark)}\n*", "", text, flags=re.S)
+    path.write_text(text.rstrip("\n") + "\n\n" + "\n".join(lines))
+
+
 def machine() -> dict:
     return {"cpu": cpu_model(), "cores": os.cpu_count(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
             "devices": f"{len(jax.devices())} x {jax.devices()[0].device_kind}"}
