@@ -82,7 +82,7 @@ def replays_from_logs(logs, line_speed: float, control_period: float, n_pieces: 
         raise ValueError("no bars in the logs" + ("" if from_time_s is None else
                                                   f" that entered at or after {from_time_s:g} s (--from-time)"))
     n = max(len(b["power"]) for b in bars)
-    n_z, n_p = bars[0]["power"].shape[1], bars[0]["reading"].shape[1]
+    n_z = bars[0]["power"].shape[1]
 
     def pad(x, length, fill=0.0):
         out = np.full((length,) + x.shape[1:], fill, x.dtype)

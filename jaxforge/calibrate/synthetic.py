@@ -156,7 +156,6 @@ def write_log(plant, path, run: PlantRun = PlantRun(), first_bar: int = 0, start
     sim = simulate_bars(plant, run)
     writer = LogWriter(path, plant)
     t0 = start_time
-    period = float(plant.control_period)
     for b in range(run.n_bars):
         rows = int(sim["steps"][b])
         for r in range(rows):

@@ -206,7 +206,7 @@ class EnvParams:
     safety_margin: jnp.ndarray  # K below the maximum temperature the safety filter keeps every predicted element
     safety_uncertainty: scn.Uncertainty  # the physics ranges the safety filter holds against (default: the scenario's)
     estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
-    pyrometer_faults: PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)
+    pyrometer_faults: pyr.PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)
     zone_bias: jnp.ndarray  # K: with faulty sensors, one pyrometer per zone (drawn per episode) is off by +-this
 
 
@@ -214,7 +214,7 @@ class EnvParams:
 class Sensing:
     """What the line's sensors and the estimator remember within an episode (``EnvConfig.sensing``)."""
 
-    faults: PyrometerFaults  # this episode's pyrometers (the per-zone biases drawn)
+    faults: pyr.PyrometerFaults  # this episode's pyrometers (the per-zone biases drawn)
     pyrometers: pyr.PyrometerState
     reading: jnp.ndarray  # (n_pyrometers,) C, this period's readings (NaN: dropout)
     present: jnp.ndarray  # (n_pyrometers,) a bar under each pyrometer
