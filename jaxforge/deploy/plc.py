@@ -315,6 +315,7 @@ class TwinPLC:
             if not self.stops:
                 state = self.env.unwrapped.without_stops(state)
             self._bar_base = self.bar  # published bar numbers: this + the shift's serial numbers
+            self._entered = {}  # bar -> line time its head entered (BarTime)
             sheared = np.asarray(state.line.sheared)
             serial = np.asarray(state.production.bar_number)
             self._partial = {int(b) for b in serial[sheared.any(axis=1)]}
@@ -433,7 +434,7 @@ class TwinPLC:
     def _bar_time(self, m) -> float:
         """Continuous production: s since the front bar's head entered the line (from its head position at the
         line speed when first seen in: a new bar is seen within a period of entering)."""
-        entered = self.__dict__.setdefault("_entered", {})
+        entered = self._entered
         for serial, head in zip(np.asarray(m["serial"]), np.asarray(m["heads"], np.float64)):
             bar = self._bar_base + int(serial)
             if head >= 0.0 and bar not in entered:
