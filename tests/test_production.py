@@ -212,3 +212,38 @@ def test_production_runs_on_another_line():
         obs, state, reward, _, _, info = step(state, jax.random.PRNGKey(i))
     assert np.all(np.isfinite(np.asarray(obs))) and np.isfinite(float(reward))
     assert info["zone_power"].shape == (plant.n_zones,)
+
+
+def test_the_interlock_alone_leaves_the_controlled_zones_as_asked():
+    """``safety_zones="fixed"`` (what the twin PLC runs under the edge's production policy): the fixed zones get the
+    interlock's factor (:func:`fixed_zone_interlock` on the state before the period), the controlled zones the
+    powers asked for; with ``"all"`` the same full-power periods are filtered in the controlled zones."""
+    from jaxforge.env.wrappers import fixed_zone_interlock
+
+    plant = dataclasses.replace(default_line(), stop_interval=300.0, stop_duration=(30.0, 200.0))
+    out = {}
+    for zones in ("fixed", "all"):
+        cfg = EnvConfig(line=line_config(plant, n_segments=SEGMENTS), mode="production", plant=plant,
+                        observation="pyrometer", safety_filter="on", safety_zones=zones)
+        env = wrap(core_env(cfg))
+        params = env.default_params("train", max_steps=60)
+        _, state = env.reset(jax.random.PRNGKey(4), params)
+        full = jnp.ones(env.num_actions)
+        requested, _ = env.action_to_power(full, params)
+        step = jax.jit(lambda s, k: env.step_env(k, s, full, params))
+        interlock = jax.jit(lambda s: fixed_zone_interlock(env, params, s, requested))
+        fixed, ctrl = np.asarray(cfg.fixed), np.asarray(cfg.controlled)
+        filtered = 0
+        for i in range(40):
+            scale, flags = interlock(state)
+            base = env.unwrapped.zone_powers(state.replace(production=state.production.replace(
+                fixed_scale=jnp.ones_like(state.production.fixed_scale))), params, requested)
+            _, state, _, _, _, info = step(state, jax.random.PRNGKey(i))
+            power = np.asarray(info["zone_power"])
+            filtered += int(np.any(info["filter_active"]))
+            if zones == "fixed":
+                np.testing.assert_allclose(power[ctrl], np.asarray(requested), rtol=1e-6, err_msg=f"step {i}")
+                np.testing.assert_allclose(power[fixed], np.asarray(base)[fixed] * np.asarray(scale), rtol=1e-6)
+                np.testing.assert_array_equal(np.asarray(info["interlock_active"]), np.asarray(flags))
+        out[zones] = filtered
+    assert out["fixed"] == 0 and out["all"] > 0, out

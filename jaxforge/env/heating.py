@@ -58,7 +58,7 @@ SHIELDS = ("auto", "on", "off")
 SAFETY_FILTERS = ("on", "off")
 #: Which zones the safety filter may reduce: the controlled ones, or every zone (the line's interlock on the
 #: fixed zones too, as continuous production always has).
-SAFETY_ZONES = ("controlled", "all")
+SAFETY_ZONES = ("controlled", "all", "fixed")
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -117,7 +117,8 @@ class EnvConfig:
     safety_zones: str = "controlled"
     """Zones the safety filter may reduce: "controlled" (the policy's), or "all": the fixed zones too, the line's
     interlock (their recipe can overheat a held-out bar before the controlled zones reach it); continuous
-    production always filters all zones."""
+    production filters all zones with either; "fixed": the line's interlock alone, the controlled zones as the
+    policy asks (what the twin PLC runs under a controller without a filter of its own)."""
     safety_iterations: int = 1
     """Secant refinements of the filter's per-zone power scale after its two bracketing predictions (one
     twin period each): 1 costs three predicted periods per control step."""

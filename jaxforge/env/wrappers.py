@@ -534,24 +534,28 @@ class SafetyFilter(Wrapper):
             return obs, state, reward, term, trunc, dict(info, filter_active=jnp.zeros(n, bool),
                                                          filter_power_cut=jnp.zeros(n, jnp.float32))
         production = getattr(self.unwrapped, "interlocks_fixed_zones", False)
+        if self.config.safety_zones == "fixed":
+            # The line's interlock alone, the controlled zones as asked: what the twin PLC runs under a controller
+            # without a filter of its own (docs/production.md, "Deployed").
+            requested, _ = self.action_to_power(action, params)
+            fixed_scale, fixed_flag = fixed_zone_interlock(self, params, state, requested)
+            a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
+            obs, state, reward, term, trunc, info = self._step_fixed_scaled(key, state, a, params, fixed_scale,
+                                                                           production)
+            return obs, state, reward, term, trunc, dict(info, filter_active=jnp.zeros(n, bool),
+                                                         filter_power_cut=jnp.zeros(n, jnp.float32),
+                                                         interlock_active=fixed_flag,
+                                                         power_fault=self.action_fault(action))
         if production or (self.config.safety_zones == "all" and self.config.fixed):
-            # The line's interlock: the fixed zones in the same predictions.  In continuous production their
-            # factors for this period go to the core in the state (it applies them to the fixed zones' powers);
-            # a single bar's fixed zones are scaled through the episode's converter factor for this step only.
+            # The line's interlock: the fixed zones in the same predictions.
             requested, _ = self.action_to_power(action, params)
             safe_ctrl, flagged, fixed_scale, fixed_flag = _filter_zone_powers(self, params, state, requested, None,
                                                                               with_fixed=True)
             a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
             safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
             cut = jnp.where(flagged, requested - safe_ctrl, 0.0)
-            if production:
-                state = state.replace(production=state.production.replace(fixed_scale=fixed_scale))
-                obs, state, reward, term, trunc, info = self.env.step(key, state, safe, params)
-            else:
-                drift = state.upstream_scale
-                obs, state, reward, term, trunc, info = self.env.step(
-                    key, state.replace(upstream_scale=drift * fixed_scale), safe, params)
-                state = state.replace(upstream_scale=drift)  # the episode's own drift again (no reset in here)
+            obs, state, reward, term, trunc, info = self._step_fixed_scaled(key, state, safe, params, fixed_scale,
+                                                                           production)
             return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
                                                          interlock_active=fixed_flag,
                                                          power_fault=self.action_fault(action))
@@ -560,6 +564,18 @@ class SafetyFilter(Wrapper):
         return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
                                                      power_fault=self.action_fault(action))
 
+
+    def _step_fixed_scaled(self, key, state, action, params, fixed_scale, production: bool):
+        """The core's step with the fixed zones' powers times ``fixed_scale`` for this period: in continuous
+        production through the state (the core applies it), for a single bar through the episode's converter
+        factor for this step only."""
+        if production:
+            state = state.replace(production=state.production.replace(fixed_scale=fixed_scale))
+            return self.env.step(key, state, action, params)
+        drift = state.upstream_scale
+        obs, state, reward, term, trunc, info = self.env.step(key, state.replace(upstream_scale=drift * fixed_scale),
+                                                              action, params)
+        return obs, state.replace(upstream_scale=drift), reward, term, trunc, info  # the episode's own drift again
 
 # ------------------------------------------------------------------------------------- time limit
 class TimeLimit(Wrapper):

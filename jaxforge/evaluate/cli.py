@@ -23,6 +23,9 @@ def build_parser():
     p.add_argument("run_dir", type=Path, help="run directory written by train.py (config.json, checkpoint)")
     # The evaluation's own flags without train.py's prefix: --episodes rather than --eval-episodes.
     dests = add_flags(p, sections=("eval",), prefixes={"eval": ""})
+    p.add_argument("--safety-zones", choices=("controlled", "all", "fixed"), default=None,
+                   help="evaluate with the safety filter on these zones instead of the run's (e.g. 'fixed': the "
+                        "line's interlock alone, the policy's zones unfiltered, as the edge runs a production policy)")
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json and figures (default: RUN_DIR)")
     p.add_argument("--json", action="store_true", help="print eval.json to stdout (progress goes to stderr)")
     return p, dests
@@ -35,12 +38,15 @@ def main(argv=None) -> int:
     parser, dests = build_parser()
     args = vars(parser.parse_args(argv))
     run_dir, out, as_json = args.pop("run_dir"), args.pop("out"), args.pop("json")
+    safety_zones = args.pop("safety_zones")
     try:
         artifact = load_policy(run_dir)
         exp = artifact.experiment
         given = {dests[k][1]: (tuple(v) if isinstance(v, list) else v) for k, v in args.items() if k in dests}
         scenarios = given.pop("scenarios", None)
         exp = exp.replace(eval=given)
+        if safety_zones is not None:
+            exp = exp.replace(env={"safety_zones": safety_zones})
         if scenarios is not None:
             exp = exp.replace(eval={"scenarios": scenarios})
         exp.validate()

@@ -130,7 +130,9 @@ class EnvSection:
                                   "would pass the limit minus --safety-margin (docs/training.md)",
                             choices=SAFETY_FILTERS)
     safety_zones: str = _f("all", "zones the safety filter may reduce: 'all' (the fixed zones too: the line's "
-                                  "interlock; production always filters all) or 'controlled' (the policy's only)",
+                                  "interlock; production filters all with 'controlled' too), 'controlled' (the "
+                                  "policy's only) or 'fixed' (the interlock alone: the policy's zones unfiltered, as "
+                                  "the edge runs a production policy)",
                            choices=SAFETY_ZONES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
