@@ -100,8 +100,8 @@ def test_the_interlock_on_the_fixed_zones_holds_what_the_controlled_zones_cannot
     _, state = env.reset(jax.random.PRNGKey(0), params)
     _, after, *_ = env.step_env(jax.random.PRNGKey(1), state, full, params)
     np.testing.assert_array_equal(after.upstream_scale, state.upstream_scale)
-    with pytest.raises(ValueError, match=r"EnvConfig.safety_zones must be one of \('controlled', 'all'\)"):
-        make(safety_zones="fixed")
+    with pytest.raises(ValueError, match=r"EnvConfig.safety_zones must be one of \('controlled', 'all', 'fixed'\)"):
+        make(safety_zones="fixd")
 
 
 def test_the_filter_leaves_safe_actions_unchanged_bit_for_bit():
