@@ -243,6 +243,12 @@ class TwinPLC:
         if getattr(env.config, "safety_filter", "off") != "off":
             raise ValueError("TwinPLC plays the line, which applies the setpoints it is sent: build its env with "
                              "build_env(..., safety_filter='off') (the safety filter belongs to the controller)")
+        if self.production:
+            # The line's own interlock on its fixed zones (docs/production.md): the env's filter on those alone, the
+            # controlled zones' setpoints applied as written (EnvConfig.safety_zones "fixed").
+            from jaxforge.env import core_env, wrap
+
+            env = wrap(core_env(dataclasses.replace(env.config, safety_filter="on", safety_zones="fixed")))
         self.env, self.params = env, env_params
         self.soft_sensor = bool(soft_sensor)
         self.endpoint, self.speedup = endpoint, float(speedup)
@@ -314,29 +320,21 @@ class TwinPLC:
         if self.production:
             if not self.stops:
                 state = self.env.unwrapped.without_stops(state)
-            self._bar_base = self.bar  # published bar numbers: this + the shift's serial numbers
             self._entered = {}  # bar -> line time its head entered (BarTime)
             sheared = np.asarray(state.line.sheared)
             serial = np.asarray(state.production.bar_number)
             self._partial = {int(b) for b in serial[sheared.any(axis=1)]}
             self._slot_done = sheared.all(axis=1)
-            self.bar = self._bar_base + int(np.min(serial[~self._slot_done]))
+            self.bar = int(np.min(serial[~self._slot_done]))  # the front bar's serial number
         self._bar_efficiency = np.asarray(state.params.efficiency_above_curie)  # this bar's, before any drift
         return state
 
     def _production_step(self, key, state, action, params):
-        """One period of continuous production: the line's interlock on the fixed zones (the controlled zones'
-        setpoints applied as written; :func:`~jaxforge.env.wrappers.fixed_zone_interlock`), the period, and the
-        stops after one under way drawn afresh (:meth:`~jaxforge.env.production.ProductionEnv.continue_stops`)."""
-        from jaxforge.env.wrappers import fixed_zone_interlock
-
-        core = self.env.unwrapped
-        requested, _ = self.env.action_to_power(action, params)
-        scale, _ = fixed_zone_interlock(self.env, params, state, requested)
-        state = state.replace(production=state.production.replace(fixed_scale=scale))
+        """One period of continuous production (the interlock is the env's, above), then the stops after one
+        under way drawn afresh (:meth:`~jaxforge.env.production.ProductionEnv.continue_stops`)."""
         obs, state, reward, term, trunc, info = self.env.step_env(key, state, action, params)
         if self.stops:
-            state = core.continue_stops(jax.random.fold_in(key, 0x5709), state)
+            state = self.env.unwrapped.continue_stops(jax.random.fold_in(key, 0x5709), state)
         return obs, state, reward, term, trunc, info
 
     def drift_scale(self) -> np.ndarray:
@@ -390,13 +388,13 @@ class TwinPLC:
             if int(serial[slot]) in self._partial:
                 continue  # pieces of it left before this PLC started
             self._last_exit = np.asarray(state.line.exit_temperature[slot], np.float64)  # host side: no JAX op
-            finished = (self._bar_base + int(serial[slot]), self._last_exit)
+            finished = (int(serial[slot]), self._last_exit)
             self.finished.append(self._last_exit)
             self.history.append(finished)
         if finished is not None:
             self._recent = self.recent_values()
         self._slot_done = done
-        self.bar = self._bar_base + int(np.min(serial[~done]))
+        self.bar = int(np.min(serial[~done]))
         return finished
 
     def recent_values(self) -> dict:
@@ -436,7 +434,7 @@ class TwinPLC:
         line speed when first seen in: a new bar is seen within a period of entering)."""
         entered = self._entered
         for serial, head in zip(np.asarray(m["serial"]), np.asarray(m["heads"], np.float64)):
-            bar = self._bar_base + int(serial)
+            bar = int(serial)
             if head >= 0.0 and bar not in entered:
                 entered[bar] = self.sim_time - head / float(self.params.line.line_speed)
         for bar in [b for b in entered if b < self.bar]:

@@ -564,7 +564,6 @@ class SafetyFilter(Wrapper):
         return obs, state, reward, term, trunc, dict(info, filter_active=flagged, filter_power_cut=cut,
                                                      power_fault=self.action_fault(action))
 
-
     def _step_fixed_scaled(self, key, state, action, params, fixed_scale, production: bool):
         """The core's step with the fixed zones' powers times ``fixed_scale`` for this period: in continuous
         production through the state (the core applies it), for a single bar through the episode's converter
@@ -576,6 +575,7 @@ class SafetyFilter(Wrapper):
         obs, state, reward, term, trunc, info = self.env.step(key, state.replace(upstream_scale=drift * fixed_scale),
                                                               action, params)
         return obs, state.replace(upstream_scale=drift), reward, term, trunc, info  # the episode's own drift again
+
 
 # ------------------------------------------------------------------------------------- time limit
 class TimeLimit(Wrapper):
