@@ -12,7 +12,7 @@ pytest.importorskip("asyncua")
 
 from conftest import untrained_run  # noqa: E402
 
-from jaxforge.deploy.edge import EdgeController, PolicyModel  # noqa: E402
+from jaxforge.deploy.edge import EdgeController, HeaterTracker, PolicyModel  # noqa: E402
 from jaxforge.deploy.nodes import SetupError  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
 from jaxforge.experiment import build_env  # noqa: E402
@@ -50,9 +50,11 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
     env's own on the PLC's state through the first shift (stops and restarts included)."""
     run_dir, cfg = production_run
     plc = _plc(cfg)
-    model = PolicyModel.load(run_dir, safety_filter=False)
-    assert model.production and not model.safety_filter  # a pyrometer policy: the shield, the PLC's interlock
+    model = PolicyModel.load(run_dir)
+    assert model.production and model.safety_filter  # the filter on the bar tracker
+    tracker = HeaterTracker(model)
     env, params = model.env, model.env_params
+    zone3 = float(params.line.coil_start[2 * env.config.line.coils_per_zone])
     lp = params.line
     observe = jax.jit(lambda st: env.observation(st, params))
     from_values = jax.jit(lambda t, p, *ls: env.observation_from_measurements(params, lp, t, p, 0.0, *ls))
@@ -66,6 +68,23 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
         m = plc.values()
         stops += last_mode == "normal" and m["Mode"] != "normal"
         last_mode = m["Mode"]
+        # The edge's tracker from the published values: every bar where the PLC has it, and no piece within reach
+        # of the controlled zones hotter than the tracker says.
+        st = tracker.observe(m)
+        ls, serial = plc._state.line, np.asarray(plc._state.production.bar_number)
+        mine_serial, mine_tail = np.asarray(st.serial), np.asarray(st.line.tail)
+        bound, truth = tracker.temperature(), np.asarray(env.line.temperature(plc._state.params, ls))
+        centres = np.asarray(env.line.segment_centres(plc._state.params, ls.tail))
+        for j, b in enumerate(serial):
+            if np.all(ls.sheared[j]):
+                continue  # gone: its slot takes the next bar in the next period
+            i = np.flatnonzero(mine_serial == b)
+            assert i.size == 1, (cycle, b, mine_serial)
+            assert abs(mine_tail[i[0]] - float(ls.tail[j])) < 1e-3
+            reach = ~np.asarray(ls.sheared[j]) & (centres[j] >= zone3 - 1.0)
+            assert np.all(truth[j][reach] <= bound[i[0]][reach] + 0.05), (cycle, b)
+        power, _, _ = model.decide_measured(m, st)
+        assert np.all(np.isfinite(power)) and np.all(power <= model.p_max)
         if plc.cycle < shift:  # the env's episode is one shift (its time feature saturates after it)
             mine = from_values(np.asarray(m["PyrometerTemperature"], np.float32),
                                np.asarray(m["PyrometerBarPresent"]), *model.line_state(m))
@@ -85,9 +104,11 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
 
 def test_the_production_plc_and_the_edge_refuse_what_they_cannot_do(production_run, tiny_run):
     run_dir, cfg = production_run
-    # The edge has no predictive filter for several bars: a production policy only with it explicitly off.
-    with pytest.raises(SetupError, match="--safety-filter off"):
-        PolicyModel.load(run_dir)
+    # The production policy's filter starts from the bar tracker: without its state it is refused, not skipped.
+    model = PolicyModel.load(run_dir)
+    m = _plc(cfg).values()
+    with pytest.raises(SetupError, match="bar tracker"):
+        model.decide_measured(m)
     with pytest.raises(ValueError, match="soft_sensor"):
         _plc(cfg, soft_sensor=True)
     with pytest.raises(ValueError, match="retain"):
@@ -104,10 +125,10 @@ def test_the_edge_controls_a_production_line_with_stops_and_records_every_bar(pr
     run_dir, cfg = production_run
     endpoint = free_endpoint()
     plc = _plc(cfg, endpoint, speedup=200.0)
-    model = PolicyModel.load(run_dir, safety_filter=False)
+    model = PolicyModel.load(run_dir)
     record = tmp_path / "record.sqlite"
     ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=1.0, max_backoff=0.2)
-    assert ctl.observer is None  # the pyrometers, not the one-bar estimator
+    assert ctl.observer is None and ctl.tracker is not None  # the pyrometers and the bar tracker
 
     async def main():
         await plc.start_server()

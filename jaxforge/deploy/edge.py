@@ -62,9 +62,11 @@ from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY,
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
-from jaxforge.env.wrappers import controlled_zone_bounds, safe_setpoints
+from jaxforge.env.wrappers import (bar_tracker, controlled_zone_bounds, safe_setpoints, tracked_safe_power,
+                                   tracker_params_for, tracker_prior)
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.estimate import drift as drift_detector
+from jaxforge.estimate.tracking import tracked_measurement
 from jaxforge.experiment import load_policy
 from jaxforge.twin.linelog import TEMPERATURE_RANGE_C, LogWriter
 
@@ -242,14 +244,6 @@ class PolicyModel:
         lp = params.line
         plant = env.config.plant
         production = env.config.mode == "production"
-        if production and safety_filter:
-            raise SetupError(
-                f"{run_dir} is a continuous-production policy and the edge has no predictive safety filter for it: "
-                f"the filter predicts from the temperatures of every bar in the heater, and the edge's estimator "
-                f"follows one bar. Without the filter the policy took an element to 1144.5 C on the twin PLC "
-                f"(bench/deploy_production.py, 10 h of held-out line time; 0 shifts above 1100 C in the evaluation, "
-                f"where the env's filter runs). Not for a real line; on the twin PLC, to measure it: "
-                f"--safety-filter off (docs/production.md, 'Deployed')")
         if production and env.config.observation != "pyrometer":
             raise SetupError(f"{run_dir} is a continuous-production run on the {env.config.observation!r} observation "
                              f"(the twin's temperatures along the whole line, every bar): the edge estimates one bar, "
@@ -258,6 +252,8 @@ class PolicyModel:
         limit = plant.spec.max_temperature - shield_margin
         segments = env.config.observation != "pyrometer"
         shield = _shield(env, lp, limit, segments=segments)
+        if production:
+            return PolicyModel._production(run_dir, art, shield, safety_filter)
         check = _safety_filter(env, params, safety_filter and segments)
 
         @jax.jit
@@ -275,6 +271,38 @@ class PolicyModel:
                             env.config.line.n_segments, env, params, safety_filter and segments,
                             needs_rings=safety_filter and segments and env.line.config.n_radial > 1,
                             production=production)
+        model.warm_up()
+        return model
+
+    @staticmethod
+    def _production(run_dir: Path, art, shield, safety_filter: bool) -> "PolicyModel":
+        """A continuous-production policy: its observation from the pyrometers and the line's state, the shield on
+        the pyrometers, then (``safety_filter``) the env's filter on the controlled zones from the bar tracker's
+        bound of every bar in the heater (:class:`HeaterTracker`: its state is the ``estimate`` of
+        :meth:`decide_measured`), as the evaluation runs it with ``--safety-state tracked``."""
+        env, params = art.env, art.env_params
+        lp = params.line
+        tp = tracker_params_for(env, params)
+
+        def policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok):
+            obs = env.observation_from_measurements(params, lp, pyrometers, present, 0.0, time_s, stopped, mode_time)
+            power, _ = env.action_to_power(art.act(obs[None])[0], params)
+            return shield(power, pyrometers, present, 0.0, pyrometers, pyrometer_ok)
+
+        @jax.jit
+        def decide_tracked(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
+            power, shielded = policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok)
+            power, filtered = tracked_safe_power(env, params, tp, tracker_state, power)
+            return power, shielded, filtered
+
+        @jax.jit
+        def decide_unfiltered(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
+            power, shielded = policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok)
+            return power, shielded, jnp.zeros(power.shape, bool)
+
+        model = PolicyModel(run_dir.name, decide_tracked if safety_filter else decide_unfiltered, "pyrometer",
+                            np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
+                            env.config.line.n_segments, env, params, safety_filter, production=True)
         model.warm_up()
         return model
 
@@ -325,6 +353,14 @@ class PolicyModel:
         """Compile now, with the argument types of a real cycle (a recompile there would trip the watchdog)."""
         n = self.plant.n_pyrometers if self.observation == "pyrometer" else self.n_segments
         n_pyro = self.plant.n_pyrometers
+        if self.production:
+            tracker = HeaterTracker(self)
+            z = np.zeros(n_pyro)
+            m = dict(PyrometerTemperature=z, PyrometerBarPresent=z.astype(bool), Cycle=0, TailPosition=0.0,
+                     BarNumber=0, ZonePower=np.zeros(self.plant.n_zones), Mode="normal", HoldTime=0.0, RunTime=0.0,
+                     ShiftTime=0.0)
+            jax.block_until_ready(self.decide_measured(m, tracker.observe(m)))
+            return
         jax.block_until_ready(self.decide(*_args(np.zeros(n), np.zeros(n, bool), 0.0, 0.0, False, 0.0,
                                                  np.zeros(n_pyro), np.zeros(n_pyro, bool),
                                                  np.zeros((n, self.n_radial)))))
@@ -351,8 +387,17 @@ class PolicyModel:
         return m["BarTime"], m["Mode"] == "warm hold", m["HoldTime"]
 
     def decide_measured(self, m: dict, estimate=None):
-        """:meth:`setpoints` with the zones the safety filter reduced: ``(powers W, shielded, filtered)``."""
+        """:meth:`setpoints` with the zones the safety filter reduced: ``(powers W, shielded, filtered)``.  A
+        continuous-production policy with its filter takes its :class:`HeaterTracker`'s state as ``estimate``."""
         pyro = np.asarray(m["PyrometerTemperature"], np.float32)
+        if self.production:
+            if estimate is None and self.safety_filter:
+                raise SetupError(f"{self.name}: the safety filter of a production policy starts from the bar "
+                                 f"tracker's state (HeaterTracker.observe of this cycle's measurements)")
+            present = np.asarray(m["PyrometerBarPresent"], bool) & np.isfinite(pyro)
+            power, shielded, filtered = self.decide(pyro, present, *_line_state_args(*self.line_state(m)),
+                                                    present, estimate)
+            return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
         rings = None
         if estimate is not None:
             temperature, present, pyro_ok, *rest = estimate
@@ -372,6 +417,53 @@ class PolicyModel:
         power, shielded, filtered = self.decide(*_args(temperature, present, m["TailPosition"], *self.line_state(m),
                                                        np.nan_to_num(pyro), pyro_ok, rings))
         return np.asarray(power, np.float64), np.asarray(shielded), np.asarray(filtered)
+
+
+def _line_state_args(time_s, stopped, mode_time):
+    return np.float32(time_s), np.bool_(stopped), np.float32(mode_time)
+
+
+class HeaterTracker:
+    """The bar tracker beside a continuous-production line (:mod:`jaxforge.estimate.tracking`): every bar in the
+    heater where the line says, each piece's temperature bounded from above between the pyrometers; what the
+    edge's safety filter starts from on a production policy.
+
+    ``observe(m)`` takes a cycle's published values (pyrometers, zone powers, the front bar's number and tail, the
+    line's mode and ``HoldTime``/``RunTime``) and returns the tracker's state.  It starts on the first cycle it sees
+    (the bars on the recipe's trajectory plus a margin, then the readings), and starts again after a missed cycle
+    (what the line did in it is not known: the bound restarts from the prior) or a line time that went back."""
+
+    def __init__(self, model: "PolicyModel"):
+        env, params = model.env, model.env_params
+        jits = model.__dict__.get("_tracker_jits")
+        if jits is None:
+            tracker, tp = bar_tracker(env), tracker_params_for(env, params)
+            jits = model.__dict__["_tracker_jits"] = (
+                jax.jit(lambda m: tracker.init(tp, m, tracker_prior(env, params, tp, m))),
+                jax.jit(lambda st, m: tracker.update(tp, st, m)), jax.jit(lambda st: tracker.temperature(tp, st)))
+        self._init, self._update, self._temperature = jits
+        self.state, self._cycle, self.restarts = None, None, 0
+
+    def observe(self, m: dict):
+        stopped = m["Mode"] != "normal"
+        meas = tracked_measurement(m["PyrometerTemperature"], m["PyrometerBarPresent"], m["ZonePower"],
+                                   m["TailPosition"], m["BarNumber"], stopped,
+                                   m["HoldTime"] if stopped else m["RunTime"])
+        cycle = int(m["Cycle"])
+        if self.state is None or cycle != self._cycle + 1:
+            if self.state is not None and cycle != self._cycle:
+                self.restarts += 1
+                log.warning("cycle %s: the bar tracker starts again (last cycle seen %s)", cycle, self._cycle)
+            if self.state is None or cycle != self._cycle:
+                self.state = self._init(meas)
+        else:
+            self.state = self._update(self.state, meas)
+        self._cycle = cycle
+        return self.state
+
+    def temperature(self) -> np.ndarray:
+        """(n_slots, n_segments) C, the tracker's bound of every piece (cut pieces included)."""
+        return np.asarray(self._temperature(self.state))
 
 
 def _observer_functions(env, params, cfg):
@@ -528,6 +620,8 @@ class EdgeController:
         self.endpoint = endpoint
         self.plant = normal.plant
         self.production = normal.production
+        # A production policy's filter starts from the bar tracker (every bar in the heater).
+        self.tracker = HeaterTracker(normal) if normal.production and normal.safety_filter else None
         if hold is not None and (normal.production or hold.production):
             raise ValueError("--hold-run: a continuous-production policy drives production, the stops and the "
                              "restarts itself (one policy, the line's state in its observation)")
@@ -842,6 +936,8 @@ class EdgeController:
                     if rejected:
                         log.warning("cycle %s: pyrometer readings rejected: %s", m["Cycle"], rejected)
                     self._check_drift(m)
+                if self.tracker is not None:
+                    estimate = self.tracker.observe(m)
                 powers, shielded, filtered = self.models[which].decide_measured(m, estimate)
                 if filtered.any():
                     self.filter_interventions += 1

@@ -59,6 +59,10 @@ SAFETY_FILTERS = ("on", "off")
 #: Which zones the safety filter may reduce: the controlled ones, or every zone (the line's interlock on the
 #: fixed zones too, as continuous production always has).
 SAFETY_ZONES = ("controlled", "all", "fixed")
+#: Where the safety filter's prediction of the controlled zones starts: the twin's own state (the truth in
+#: simulation) or the bar tracker's bound built from what the line measures (continuous production, as the edge
+#: controller runs it: :mod:`jaxforge.estimate.tracking`).
+SAFETY_STATES = ("twin", "tracked")
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -119,6 +123,12 @@ class EnvConfig:
     interlock (their recipe can overheat a held-out bar before the controlled zones reach it); continuous
     production filters all zones with either; "fixed": the line's interlock alone, the controlled zones as the
     policy asks (what the twin PLC runs under a controller without a filter of its own)."""
+    safety_state: str = "twin"
+    """Where the filter's prediction of the controlled zones starts: "twin" (the twin's own temperatures: the
+    truth in simulation) or "tracked" (continuous production only: the bar tracker's upper bound of every bar's
+    temperatures from the pyrometers, the zone powers and the bar positions, what the edge controller has; the
+    line's interlock on the fixed zones stays on the twin's state, the PLC's own).  Evaluates a production policy as
+    it is deployed."""
     safety_iterations: int = 1
     """Secant refinements of the filter's per-zone power scale after its two bracketing predictions (one
     twin period each): 1 costs three predicted periods per control step."""
@@ -128,9 +138,15 @@ class EnvConfig:
     def __post_init__(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("shield", SHIELDS),
                               ("sensors", SENSORS), ("safety_filter", SAFETY_FILTERS),
-                              ("safety_zones", SAFETY_ZONES)):
+                              ("safety_zones", SAFETY_ZONES), ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
+                                               or self.safety_zones == "fixed"):
+            raise ValueError(f"EnvConfig.safety_state 'tracked' is the filter on the bar tracker of continuous "
+                             f"production: it needs mode 'production' (got {self.mode!r}), safety_filter 'on' (got "
+                             f"{self.safety_filter!r}) and safety_zones 'controlled' or 'all' (got "
+                             f"{self.safety_zones!r}: 'fixed' filters no controlled zone)")
         if not isinstance(self.safety_iterations, int) or not 1 <= self.safety_iterations <= 8:
             raise ValueError(f"EnvConfig.safety_iterations must be an integer in [1, 8], got {self.safety_iterations!r}")
         if self.line.n_bars != 1:

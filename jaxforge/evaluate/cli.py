@@ -26,6 +26,10 @@ def build_parser():
     p.add_argument("--safety-zones", choices=("controlled", "all", "fixed"), default=None,
                    help="evaluate with the safety filter on these zones instead of the run's (e.g. 'fixed': the "
                         "line's interlock alone, the policy's zones unfiltered, as the edge runs a production policy)")
+    p.add_argument("--safety-state", choices=("twin", "tracked"), default=None,
+                   help="where the filter's prediction of the controlled zones starts instead of the run's: 'tracked' "
+                        "(a production run: the bar tracker's bound from what the line measures, the edge "
+                        "controller's filter; the line's interlock on the fixed zones on the twin's state)")
     p.add_argument("--out", type=Path, default=None, help="folder for eval.json and figures (default: RUN_DIR)")
     p.add_argument("--json", action="store_true", help="print eval.json to stdout (progress goes to stderr)")
     return p, dests
@@ -38,7 +42,7 @@ def main(argv=None) -> int:
     parser, dests = build_parser()
     args = vars(parser.parse_args(argv))
     run_dir, out, as_json = args.pop("run_dir"), args.pop("out"), args.pop("json")
-    safety_zones = args.pop("safety_zones")
+    safety_zones, safety_state = args.pop("safety_zones"), args.pop("safety_state")
     try:
         artifact = load_policy(run_dir)
         exp = artifact.experiment
@@ -47,6 +51,8 @@ def main(argv=None) -> int:
         exp = exp.replace(eval=given)
         if safety_zones is not None:
             exp = exp.replace(env={"safety_zones": safety_zones})
+        if safety_state is not None:
+            exp = exp.replace(env={"safety_state": safety_state})
         if scenarios is not None:
             exp = exp.replace(eval={"scenarios": scenarios})
         exp.validate()

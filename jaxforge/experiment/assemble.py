@@ -103,6 +103,7 @@ def env_config(exp: Experiment, observation: str | None = None, plant: LineDescr
     observation = observation or exp.env.observation
     cfg = EnvConfig(line=line_config(physics or plant, **static), mode=exp.env.mode, observation=observation,
                     shield=exp.env.shield, safety_filter=exp.env.safety_filter, safety_zones=exp.env.safety_zones,
+                    safety_state=exp.env.safety_state,
                     safety_iterations=exp.env.safety_iterations, plant=plant,
                     # "auto" in production: ideal (the faulty-pyrometer model follows one bar)
                     sensors=("ideal" if exp.env.mode == "production" and (sensors or exp.env.sensors) == "auto"

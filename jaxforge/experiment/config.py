@@ -17,7 +17,7 @@ from pathlib import Path
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
-from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_ZONES, SENSORS, SHIELDS
+from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_STATES, SAFETY_ZONES, SENSORS, SHIELDS
 from jaxforge.evaluate.suite import EvalConfig
 from jaxforge.experiment.sweep import grid as sweep_grid
 from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
@@ -134,6 +134,10 @@ class EnvSection:
                                   "policy's only) or 'fixed' (the interlock alone: the policy's zones unfiltered, as "
                                   "the edge runs a production policy)",
                            choices=SAFETY_ZONES)
+    safety_state: str = _f("twin", "where the safety filter's prediction of the controlled zones starts: 'twin' (the "
+                                   "twin's own temperatures, the truth in simulation) or 'tracked' (production: the "
+                                   "bar tracker's bound from the pyrometers, powers and bar positions, what the edge "
+                                   "controller has; docs/production.md)", choices=SAFETY_STATES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
     hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
@@ -147,9 +151,16 @@ class EnvSection:
     def validate(self):
         for name, allowed in (("mode", MODES), ("observation", OBSERVATIONS), ("scenario", tuple(SCENARIOS)),
                               ("shield", SHIELDS), ("sensors", ("auto",) + SENSORS),
-                              ("safety_filter", SAFETY_FILTERS), ("safety_zones", SAFETY_ZONES)):
+                              ("safety_filter", SAFETY_FILTERS), ("safety_zones", SAFETY_ZONES),
+                              ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
+                                               or self.safety_zones == "fixed"):
+            raise ValueError(f"safety_state 'tracked' (the filter on the bar tracker of continuous production) needs "
+                             f"mode 'production' (got {self.mode!r}), safety_filter 'on' (got "
+                             f"{self.safety_filter!r}) and safety_zones 'all' or 'controlled' (got "
+                             f"{self.safety_zones!r})")
         for name in ("w_even", "w_heat", "w_move", "w_exit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):

@@ -1,0 +1,133 @@
+"""The bar tracker of continuous production (jaxforge.estimate.tracking) and the safety filter on it
+(EnvConfig.safety_state = "tracked"): every bar where the line says, every piece it has seen bounded from above,
+and the configuration refused where it has no meaning."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxforge.env import EnvConfig
+from jaxforge.env.wrappers import bar_tracker, tracker_params_for
+from jaxforge.estimate.tracking import BarTracker, tracker_params
+from jaxforge.experiment import Experiment, build_env
+from jaxforge.twin import HeatingLine, LineConfig, default_line
+from jaxforge.twin.description import line_to_toml
+
+STEPS = 160
+
+
+@pytest.fixture(scope="module")
+def short_stops(tmp_path_factory):
+    """A line whose 10-minute shifts have a stop every 150 s on average (30-200 s long: the strokes' rest too)."""
+    text = line_to_toml(default_line())
+    for old, new in (("shift_s = 3600.0", "shift_s = 600.0"),
+                     ("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [30.0, 200.0]"),
+                     ("mean_time_between_stops_s = 1200.0", "mean_time_between_stops_s = 150.0")):
+        assert old in text
+        text = text.replace(old, new)
+    path = tmp_path_factory.mktemp("line") / "short_stops.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _shifts(line_file, n_shifts=4):
+    """Shifts of the held-out scenario under random zone powers with the filter on the tracker: per step the true
+    and the tracked temperature of every piece (matched by bar serial), which pieces are in reach of the
+    controlled zones, the tails and cut pieces of both, and whether the filter acted."""
+    exp = Experiment().replace(line=dict(file=line_file, segments=10),
+                               env=dict(mode="production", observation="pyrometer", safety_state="tracked")).validate()
+    env, params = build_env(exp, "held-out")
+    core = env.unwrapped
+    tracker = bar_tracker(core)
+    tp = tracker_params_for(env, params)
+    zone3 = params.line.coil_start[2 * core.config.line.coils_per_zone]
+
+    def shift(key):
+        _, state = env.reset(key, params)
+
+        def body(state, k):
+            k_act, k_step = jax.random.split(k)
+            action = jax.random.uniform(k_act, (env.num_actions,), minval=-1.0, maxval=1.0)
+            _, state, _, _, _, info = env.step_env(k_step, state, action, params)
+            tk = state.extras["tracker"]
+            match = (tk.serial[:, None] == state.production.bar_number[None, :]).astype(jnp.float32)  # (tracker, env)
+            tracked = jnp.einsum("ij,is->js", match, tracker.temperature(tp, tk))
+            tracked_tail = jnp.einsum("ij,i->j", match, tk.line.tail)
+            tracked_cut = jnp.einsum("ij,is->js", match, tk.line.sheared.astype(jnp.float32)) > 0.5
+            ls = state.line
+            centres = core.line.segment_centres(state.params, ls.tail)
+            reach = (jnp.sum(match, 0)[:, None] > 0) & ~ls.sheared & (centres >= zone3 - 1.0)
+            return state, dict(true=core.line.temperature(state.params, ls), tracked=tracked, reach=reach,
+                               tail=ls.tail, tracked_tail=tracked_tail, matched=jnp.sum(match, 0) > 0,
+                               cut=ls.sheared, tracked_cut=tracked_cut, stopped=ls.mode != 0,
+                               filtered=jnp.any(info["filter_active"]))
+
+        return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
+
+    return jax.device_get(jax.jit(jax.vmap(shift))(jax.random.split(jax.random.PRNGKey(3), n_shifts)))
+
+
+@pytest.fixture(scope="module")
+def shifts(short_stops):
+    return _shifts(short_stops)
+
+
+def test_the_tracker_puts_every_bar_where_the_line_is(shifts):
+    """Every bar the line has is in the tracker with its tail where the line's is; its cut pieces are the line's."""
+    assert np.all(shifts["matched"])
+    np.testing.assert_allclose(shifts["tracked_tail"], shifts["tail"], atol=1e-4)
+    assert np.array_equal(shifts["tracked_cut"], shifts["cut"])
+
+
+def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts):
+    """Through stops and restarts (several per shift) under random zone powers on the held-out line's physics, no
+    piece within reach of zones 3-5 is hotter than the tracker says, and the bound is not the limit everywhere
+    (it follows the readings)."""
+    assert np.mean(shifts["stopped"]) > 0.2 and np.any(np.diff(shifts["stopped"].astype(int), axis=1) < 0)
+    reach = shifts["reach"]
+    assert reach.sum() > 1000
+    under = np.where(reach, shifts["true"] - shifts["tracked"], -np.inf)
+    assert np.max(under) < 0.05, f"a piece {np.max(under):.2f} K hotter than the tracker's bound"
+    over = (shifts["tracked"] - shifts["true"])[reach]
+    assert np.median(over) < 5.0, f"median over-estimate {np.median(over):.1f} K"
+    assert np.any(shifts["filtered"])  # random powers: the filter on the tracker acts
+
+
+def test_without_its_slow_cooling_corner_the_tracker_is_no_bound(short_stops):
+    """The check above can fail: a tracker that steps only the heating corner under-estimates pieces that cool
+    between coils (a thinner bar at a lower specific heat cools faster than the real one)."""
+    exp = Experiment().replace(line=dict(file=short_stops, segments=10),
+                               env=dict(mode="production", observation="pyrometer")).validate()
+    env, params = build_env(exp, "held-out")
+    tp = tracker_params_for(env, params)
+    tracker = bar_tracker(env.unwrapped)
+    one_corner = tp.replace(line_slow=tp.line)
+    # A piece at 1050 C resting outside every coil for a period: the heating corner cools it faster than the slow
+    # one, so only the slow corner bounds a real bar of the thickest stock.
+    from jaxforge.estimate.tracking import tracked_measurement
+
+    n_pyro = len(np.asarray(params.line.pyrometer_position))
+    m = tracked_measurement(np.full(n_pyro, np.nan), np.zeros(n_pyro, bool), np.zeros(5), 29.7, 0, True, 500.0)
+    shape = (tracker.line.config.n_bars, tracker.line.config.n_segments)
+    temps = []
+    for p in (tp, one_corner):
+        st = tracker.update(p, tracker.init(p, m, np.full(shape, 1050.0)), m)
+        temps.append(np.where(np.asarray(st.line.sheared), np.nan, np.asarray(tracker.temperature(p, st))))
+    assert np.all((temps[0] >= temps[1] - 1e-3) | np.isnan(temps[0]))
+    assert np.nanmax(temps[0] - temps[1]) > 0.05
+
+
+def test_tracked_is_refused_where_it_means_nothing():
+    with pytest.raises(ValueError, match="safety_state 'tracked'.*mode 'production'"):
+        EnvConfig(safety_state="tracked", safety_filter="on")
+    with pytest.raises(ValueError, match="safety_state 'tracked'.*safety_zones"):
+        Experiment().replace(env=dict(mode="production", observation="pyrometer", safety_state="tracked",
+                                      safety_zones="fixed")).validate()
+    with pytest.raises(ValueError, match="safety_state must be one of"):
+        Experiment().replace(env=dict(safety_state="estimate")).validate()
+    with pytest.raises(ValueError, match="n_radial must be 1"):
+        BarTracker(HeatingLine(LineConfig(n_bars=4, n_radial=4)))
+    lp = HeatingLine(LineConfig(n_bars=4)).default_params()
+    with pytest.raises(ValueError, match="TrackerParams.reading_margin must be in"):
+        tracker_params(lp, lp, 20.0, reading_margin=-1.0)
