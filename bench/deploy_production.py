@@ -3,11 +3,12 @@ line time with stops nobody announces, and what came out (docs/production.md, "D
 
 The twin PLC (``serve-twin --mode production``: bars end to end, stops drawn without end from the line file's
 ``[production]``, the line's interlock on the fixed zones) and the edge controller (``control RUN_DIR``: the
-policy on the pyrometers, the shield; one process, OPC-UA on loopback, no security: a measurement of the
+policy on the pyrometers, the shield, the safety filter on the bar tracker; one process, OPC-UA on loopback, no security: a measurement of the
 control, not of the channel) for ``--hours`` of line time at ``--speedup``.  The figures are the PLC's own running
 counts over every piece it cut after the controller took the line (the env's bookkeeping: desired and required
 windows, pieces in the heater during a stop), the hottest element, the stops, and the controller's latency; the
 controller's record is checked to hold every bar that left the line while it ran, each piece as the PLC cut it.
+The edge's safety filter runs on its bar tracker (``--safety-filter off`` to leave it out).
 
 Prints JSON, writes bench/deploy_production.json and its section of bench/RESULTS.md.  About 2 minutes of wall time
 per 10 hours of line time at speed-up 500 (the edge's cycle takes ~10 ms of the 10 ms period there: it keeps up
@@ -44,7 +45,8 @@ def free_endpoint() -> str:
         return f"opc.tcp://127.0.0.1:{s.getsockname()[1]}/jaxforge/"
 
 
-def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, record: Path) -> dict:
+def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, record: Path,
+        safety_filter: bool = True) -> dict:
     from jaxforge.deploy.edge import EdgeController, PolicyModel
     from jaxforge.deploy.plc import TwinPLC
     from jaxforge.experiment import build_env, load_config
@@ -55,7 +57,7 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
     env, params = build_env(exp, scenario, observation="full", safety_filter="off")
     endpoint = free_endpoint()
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=seed)
-    model = PolicyModel.load(run_dir, safety_filter=False)  # the edge has none for production (the figure)
+    model = PolicyModel.load(run_dir, safety_filter=safety_filter)  # on: the filter on the edge's bar tracker
     ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=2.0, max_backoff=0.5)
     cycles = int(round(hours * 3600.0 / float(params.line.control_period)))
     start = {}
@@ -97,6 +99,7 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
     lat = np.asarray(ctl.latencies_ms)
     return {
         "run": str(run_dir), "scenario": scenario, "seed": seed, "hours": hours, "speedup": speedup,
+        "safety_filter": "on (the bar tracker)" if safety_filter else "off",
         "cycles": plc.cycle - start["cycle"], "wall_seconds": wall, "stops": int(d["stops_started"]),
         "pieces": int(d["pieces"]), "pieces_stop": int(d["pieces_stop"]),
         "fraction_desired": d["pieces_desired"] / max(d["pieces"], 1),
@@ -109,7 +112,9 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
         "recorded_bars": len(recorded), "recorded_pieces": len(all_pieces),
         "bars_checked": len(checked), "bars_missing": missing, "bars_wrong": wrong,
         "controller": {"cycles": int(lat.size), "latency_ms_median": float(np.median(lat)),
-                       "latency_ms_p95": float(np.percentile(lat, 95)), "faults": len(ctl.events)},
+                       "latency_ms_p95": float(np.percentile(lat, 95)), "faults": len(ctl.events),
+                       "filter_cycles": ctl.filter_interventions,
+                       "tracker_restarts": ctl.tracker.restarts if ctl.tracker is not None else None},
     }
 
 
@@ -120,7 +125,9 @@ def write_section(results: dict, path: Path) -> None:
              f"The twin PLC in continuous production ({r['scenario']} scenario, seed {r['seed']}) and the edge "
              f"controller over OPC-UA on loopback, {r['hours']:g} h of line time at speed-up {r['speedup']:g} "
              f"({r['wall_seconds']:.0f} s wall); figures from the PLC's counts of every piece cut after the "
-             f"controller took the line.", "",
+             f"controller took the line.  The edge's safety filter: {r['safety_filter']}"
+             + (f", it reduced a zone in {r['controller']['filter_cycles']} of {r['controller']['cycles']} cycles"
+                if r["safety_filter"] != "off" else "") + ".", "",
              "| pieces | in a stop | stops | never in a stop, 1060-1080 C | in a stop, 1060-1080 C | 1010-1090 C | "
              "outside 1010-1090 C | hottest element (C) | bars recorded | missing | latency median / p95 (ms) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -142,6 +149,8 @@ def main():
     ap.add_argument("--speedup", type=float, default=200.0, help="line seconds per wall second (default 200)")
     ap.add_argument("--scenario", default="held-out", help="what the PLC's bars are drawn from (default held-out)")
     ap.add_argument("--seed", type=int, default=1000003, help="the PLC's draws (default: the evaluation's seed)")
+    ap.add_argument("--safety-filter", choices=("on", "off"), default="on",
+                    help="the edge's safety filter on its bar tracker (default on; off: the policy and the shield alone)")
     ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file)")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_production.json"))
     ap.add_argument("--results", type=Path, default=Path(__file__).with_name("RESULTS.md"))
@@ -155,7 +164,7 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         record = args.record or Path(d) / "record.sqlite"
         results = {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
-                                               record)}
+                                               record, args.safety_filter == "on")}
     args.out.write_text(json.dumps(results, indent=2))
     write_section(results, args.results)
     print(json.dumps(results, indent=2))

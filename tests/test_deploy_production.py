@@ -39,6 +39,14 @@ def production_run(tmp_path_factory):
                          file=str(line), segments=SEGMENTS)
 
 
+@pytest.fixture(scope="module")
+def tracked_run(production_run, tmp_path_factory):
+    """The same line, an untrained policy on the bar tracker's observation."""
+    _, cfg = production_run
+    return untrained_run(tmp_path_factory.mktemp("tracked"), "tracked",
+                         env=dict(mode="production", observation="tracked"), file=cfg.line.file, segments=SEGMENTS)
+
+
 def _plc(cfg, endpoint="opc.tcp://127.0.0.1:4840/unused/", speedup=200.0, **kw):
     env, params = build_env(cfg, "nominal", safety_filter="off")
     return TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=0, **kw)
@@ -100,6 +108,34 @@ def test_the_production_plc_runs_on_past_a_shift_and_the_edge_sees_what_the_env_
     assert bars == list(range(bars[0], bars[0] + len(bars))) and len(plc.finished) >= 3
     assert all(np.all(np.isfinite(t)) and t.shape == (SEGMENTS,) for t in plc.finished)
     assert plc.bar == bars[-1] + 1  # the front bar is the next to be cut
+
+
+def test_the_edge_tracks_the_bars_as_the_env_does(tracked_run):
+    """The edge's bar tracker, from the values the PLC publishes, is the env's own (the one a "tracked" policy was
+    trained and evaluated on) through a shift with stops and restarts, and so is the policy's observation."""
+    run_dir, cfg = tracked_run
+    plc = _plc(cfg)
+    model = PolicyModel.load(run_dir)
+    assert model.needs_tracker and model.observation == "tracked"
+    env, params = model.env, model.env_params
+    tracker = HeaterTracker(model)
+    observe = jax.jit(lambda st: env.observation(st, params))
+    from_tracker = jax.jit(lambda tr, *ls: env.observation_from_tracker(params, tr, *ls))
+    shift = int(round(env.config.plant.shift_duration / float(params.line.control_period)))
+    stopped = 0
+    tracker.observe(plc.values())  # the line as the shift starts: where the env's tracker starts too
+    for _ in range(shift - 1):
+        plc.step()
+        m = plc.values()
+        mine, theirs = tracker.observe(m), plc._state.extras["tracker"]
+        assert np.array_equal(np.asarray(mine.serial), np.asarray(theirs.serial))
+        np.testing.assert_allclose(np.asarray(mine.line.tail), np.asarray(theirs.line.tail), atol=1e-5)
+        assert np.array_equal(np.asarray(mine.line.sheared), np.asarray(theirs.line.sheared))
+        np.testing.assert_allclose(np.asarray(mine.line.enthalpy), np.asarray(theirs.line.enthalpy), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(from_tracker(mine, *model.line_state(m))),
+                                   np.asarray(observe(plc._state)), atol=1e-4)
+        stopped += m["Mode"] != "normal"
+    assert stopped > 10 and tracker.restarts == 0
 
 
 def test_the_production_plc_and_the_edge_refuse_what_they_cannot_do(production_run, tiny_run):

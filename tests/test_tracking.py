@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from jaxforge.env import EnvConfig
-from jaxforge.env.wrappers import bar_tracker, tracker_params_for
 from jaxforge.estimate.tracking import BarTracker, tracker_params
 from jaxforge.experiment import Experiment, build_env
 from jaxforge.twin import HeatingLine, LineConfig, default_line
@@ -39,8 +38,8 @@ def _shifts(line_file, n_shifts=4):
                                env=dict(mode="production", observation="pyrometer", safety_state="tracked")).validate()
     env, params = build_env(exp, "held-out")
     core = env.unwrapped
-    tracker = bar_tracker(core)
-    tp = tracker_params_for(env, params)
+    tracker = core.tracker
+    tp = core.tracker_params(params)
     zone3 = params.line.coil_start[2 * core.config.line.coils_per_zone]
 
     def shift(key):
@@ -100,8 +99,8 @@ def test_without_its_slow_cooling_corner_the_tracker_is_no_bound(short_stops):
     exp = Experiment().replace(line=dict(file=short_stops, segments=10),
                                env=dict(mode="production", observation="pyrometer")).validate()
     env, params = build_env(exp, "held-out")
-    tp = tracker_params_for(env, params)
-    tracker = bar_tracker(env.unwrapped)
+    tp = env.tracker_params(params)
+    tracker = env.unwrapped.tracker
     one_corner = tp.replace(line_slow=tp.line)
     # A piece at 1050 C resting outside every coil for a period: the heating corner cools it faster than the slow
     # one, so only the slow corner bounds a real bar of the thickest stock.

@@ -62,8 +62,7 @@ from jaxforge.deploy.nodes import (CONTROLLER_STATUS, DEFAULT_ENDPOINT, HISTORY,
 from jaxforge.deploy.record import Record, refusal
 from jaxforge.deploy.security import ClientSecurity
 from jaxforge.env import hot_zones
-from jaxforge.env.wrappers import (bar_tracker, controlled_zone_bounds, safe_setpoints, tracked_safe_power,
-                                   tracker_params_for, tracker_prior)
+from jaxforge.env.wrappers import controlled_zone_bounds, safe_setpoints, tracked_safe_power
 from jaxforge.estimate import OUTLIER, STATUS_NAMES, USED, measurement
 from jaxforge.estimate import drift as drift_detector
 from jaxforge.estimate.tracking import tracked_measurement
@@ -234,6 +233,7 @@ class PolicyModel:
     safety_filter: bool = False  # the predictive safety filter runs on every cycle's setpoints
     needs_rings: bool = False  # the filter or the planner starts from every ring (a radial twin): the estimator's
     production: bool = False  # a continuous-production policy: it observes the line's state (LINE_STATE nodes)
+    needs_tracker: bool = False  # its filter or its observation reads the bar tracker (HeaterTracker)
 
     @staticmethod
     def load(run_dir: Path, shield_margin: float = 10.0, safety_filter: bool = True) -> "PolicyModel":
@@ -244,13 +244,13 @@ class PolicyModel:
         lp = params.line
         plant = env.config.plant
         production = env.config.mode == "production"
-        if production and env.config.observation != "pyrometer":
+        if production and env.config.observation not in ("pyrometer", "tracked"):
             raise SetupError(f"{run_dir} is a continuous-production run on the {env.config.observation!r} observation "
-                             f"(the twin's temperatures along the whole line, every bar): the edge estimates one bar, "
-                             f"so a production policy must read the pyrometers (train it with --observation "
-                             f"pyrometer)")
+                             f"(the twin's temperatures along the whole line, every bar), which nothing on a line "
+                             f"measures: a production policy reads the pyrometers or the bar tracker (train it with "
+                             f"--observation pyrometer or tracked)")
         limit = plant.spec.max_temperature - shield_margin
-        segments = env.config.observation != "pyrometer"
+        segments = env.config.observation != "pyrometer" and not production  # production: on the pyrometers
         shield = _shield(env, lp, limit, segments=segments)
         if production:
             return PolicyModel._production(run_dir, art, shield, safety_filter)
@@ -282,27 +282,31 @@ class PolicyModel:
         :meth:`decide_measured`), as the evaluation runs it with ``--safety-state tracked``."""
         env, params = art.env, art.env_params
         lp = params.line
-        tp = tracker_params_for(env, params)
+        tp = env.tracker_params(params)
+        observation = env.config.observation
 
-        def policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok):
-            obs = env.observation_from_measurements(params, lp, pyrometers, present, 0.0, time_s, stopped, mode_time)
+        def policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
+            if observation == "tracked":
+                obs = env.observation_from_tracker(params, tracker_state, time_s, stopped, mode_time)
+            else:
+                obs = env.observation_from_measurements(params, lp, pyrometers, present, 0.0, time_s, stopped,
+                                                        mode_time)
             power, _ = env.action_to_power(art.act(obs[None])[0], params)
             return shield(power, pyrometers, present, 0.0, pyrometers, pyrometer_ok)
 
         @jax.jit
-        def decide_tracked(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
-            power, shielded = policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok)
+        def decide(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
+            power, shielded = policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok,
+                                           tracker_state)
+            if not safety_filter:
+                return power, shielded, jnp.zeros(power.shape, bool)
             power, filtered = tracked_safe_power(env, params, tp, tracker_state, power)
             return power, shielded, filtered
 
-        @jax.jit
-        def decide_unfiltered(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
-            power, shielded = policy_power(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok)
-            return power, shielded, jnp.zeros(power.shape, bool)
-
-        model = PolicyModel(run_dir.name, decide_tracked if safety_filter else decide_unfiltered, "pyrometer",
+        model = PolicyModel(run_dir.name, decide, observation,
                             np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
-                            env.config.line.n_segments, env, params, safety_filter, production=True)
+                            env.config.line.n_segments, env, params, safety_filter, production=True,
+                            needs_tracker=safety_filter or observation == "tracked")
         model.warm_up()
         return model
 
@@ -391,9 +395,9 @@ class PolicyModel:
         continuous-production policy with its filter takes its :class:`HeaterTracker`'s state as ``estimate``."""
         pyro = np.asarray(m["PyrometerTemperature"], np.float32)
         if self.production:
-            if estimate is None and self.safety_filter:
-                raise SetupError(f"{self.name}: the safety filter of a production policy starts from the bar "
-                                 f"tracker's state (HeaterTracker.observe of this cycle's measurements)")
+            if estimate is None and self.needs_tracker:
+                raise SetupError(f"{self.name}: its safety filter (or its observation) reads the bar tracker: pass "
+                                 f"its state (HeaterTracker.observe of this cycle's measurements)")
             present = np.asarray(m["PyrometerBarPresent"], bool) & np.isfinite(pyro)
             power, shielded, filtered = self.decide(pyro, present, *_line_state_args(*self.line_state(m)),
                                                     present, estimate)
@@ -437,10 +441,10 @@ class HeaterTracker:
         env, params = model.env, model.env_params
         jits = model.__dict__.get("_tracker_jits")
         if jits is None:
-            tracker, tp = bar_tracker(env), tracker_params_for(env, params)
+            core, tp = env.unwrapped, env.tracker_params(params)
             jits = model.__dict__["_tracker_jits"] = (
-                jax.jit(lambda m: tracker.init(tp, m, tracker_prior(env, params, tp, m))),
-                jax.jit(lambda st, m: tracker.update(tp, st, m)), jax.jit(lambda st: tracker.temperature(tp, st)))
+                jax.jit(lambda m: core.start_tracker(params, m)), jax.jit(lambda st, m: core.tracker.update(tp, st, m)),
+                jax.jit(lambda st: core.tracker.temperature(tp, st)))
         self._init, self._update, self._temperature = jits
         self.state, self._cycle, self.restarts = None, None, 0
 
@@ -620,8 +624,8 @@ class EdgeController:
         self.endpoint = endpoint
         self.plant = normal.plant
         self.production = normal.production
-        # A production policy's filter starts from the bar tracker (every bar in the heater).
-        self.tracker = HeaterTracker(normal) if normal.production and normal.safety_filter else None
+        # A production policy's filter (and a "tracked" one's observation) reads the bar tracker (every bar).
+        self.tracker = HeaterTracker(normal) if normal.needs_tracker else None
         if hold is not None and (normal.production or hold.production):
             raise ValueError("--hold-run: a continuous-production policy drives production, the stops and the "
                              "restarts itself (one policy, the line's state in its observation)")

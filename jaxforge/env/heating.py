@@ -52,7 +52,7 @@ from jaxforge.twin import (WARM_HOLD, HeatingLine, LineConfig, LineDescription, 
 from jaxforge.twin import pyrometers as pyr
 
 MODES = ("normal", "warm-hold", "production")
-OBSERVATIONS = ("full", "pyrometer", "estimated")
+OBSERVATIONS = ("full", "pyrometer", "estimated", "tracked")
 SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
 SAFETY_FILTERS = ("on", "off")
@@ -106,7 +106,9 @@ class EnvConfig:
     observation: str = "full"
     """"full" (segment temperatures, as in the paper), "pyrometer" (pyrometer readings only) or "estimated"
     (the segment temperatures as the estimator (:mod:`jaxforge.estimate`) infers them from the pyrometers,
-    the powers and the movement: what a ``full`` policy is given on a real line)."""
+    the powers and the movement: what a ``full`` policy is given on a real line); in continuous production
+    "tracked": the bar tracker's bound of every bar's temperatures (:mod:`jaxforge.estimate.tracking`) on the
+    ``full`` observation's grid, from what the line measures."""
     sensors: str = "ideal"
     """"ideal" pyrometers read the true surface temperature; "faulty" ones read it through
     :mod:`jaxforge.twin.pyrometers` with ``EnvParams.pyrometer_faults`` (noise, bias, dropouts, sticking,
@@ -141,6 +143,9 @@ class EnvConfig:
                               ("safety_zones", SAFETY_ZONES), ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.observation == "tracked" and self.mode != "production":
+            raise ValueError(f"EnvConfig.observation 'tracked' is the bar tracker of continuous production (several "
+                             f"bars): it needs mode 'production', got {self.mode!r} (one bar: 'estimated')")
         if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
                                                or self.safety_zones == "fixed"):
             raise ValueError(f"EnvConfig.safety_state 'tracked' is the filter on the bar tracker of continuous "

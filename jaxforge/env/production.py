@@ -21,7 +21,7 @@ episode metrics, auto-reset).  What differs from the paper's one-bar episode:
   shear) during a stop; the electrical energy and the tonnes sheared (kWh/t).
 
 Observation (``"full"``: the twin's temperatures on a grid along the line; ``"pyrometer"``: the line's
-pyrometers), each point's deviation from the target profile (20 K per unit, clipped) and whether a bar is there,
+pyrometers; ``"tracked"``: the bar tracker's temperatures on the same grid, built from what the line measures), each point's deviation from the target profile (20 K per unit, clipped) and whether a bar is there,
 then four numbers: time into the shift, the stop flag, time into the stop (per the longest stop), time since the
 restart (per 600 s).  Reward: R_even over every element in the line, R_exit over the pieces cut in the period,
 R_heat when any element is above the limit; no R_move (the line moves the bars itself).
@@ -39,12 +39,17 @@ from flax import struct
 
 from jaxforge.env.heating import OBS_CLIP, OBS_TEMPERATURE_SCALE, EnvParams, EnvState, HeatingEnv, stock_profile
 from jaxforge.env.spaces import Box
+from jaxforge.estimate.tracking import BarTracker, TrackedMeasurement, TrackerParams, tracker_params
 from jaxforge.twin import NORMAL, HeatingLine, LineParams
 
 #: m between the points of the "full" production observation.
 GRID_SPACING = 0.5
 #: s: the time since a restart is observed in units of this (clipped at 1).
 RESTART_SCALE = 600.0
+#: K above the recipe's trajectory where a tracker started on a running line puts the pieces no reading has seen
+#: yet: a bar's stock deviation fades along the heater (the held-out stock's is within 10 K of the trajectory in
+#: zones 3-5), and these pieces are seen within a period or two (a pyrometer after every coil).
+PRIOR_MARGIN = 20.0
 #: Names of the per-shift figures in ``info["episode"]`` (the EpisodeMetrics wrapper) of a production env.
 PRODUCTION_METRICS = ("desired", "required", "overheated", "desired_stop", "desired_no_stop", "stops")
 
@@ -97,6 +102,10 @@ class ProductionEnv(HeatingEnv):
         #: passed zone 2 back under it, and at the restart zone 2's production power would take them over the
         #: limit (the controlled zones cannot help).  The line's interlock.
         self.interlocks_fixed_zones = True
+        #: The bar tracker (:mod:`jaxforge.estimate.tracking`), carried in ``state.extras["tracker"]`` and updated
+        #: with what the line reports of each period when the observation or the safety filter reads it.
+        self.tracker = BarTracker(self.line)
+        self.tracking = config.observation == "tracked" or config.safety_state == "tracked"
 
     def zone_powers(self, state: EnvState, params: EnvParams, controlled):
         """As :meth:`HeatingEnv.zone_powers`, the fixed zones times this period's interlock factor."""
@@ -131,6 +140,55 @@ class ProductionEnv(HeatingEnv):
     def grid_positions(self, lp: LineParams):
         """(n_grid,) m: the points of the "full" observation, cell centres from the entry to the shear."""
         return (jnp.arange(self.n_grid) + 0.5) * (lp.line_length / self.n_grid)
+
+    # ----------------------------------------------------------------------------------- tracker
+    def tracker_params(self, params: EnvParams) -> TrackerParams:
+        """The bar tracker's assumptions for ``params``: between readings the twin at the safety filter's hottest
+        corner of ``params.safety_uncertainty`` around the controller's twin and the same with the slowest-cooling bar
+        (thickest, highest specific heat), the pattern's cycle as a shift sets it; a new bar at the scenario's
+        hottest stock (mean, half the gradient and the ripple at their largest); exact readings (the production
+        env's pyrometers are ideal)."""
+        from jaxforge.env.wrappers import worst_case_line
+
+        # Around the controller's twin (the estimator's line: the line file's, whatever a shift draws for the
+        # plant underneath), so that a shift's start and its steps assume the same.
+        nominal = params.estimator.line
+        lp = nominal.replace(hold_cycle=nominal.hold_duration)
+        s, u = params.scenario, params.safety_uncertainty
+        hottest = (s.bar_temperature[..., 1] + 0.5 * jnp.max(jnp.abs(s.profile_gradient), axis=-1)
+                   + jnp.max(jnp.abs(s.profile_ripple), axis=-1))
+        hot = worst_case_line(lp, nominal, u)
+        slow = hot.replace(diameter=nominal.diameter * u.diameter_scale[..., 1],
+                           cp_scale=nominal.cp_scale * u.cp_scale[..., 1])
+        return tracker_params(hot, slow, hottest, 0.0)
+
+    def line_measurement(self, state: EnvState, zone_power) -> TrackedMeasurement:
+        """What the line reports at the end of a period (the twin PLC publishes the same): the pyrometers, the
+        zone powers ``zone_power`` (W) applied in it, the front bar (the next to be cut: serial number and tail),
+        whether the line is stopped and for how long it has been stopped or running."""
+        ls, sh = state.line, state.production
+        readings, present = self.measured_pyrometers(state)
+        done = jnp.all(ls.sheared, axis=1)
+        front = jnp.argmin(jnp.where(done, jnp.iinfo(sh.bar_number.dtype).max, sh.bar_number))
+        return TrackedMeasurement(pyrometer=readings.astype(jnp.float32), present=present,
+                                  zone_power=jnp.asarray(zone_power, jnp.float32),
+                                  front_tail=ls.tail[front].astype(jnp.float32), front_bar=sh.bar_number[front],
+                                  stopped=ls.mode != NORMAL, mode_time=ls.mode_time.astype(jnp.float32))
+
+    def tracker_prior(self, params: EnvParams, tp: TrackerParams, m: TrackedMeasurement):
+        """(n_slots, n_segments) C: the bars a tracker starts with on a running line, ``PRIOR_MARGIN`` above the
+        recipe's trajectory (the target profile) in the heater and at the entry temperature before it; the
+        readings then correct them."""
+        lp = tp.line
+        serial = m.front_bar + jnp.arange(self.n_slots, dtype=jnp.int32)
+        tail = m.front_tail - (serial - m.front_bar).astype(jnp.float32) * self.line.queue_pitch(lp)
+        centres = self.line.segment_centres(lp, tail)
+        return jnp.where(centres > 0.0, self.target_at(centres, lp, params) + PRIOR_MARGIN, tp.entry_temperature)
+
+    def start_tracker(self, params: EnvParams, m: TrackedMeasurement):
+        """A tracker started on the line's first report ``m`` (the edge's first cycle, a shift's start)."""
+        tp = self.tracker_params(params)
+        return self.tracker.init(tp, m, self.tracker_prior(params, tp, m))
 
     # ------------------------------------------------------------------------------------- reset
     def _stock(self, key, scenario, n_bars: int):
@@ -174,6 +232,9 @@ class ProductionEnv(HeatingEnv):
                       fixed_scale=jnp.ones(len(self.config.fixed), jnp.float32))
         state = EnvState(line=ls, params=lp, upstream_scale=jnp.ones(len(self.config.fixed), jnp.float32),
                          step=jnp.asarray(0, jnp.int32), extras={}, production=shift)
+        if self.tracking:
+            m = self.line_measurement(state, jnp.zeros(self.config.plant.n_zones, jnp.float32))
+            state = state.replace(extras={"tracker": self.start_tracker(params, m)})
         return self.observation(state, params), state
 
     # ------------------------------------------------------------------------------ observation
@@ -197,6 +258,9 @@ class ProductionEnv(HeatingEnv):
 
     def observation(self, state: EnvState, params: EnvParams):
         lp, ls = state.params, state.line
+        if self.config.observation == "tracked":
+            return self.observation_from_tracker(params, state.extras["tracker"], ls.time, ls.mode != NORMAL,
+                                                 ls.mode_time)
         if self.config.observation == "pyrometer":
             positions = self.line.pyrometer_positions(lp)
         else:
@@ -236,6 +300,18 @@ class ProductionEnv(HeatingEnv):
         temps = jnp.where(present, temperature, lp.ambient_temperature)
         return self._observe(params, lp, self.line.pyrometer_positions(lp), temps, present,
                              jnp.asarray(time, jnp.float32), in_hold, jnp.asarray(hold_time, jnp.float32))
+
+    def observation_from_tracker(self, params: EnvParams, tracker_state, time, stopped, mode_time):
+        """The ``"tracked"`` observation: the bar tracker's temperatures (:mod:`jaxforge.estimate.tracking`, built
+        from the pyrometers, the zone powers and the bar positions) on the grid of the ``"full"`` one, and the
+        line's state (``time`` s into the shift, ``stopped``, ``mode_time`` s into the stop or since the restart).
+        The env and the edge controller build it with this function from their own trackers."""
+        tp = self.tracker_params(params)
+        lp = params.line
+        positions = self.grid_positions(lp)
+        temps, present = self._at_points(tp.line, tracker_state.line, positions)
+        return self._observe(params, lp, positions, temps, present, jnp.asarray(time, jnp.float32),
+                             jnp.asarray(stopped, bool), jnp.asarray(mode_time, jnp.float32))
 
     # ------------------------------------------------------------------------ a line that runs on
     def without_stops(self, state: EnvState) -> EnvState:
@@ -342,6 +418,10 @@ class ProductionEnv(HeatingEnv):
         shift = shift.replace(in_stop=in_stop, counts=counts, stop_index=k,
                               fixed_scale=jnp.ones_like(shift.fixed_scale))
         stepped = state.replace(line=ls, params=lp_next, step=state.step + 1, production=shift)
+        if self.tracking:  # what the line reports of the period: the tracker's update
+            tracker = self.tracker.update(self.tracker_params(params), state.extras["tracker"],
+                                          self.line_measurement(stepped, zone_power))
+            stepped = stepped.replace(extras=dict(stepped.extras, tracker=tracker))
 
         reward, parts = self.reward(fed, stepped, params)
         obs = self.observation(stepped, params)

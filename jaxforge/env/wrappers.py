@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EnvState
-from jaxforge.estimate.tracking import BarTracker, TrackedMeasurement, TrackerParams, TrackerState, tracker_params
+from jaxforge.estimate.tracking import TrackerParams, TrackerState
 from jaxforge.physics import enthalpy
 from jaxforge.physics import temperature as temperature_of
 from jaxforge.twin import NORMAL, WARM_HOLD
@@ -522,59 +522,6 @@ def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_ho
     return _filter_zone_powers(env, params, state, jnp.asarray(power, jnp.float32), uncertainty)
 
 
-def bar_tracker(env) -> BarTracker:
-    """The bar tracker over a production env's twin (its bar slots): what the edge controller follows every bar
-    in the heater with (:mod:`jaxforge.estimate.tracking`)."""
-    return BarTracker(env.line)
-
-
-def tracker_params_for(env, params) -> TrackerParams:
-    """The tracker's assumptions for ``params``: between readings the twin at the filter's hottest corner of
-    ``params.safety_uncertainty`` around the nominal line (with the pattern's cycle, as a shift sets it), a new
-    bar at the scenario's hottest stock (mean, half the gradient and the ripple at their largest), exact readings
-    (the production env's pyrometers are ideal)."""
-    lp = params.line.replace(hold_cycle=params.line.hold_duration)
-    s = params.scenario
-    hottest = (s.bar_temperature[..., 1] + 0.5 * jnp.max(jnp.abs(s.profile_gradient), axis=-1)
-               + jnp.max(jnp.abs(s.profile_ripple), axis=-1))
-    u = params.safety_uncertainty
-    hot = worst_case_line(lp, params.line, u)
-    slow = hot.replace(diameter=params.line.diameter * u.diameter_scale[..., 1],
-                       cp_scale=params.line.cp_scale * u.cp_scale[..., 1])
-    return tracker_params(hot, slow, hottest, 0.0)
-
-
-def line_measurement(env, state, zone_power) -> TrackedMeasurement:
-    """What the line reports at the end of a production period (the twin PLC publishes the same): the
-    pyrometers, the zone powers ``zone_power`` (W) applied in it, the front bar (the next to be cut: serial
-    number and tail), whether the line is stopped and for how long it has been stopped or running."""
-    ls, sh = state.line, state.production
-    readings, present = env.measured_pyrometers(state)
-    done = jnp.all(ls.sheared, axis=1)
-    front = jnp.argmin(jnp.where(done, jnp.iinfo(sh.bar_number.dtype).max, sh.bar_number))
-    return TrackedMeasurement(pyrometer=readings.astype(jnp.float32), present=present,
-                              zone_power=jnp.asarray(zone_power, jnp.float32),
-                              front_tail=ls.tail[front].astype(jnp.float32), front_bar=sh.bar_number[front],
-                              stopped=ls.mode != NORMAL, mode_time=ls.mode_time.astype(jnp.float32))
-
-
-#: K above the recipe's trajectory where a tracker started on a running line puts the pieces no reading has seen
-#: yet: a bar's stock deviation fades along the heater (the held-out stock's is within 10 K of the trajectory in
-#: zones 3-5), and these pieces are seen within a period or two (a pyrometer after every coil).
-PRIOR_MARGIN = 20.0
-
-
-def tracker_prior(env, params, tp: TrackerParams, m: TrackedMeasurement):
-    """(n_slots, n_segments) C: the bars a tracker starts with on a running line, ``PRIOR_MARGIN`` above the recipe's
-    trajectory (the env's target profile) in the heater and at the entry temperature before it; the readings then
-    correct them."""
-    lp = tp.line
-    serial = m.front_bar + jnp.arange(env.line.config.n_bars, dtype=jnp.int32)
-    tail = m.front_tail - (serial - m.front_bar).astype(jnp.float32) * env.line.queue_pitch(lp)
-    centres = env.line.segment_centres(lp, tail)
-    return jnp.where(centres > 0.0, env.target_at(centres, lp, params) + PRIOR_MARGIN, tp.entry_temperature)
-
-
 def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerState, controlled_power,
                        uncertainty=None):
     """The filter on the controlled zones from the tracker's bound (pure): ``(safe controlled powers W,
@@ -593,17 +540,6 @@ class SafetyFilter(Wrapper):
     env: reports ``info["filter_active"]`` (per controlled zone: the filter reduced it this period) and
     ``info["filter_power_cut"]`` (W taken off each zone's request); ``info["power_fault"]`` still judges the
     action asked for."""
-
-    def reset(self, key, params):
-        obs, state = self.env.reset(key, params)
-        if self.config.safety_state != "tracked":
-            return obs, state
-        # The edge's tracker starts with the line: the front bar where the line says, the bars on the recipe's
-        # trajectory, corrected by the first readings.
-        tp = tracker_params_for(self, params)
-        m = line_measurement(self, state, jnp.zeros(self.config.plant.n_zones, jnp.float32))
-        tracker = bar_tracker(self).init(tp, m, tracker_prior(self, params, tp, m))
-        return obs, state.replace(extras=dict(state.extras, tracker=tracker))
 
     def step(self, key, state, action, params):
         n = self.num_actions
@@ -645,19 +581,17 @@ class SafetyFilter(Wrapper):
                                                      power_fault=self.action_fault(action))
 
     def _step_tracked(self, key, state, action, params):
-        """Continuous production as deployed: the edge's filter on the controlled zones from its tracker's bound,
-        the line's interlock on the fixed zones from the twin's state (the PLC's), then the tracker's update with
-        what the line reports of the period."""
-        tp = tracker_params_for(self, params)
-        tracker = state.extras["tracker"]
+        """Continuous production as deployed: the edge's filter on the controlled zones from its tracker's bound
+        (the core's, updated in its step with what the line reports), the line's interlock on the fixed zones from
+        the twin's state (the PLC's)."""
         requested, _ = self.action_to_power(action, params)
-        safe_ctrl, flagged = tracked_safe_power(self, params, tp, tracker, requested)
+        safe_ctrl, flagged = tracked_safe_power(self, params, self.tracker_params(params), state.extras["tracker"],
+                                                requested)
         fixed_scale, fixed_flag = fixed_zone_interlock(self, params, state, safe_ctrl)
         a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
         safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
         obs, state, reward, term, trunc, info = self._step_fixed_scaled(key, state, safe, params, fixed_scale, True)
-        tracker = bar_tracker(self).update(tp, tracker, line_measurement(self, state, info["zone_power"]))
-        return obs, state.replace(extras=dict(state.extras, tracker=tracker)), reward, term, trunc, dict(
+        return obs, state, reward, term, trunc, dict(
             info, filter_active=flagged, filter_power_cut=jnp.where(flagged, requested - safe_ctrl, 0.0),
             interlock_active=fixed_flag, power_fault=self.action_fault(action))
 

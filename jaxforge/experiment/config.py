@@ -114,8 +114,9 @@ class EnvSection:
     """The task: mode, what the policy observes, the training scenario, shield, warm-hold movement, reward."""
 
     mode: str = _f("normal", "'normal' trains DRL_n; 'warm-hold' trains DRL_wh (hold and restart)", choices=MODES)
-    observation: str = _f("full", "'full' (segment temperatures, paper), 'pyrometer' (measurable only) or "
-                                  "'estimated' (segment temperatures from the estimator on the pyrometers)",
+    observation: str = _f("full", "'full' (segment temperatures, paper), 'pyrometer' (measurable only), "
+                                  "'estimated' (segment temperatures from the estimator on the pyrometers) or, in "
+                                  "production, 'tracked' (every bar from the bar tracker on what the line measures)",
                           choices=OBSERVATIONS)
     sensors: str = _f("auto", "pyrometers: 'ideal' (true surface temperature), 'faulty' (noise, bias, dropouts of "
                               "the scenario), 'auto' (faulty when the policy reads pyrometers: 'pyrometer', "
@@ -155,6 +156,9 @@ class EnvSection:
                               ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.observation == "tracked" and self.mode != "production":
+            raise ValueError(f"observation 'tracked' (the bar tracker of continuous production) needs mode "
+                             f"'production', got {self.mode!r} (one bar: 'estimated')")
         if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
                                                or self.safety_zones == "fixed"):
             raise ValueError(f"safety_state 'tracked' (the filter on the bar tracker of continuous production) needs "
