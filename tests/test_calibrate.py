@@ -102,3 +102,21 @@ def test_from_time_keeps_only_the_bars_that_entered_since(tmp_path):
     np.testing.assert_array_equal(np.asarray(later.power), np.asarray(every.select([1, 2]).power)[:, :later.power.shape[1]])
     with pytest.raises(ValueError, match="--from-time"):
         replays_from_logs([log], BASE.line_speed, BASE.control_period, SEGMENTS, from_time_s=firsts[-1] + 1.0)
+
+
+def test_a_log_of_continuous_production_is_refused(tmp_path, capsys):
+    """A hot reading behind the logged bar's tail is another bar in the heater: the calibration replays one bar at a
+    time and says so, naming the row and the column, instead of fitting nonsense."""
+    write_log(PLANT, tmp_path / "fit.csv", PlantRun(n_segments=SEGMENTS, n_bars=1, seed=3))
+    text = (tmp_path / "fit.csv").read_text().splitlines()
+    header = text[0].split(",")
+    # A row with the bar's head past 12 m: pyrometer 1 (after zone 1's first coil) is behind its tail.
+    k = next(i for i, line in enumerate(text[1:], 1) if float(line.split(",")[header.index("head_position_m")]) > 12)
+    cells = text[k].split(",")
+    cells[header.index("pyrometer_1_c")] = "640.0"
+    bad = tmp_path / "production.csv"
+    bad.write_text("\n".join(text[:k] + [",".join(cells)] + text[k + 1:]) + "\n")
+    assert main([str(bad), "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err
+    assert f"row {k + 1}, column 'pyrometer_1_c'" in err and "continuous production" in err
+

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxforge.twin import LineFileError, resolve_line
 from jaxforge.twin.description import line_to_toml, with_param_values
-from jaxforge.twin.linelog import LogFileError, read_log
+from jaxforge.twin.linelog import LogFileError, one_bar_at_a_time, read_log
 
 
 def parser() -> argparse.ArgumentParser:
@@ -57,6 +57,8 @@ def parser() -> argparse.ArgumentParser:
 
 def _logs(paths, line, what):
     logs = [read_log(p, line) for p in paths]
+    for log in logs:
+        one_bar_at_a_time(log, line)
     pieces = {log.n_pieces for log in logs} - {None}
     if len(pieces) > 1:
         raise LogFileError(f"{what}: the logs have different pieces per bar ({sorted(pieces)})")

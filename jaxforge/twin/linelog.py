@@ -57,6 +57,28 @@ def cycle_fields(line) -> tuple:
             + tuple(f"pyrometer_{j + 1}_c" for j in range(line.n_pyrometers)))
 
 
+#: K above the ambient temperature: a reading this hot is of a bar.
+HOT_READING_K = 100.0
+
+
+def one_bar_at_a_time(log: "LineLog", line) -> None:
+    """:class:`LogFileError` unless every row has one bar in the heater: a hot reading (``HOT_READING_K`` above
+    ambient) at a pyrometer behind the logged bar's tail (by more than half a metre) is of another bar, so the log
+    is one of continuous production (bars end to end), which a one-bar replay (the calibration's) would read as
+    nonsense."""
+    pos = np.asarray(line.pyrometer_positions(), np.float64)
+    tail = log.head - line.bar_length
+    hot = np.isfinite(log.pyrometer) & (log.pyrometer > line.ambient_temperature + HOT_READING_K)
+    other = hot & (pos[None, :] < tail[:, None] - 0.5)
+    if other.any():
+        i, j = np.argwhere(other)[0]
+        row = int(log.file_rows[i]) if log.file_rows is not None else None
+        _fail(log.source, row, f"pyrometer_{j + 1}_c",
+              f"reads {log.pyrometer[i, j]:.0f} C at {pos[j]:.2f} m, behind bar {int(log.bar[i])}'s tail "
+              f"({tail[i]:.2f} m): another bar is in the heater, a log of continuous production; the calibration "
+              f"replays one bar at a time (a log of single bars: docs/line-log.md)")
+
+
 def pieces_path(path) -> Path:
     """The pieces file beside a cycle log: ``run.csv`` -> ``run.pieces.csv``."""
     path = Path(path)
@@ -76,6 +98,7 @@ class LineLog:
     pyrometer: np.ndarray  # (rows, pyrometers) C, NaN: no reading
     pieces: dict  # bar -> (pieces,) C, exit temperature of each piece in segment order, tail first (NaN: not logged)
     control_period: float  # s
+    file_rows: np.ndarray | None = None  # (rows,) each row's line number in the file (the header is row 1)
 
     @property
     def bars(self) -> list:
@@ -225,7 +248,7 @@ def read_log(path, line, pieces=None) -> LineLog:
                   f"{line.zones[k].name}'s maximum {max_power[k]:g} W: the column looks like kW or MW (powers are "
                   f"in W)")
     log = LineLog(source=str(path), time=time_s, bar=bars.astype(np.int64), mode=modes.astype(np.int64), head=head,
-                  power=power, pyrometer=pyro, pieces={}, control_period=period)
+                  power=power, pyrometer=pyro, pieces={}, control_period=period, file_rows=np.asarray(rows))
     ppath = Path(pieces) if pieces is not None else pieces_path(path)
     if pieces is None and not ppath.is_file():
         return log
