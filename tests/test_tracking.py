@@ -47,7 +47,7 @@ def _shifts(line_file, n_shifts=4):
 
         def body(state, k):
             k_act, k_step = jax.random.split(k)
-            action = jax.random.uniform(k_act, (env.num_actions,), minval=-1.0, maxval=1.0)
+            action = jax.random.uniform(k_act, (env.num_actions,), minval=-0.2, maxval=1.0)
             _, state, _, _, _, info = env.step_env(k_step, state, action, params)
             tk = state.extras["tracker"]
             match = (tk.serial[:, None] == state.production.bar_number[None, :]).astype(jnp.float32)  # (tracker, env)
@@ -60,7 +60,7 @@ def _shifts(line_file, n_shifts=4):
             return state, dict(true=core.line.temperature(state.params, ls), tracked=tracked, reach=reach,
                                tail=ls.tail, tracked_tail=tracked_tail, matched=jnp.sum(match, 0) > 0,
                                cut=ls.sheared, tracked_cut=tracked_cut, stopped=ls.mode != 0,
-                               filtered=jnp.any(info["filter_active"]))
+                               filtered=jnp.any(info["filter_active"]), peak=ls.peak_temperature)
 
         return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
 
@@ -81,8 +81,8 @@ def test_the_tracker_puts_every_bar_where_the_line_is(shifts):
 
 def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts):
     """Through stops and restarts (several per shift) under random zone powers on the held-out line's physics, no
-    piece within reach of zones 3-5 is hotter than the tracker says, and the bound is not the limit everywhere
-    (it follows the readings)."""
+    piece within reach of zones 3-5 is hotter than the tracker says, the bound is not the limit everywhere (it
+    follows the readings), and the filter on it holds its limit."""
     assert np.mean(shifts["stopped"]) > 0.2 and np.any(np.diff(shifts["stopped"].astype(int), axis=1) < 0)
     reach = shifts["reach"]
     assert reach.sum() > 1000
@@ -91,9 +91,13 @@ def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts)
     over = (shifts["tracked"] - shifts["true"])[reach]
     assert np.median(over) < 5.0, f"median over-estimate {np.median(over):.1f} K"
     assert np.any(shifts["filtered"])  # random powers: the filter on the tracker acts
+    # The filter keeps every element at or below 1100 C - its 3 K margin, stops and restarts inside a period
+    # included (predicted as the period goes on and with the event at each sub-step; with the first alone the
+    # peak came to 1097.5 C on these shifts, 1097.8 C on 16).
+    assert np.max(shifts["peak"]) <= 1097.05, np.max(shifts["peak"])
 
 
-def test_without_its_slow_cooling_corner_the_tracker_is_no_bound(short_stops):
+def test_with_only_its_heating_corner_the_tracker_is_no_bound(short_stops):
     """The check above can fail: a tracker that steps only the heating corner under-estimates pieces that cool
     between coils (a thinner bar at a lower specific heat cools faster than the real one)."""
     exp = Experiment().replace(line=dict(file=short_stops, segments=10),
@@ -101,13 +105,13 @@ def test_without_its_slow_cooling_corner_the_tracker_is_no_bound(short_stops):
     env, params = build_env(exp, "held-out")
     tp = env.tracker_params(params)
     tracker = env.unwrapped.tracker
-    one_corner = tp.replace(line_slow=tp.line)
+    one_corner = tp.replace(corners=jax.tree.map(lambda x: x[:1], tp.corners))  # thin, low specific heat
     # A piece at 1050 C resting outside every coil for a period: the heating corner cools it faster than the slow
     # one, so only the slow corner bounds a real bar of the thickest stock.
     from jaxforge.estimate.tracking import tracked_measurement
 
     n_pyro = len(np.asarray(params.line.pyrometer_position))
-    m = tracked_measurement(np.full(n_pyro, np.nan), np.zeros(n_pyro, bool), np.zeros(5), 29.7, 0, True, 500.0)
+    m = tracked_measurement(np.full(n_pyro, np.nan), np.zeros(n_pyro, bool), np.zeros(5), 29.7, 0, 1, 500.0)
     shape = (tracker.line.config.n_bars, tracker.line.config.n_segments)
     temps = []
     for p in (tp, one_corner):
@@ -129,4 +133,4 @@ def test_tracked_is_refused_where_it_means_nothing():
         BarTracker(HeatingLine(LineConfig(n_bars=4, n_radial=4)))
     lp = HeatingLine(LineConfig(n_bars=4)).default_params()
     with pytest.raises(ValueError, match="TrackerParams.reading_margin must be in"):
-        tracker_params(lp, lp, 20.0, reading_margin=-1.0)
+        tracker_params(lp, jax.tree.map(lambda x: x[None], lp), 20.0, reading_margin=-1.0)

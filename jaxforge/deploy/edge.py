@@ -357,13 +357,17 @@ class PolicyModel:
         """Compile now, with the argument types of a real cycle (a recompile there would trip the watchdog)."""
         n = self.plant.n_pyrometers if self.observation == "pyrometer" else self.n_segments
         n_pyro = self.plant.n_pyrometers
-        if self.production:
-            tracker = HeaterTracker(self)
+        if self.production:  # the tracker's start and update, and the decision on its state (or without one)
             z = np.zeros(n_pyro)
             m = dict(PyrometerTemperature=z, PyrometerBarPresent=z.astype(bool), Cycle=0, TailPosition=0.0,
                      BarNumber=0, ZonePower=np.zeros(self.plant.n_zones), Mode="normal", HoldTime=0.0, RunTime=0.0,
                      ShiftTime=0.0)
-            jax.block_until_ready(self.decide_measured(m, tracker.observe(m)))
+            if not self.needs_tracker:
+                jax.block_until_ready(self.decide_measured(m))
+                return
+            tracker = HeaterTracker(self)
+            tracker.observe(m)
+            jax.block_until_ready(self.decide_measured(m, tracker.observe(dict(m, Cycle=1))))
             return
         jax.block_until_ready(self.decide(*_args(np.zeros(n), np.zeros(n, bool), 0.0, 0.0, False, 0.0,
                                                  np.zeros(n_pyro), np.zeros(n_pyro, bool),
@@ -434,8 +438,9 @@ class HeaterTracker:
 
     ``observe(m)`` takes a cycle's published values (pyrometers, zone powers, the front bar's number and tail, the
     line's mode and ``HoldTime``/``RunTime``) and returns the tracker's state.  It starts on the first cycle it sees
-    (the bars on the recipe's trajectory plus a margin, then the readings), and starts again after a missed cycle
-    (what the line did in it is not known: the bound restarts from the prior) or a line time that went back."""
+    (the bars on the recipe's trajectory plus a margin, then the readings; the filter takes a piece no reading has
+    seen yet to be at the limit), and starts again after a missed cycle (what the line did in it is not known), a
+    cycle counter that went back, or a front bar it does not have (the line renumbered its bars)."""
 
     def __init__(self, model: "PolicyModel"):
         env, params = model.env, model.env_params
@@ -446,23 +451,26 @@ class HeaterTracker:
                 jax.jit(lambda m: core.start_tracker(params, m)), jax.jit(lambda st, m: core.tracker.update(tp, st, m)),
                 jax.jit(lambda st: core.tracker.temperature(tp, st)))
         self._init, self._update, self._temperature = jits
-        self.state, self._cycle, self.restarts = None, None, 0
+        self.state, self._cycle, self._serials, self.restarts = None, None, set(), 0
 
     def observe(self, m: dict):
         stopped = m["Mode"] != "normal"
         meas = tracked_measurement(m["PyrometerTemperature"], m["PyrometerBarPresent"], m["ZonePower"],
-                                   m["TailPosition"], m["BarNumber"], stopped,
+                                   m["TailPosition"], m["BarNumber"], MODE_CODES.get(m["Mode"], MODE_CODES["warm hold"]),
                                    m["HoldTime"] if stopped else m["RunTime"])
-        cycle = int(m["Cycle"])
-        if self.state is None or cycle != self._cycle + 1:
-            if self.state is not None and cycle != self._cycle:
-                self.restarts += 1
-                log.warning("cycle %s: the bar tracker starts again (last cycle seen %s)", cycle, self._cycle)
-            if self.state is None or cycle != self._cycle:
-                self.state = self._init(meas)
-        else:
+        cycle, bar = int(m["Cycle"]), int(m["BarNumber"])
+        if self.state is not None and cycle == self._cycle:
+            return self.state  # this cycle's update is done
+        if self.state is not None and cycle == self._cycle + 1 and bar in self._serials:
             self.state = self._update(self.state, meas)
+        else:
+            if self.state is not None:  # a missed cycle, line time going back, or a bar the tracker does not have
+                self.restarts += 1
+                log.warning("cycle %s: the bar tracker starts again (last cycle seen %s, front bar %s)", cycle,
+                            self._cycle, bar)
+            self.state = self._init(meas)
         self._cycle = cycle
+        self._serials = set(np.asarray(self.state.serial).tolist())
         return self.state
 
     def temperature(self) -> np.ndarray:
@@ -614,7 +622,8 @@ class EdgeController:
         # The estimator, unless every policy reads only pyrometers or the soft sensor is asked for; the drift
         # detector runs on it (``drift_thresholds``: jaxforge.estimate.drift.DriftThresholds, None: the
         # shipped ones; ``drift_config``: its DriftConfig, None: the line's).
-        needs_segments = any(m is not None and m.observation != "pyrometer" for m in (normal, hold))
+        needs_segments = any(m is not None and m.observation != "pyrometer" and not m.production
+                             for m in (normal, hold))  # a production policy reads the pyrometers or the tracker
         if self.soft_sensor and any(m is not None and m.needs_rings for m in (normal, hold)):
             raise SetupError("soft_sensor: the soft sensor gives one (surface) temperature per segment, and on this "
                              "radial twin the safety filter (or the planner) starts from every ring, which only the "

@@ -144,8 +144,8 @@ class ProductionEnv(HeatingEnv):
     # ----------------------------------------------------------------------------------- tracker
     def tracker_params(self, params: EnvParams) -> TrackerParams:
         """The bar tracker's assumptions for ``params``: between readings the twin at the safety filter's hottest
-        corner of ``params.safety_uncertainty`` around the controller's twin and the same with the slowest-cooling bar
-        (thickest, highest specific heat), the pattern's cycle as a shift sets it; a new bar at the scenario's
+        corner of ``params.safety_uncertainty`` around the controller's twin (efficiency, emissivity, air), at the
+        four corners of the bar's diameter and specific heat, the pattern's cycle as a shift sets it; a new bar at the scenario's
         hottest stock (mean, half the gradient and the ripple at their largest); exact readings (the production
         env's pyrometers are ideal)."""
         from jaxforge.env.wrappers import worst_case_line
@@ -158,14 +158,20 @@ class ProductionEnv(HeatingEnv):
         hottest = (s.bar_temperature[..., 1] + 0.5 * jnp.max(jnp.abs(s.profile_gradient), axis=-1)
                    + jnp.max(jnp.abs(s.profile_ripple), axis=-1))
         hot = worst_case_line(lp, nominal, u)
-        slow = hot.replace(diameter=nominal.diameter * u.diameter_scale[..., 1],
-                           cp_scale=nominal.cp_scale * u.cp_scale[..., 1])
-        return tracker_params(hot, slow, hottest, 0.0)
+        # Over a period a piece's temperature change is (heat in - heat out) / (mass x specific heat): with the
+        # diameter d and the specific heat c at the ends of their ranges the hottest outcome is at one of the four
+        # corners (thin and low c while a coil heats, thick and high c while it cools, the mixed ones in between).
+        d = jnp.stack([u.diameter_scale[..., 0], u.diameter_scale[..., 0], u.diameter_scale[..., 1],
+                       u.diameter_scale[..., 1]])
+        c = jnp.stack([u.cp_scale[..., 0], u.cp_scale[..., 1], u.cp_scale[..., 0], u.cp_scale[..., 1]])
+        corners = jax.vmap(lambda d_k, c_k: hot.replace(diameter=nominal.diameter * d_k,
+                                                        cp_scale=nominal.cp_scale * c_k))(d, c)
+        return tracker_params(hot, corners, hottest, 0.0)
 
     def line_measurement(self, state: EnvState, zone_power) -> TrackedMeasurement:
         """What the line reports at the end of a period (the twin PLC publishes the same): the pyrometers, the
         zone powers ``zone_power`` (W) applied in it, the front bar (the next to be cut: serial number and tail),
-        whether the line is stopped and for how long it has been stopped or running."""
+        the line's mode and for how long it has been stopped or running."""
         ls, sh = state.line, state.production
         readings, present = self.measured_pyrometers(state)
         done = jnp.all(ls.sheared, axis=1)
@@ -173,7 +179,7 @@ class ProductionEnv(HeatingEnv):
         return TrackedMeasurement(pyrometer=readings.astype(jnp.float32), present=present,
                                   zone_power=jnp.asarray(zone_power, jnp.float32),
                                   front_tail=ls.tail[front].astype(jnp.float32), front_bar=sh.bar_number[front],
-                                  stopped=ls.mode != NORMAL, mode_time=ls.mode_time.astype(jnp.float32))
+                                  mode=ls.mode.astype(jnp.int32), mode_time=ls.mode_time.astype(jnp.float32))
 
     def tracker_prior(self, params: EnvParams, tp: TrackerParams, m: TrackedMeasurement):
         """(n_slots, n_segments) C: the bars a tracker starts with on a running line, ``PRIOR_MARGIN`` above the

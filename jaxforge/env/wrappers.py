@@ -525,14 +525,38 @@ def safe_setpoints(env, params, power, temperature, present, tail, time_s, in_ho
 def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerState, controlled_power,
                        uncertainty=None):
     """The filter on the controlled zones from the tracker's bound (pure): ``(safe controlled powers W,
-    flagged)``.  The prediction starts from ``tracker_state`` (every bar where the line put it, in its mode, at
-    the tracker's temperatures) at the hottest corner of ``uncertainty`` (default ``params.safety_uncertainty``),
-    the fixed zones at their powers with the largest converter drift.  What the edge controller runs on a
-    production line, and the env's filter with ``EnvConfig.safety_state = "tracked"``."""
-    state = EnvState(line=tracker_state.line, params=tp.line,
-                     upstream_scale=jnp.ones(len(env.config.fixed), jnp.float32), step=jnp.asarray(0, jnp.int32),
-                     extras={})
-    return _filter_zone_powers(env, params, state, jnp.asarray(controlled_power, jnp.float32), uncertainty)
+    flagged)``.  What the edge controller runs on a production line, and the env's filter with
+    ``EnvConfig.safety_state = "tracked"``.
+
+    The prediction starts from ``tracker_state`` (every bar where the line put it, in its mode, at the tracker's
+    temperatures; a piece in the line that no reading has seen yet at the limit) at the hottest corner of
+    ``uncertainty`` (default ``params.safety_uncertainty``) around the controller's twin (``params.estimator.line``),
+    the fixed zones at their powers with the largest converter drift.  Nobody knows whether the line will stop (or
+    restart) inside the coming period, so the period is predicted as it goes on and with the stop (restart) at each
+    of its sub-steps, and each zone gets the least of the safe powers: less power never heats anything, so that is
+    safe whichever happens."""
+    n_sub = env.line.config.n_substeps
+    lp = tp.line
+    ls = tracker_state.line.replace(time=jnp.zeros_like(tracker_state.line.time))
+    dt = lp.control_period / n_sub
+    limit = env.spec.max_temperature - params.safety_margin
+    unseen = ~tracker_state.seen & ~ls.sheared & (env.line.segment_centres(lp, ls.tail) >= 0.0)
+    ls = ls.replace(enthalpy=jnp.where(unseen, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
+    stopped = ls.mode != NORMAL
+    event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
+    nominal = params.replace(line=params.estimator.line)
+
+    def hypothesis(at):
+        lp_h = lp.replace(hold_start=jnp.where(stopped, jnp.inf, at).astype(lp.hold_start.dtype),
+                          hold_duration=jnp.where(stopped, jnp.where(jnp.isfinite(at), ls.mode_time + at, lp.hold_duration),
+                                                  lp.hold_duration).astype(lp.hold_duration.dtype),
+                          hold_speed=jnp.where(tracker_state.still, 0.0, lp.hold_speed).astype(lp.hold_speed.dtype))
+        state = EnvState(line=ls, params=lp_h, upstream_scale=jnp.ones(len(env.config.fixed), jnp.float32),
+                         step=jnp.asarray(0, jnp.int32), extras={})
+        return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty)
+
+    safe, flagged = jax.vmap(hypothesis)(event)
+    return jnp.min(safe, axis=0), jnp.any(flagged, axis=0)
 
 
 class SafetyFilter(Wrapper):

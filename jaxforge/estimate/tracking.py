@@ -43,7 +43,7 @@ import numpy as np
 from flax import struct
 
 from jaxforge.physics import enthalpy
-from jaxforge.twin import NORMAL, WARM_HOLD, HeatingLine, LineParams, LineState
+from jaxforge.twin import NORMAL, STOPPED, WARM_HOLD, HeatingLine, LineParams, LineState
 
 #: s: the hold length the tracker's movement assumes (nobody knows when a stop ends; the line says when it has).
 UNKNOWN_HOLD_S = 1.0e9
@@ -53,17 +53,17 @@ UNKNOWN_HOLD_S = 1.0e9
 class TrackerParams:
     """What the tracker assumes (a pytree)."""
 
-    line: LineParams  # the twin it steps between readings: the hottest corner of the physics ranges while a coil
-    #                   heats (thinnest bar, lowest specific heat, ...), whose specific heat its enthalpies are under
-    line_slow: LineParams  # the same with the bar that cools slowest (thickest, highest specific heat): a piece
-    #                        cooling between coils is hottest there
+    line: LineParams  # the filter's corner of the physics ranges (thinnest bar, lowest specific heat, highest
+    #                   efficiency, lowest emissivity, warmest air): the enthalpies are under its specific heat
+    corners: LineParams  # (n_corners,) leading axis: the corners every period is stepped at, each piece taking the
+    #                      hottest (the bar's diameter and specific heat at both ends of their ranges)
     entry_temperature: jnp.ndarray  # C, a bar entering the line (the hottest stock, for a bound)
     reading_margin: jnp.ndarray  # K added to a reading where it sets its piece (the pyrometers' error bound)
 
 
-def tracker_params(line: LineParams, line_slow: LineParams, entry_temperature, reading_margin=0.0) -> TrackerParams:
+def tracker_params(line: LineParams, corners: LineParams, entry_temperature, reading_margin=0.0) -> TrackerParams:
     """:class:`TrackerParams`, validated (errors name the field and its range); the lines' holds are made
-    unannounced (they start and end when the line says)."""
+    unannounced (they start and end when the line says).  ``corners``: LineParams with a leading axis."""
     for name, value, lo, hi in (("entry_temperature", entry_temperature, -50.0, 1200.0),
                                 ("reading_margin", reading_margin, 0.0, 100.0)):
         if isinstance(value, jax.core.Tracer):
@@ -73,7 +73,7 @@ def tracker_params(line: LineParams, line_slow: LineParams, entry_temperature, r
             raise ValueError(f"TrackerParams.{name} must be in [{lo:g}, {hi:g}], got {value!r}")
     unannounced = lambda lp: lp.replace(hold_start=jnp.full_like(lp.hold_start, jnp.inf),  # noqa: E731
                                         hold_duration=jnp.full_like(lp.hold_duration, UNKNOWN_HOLD_S))
-    return TrackerParams(line=unannounced(line), line_slow=unannounced(line_slow),
+    return TrackerParams(line=unannounced(line), corners=unannounced(corners),
                          entry_temperature=jnp.asarray(entry_temperature, jnp.float32),
                          reading_margin=jnp.asarray(reading_margin, jnp.float32))
 
@@ -83,7 +83,9 @@ class TrackerState:
     line: LineState  # every bar slot (the twin's production slots), at the line's positions and mode
     serial: jnp.ndarray  # (n_slots,) int32, the serial number of the bar in each slot (the line's numbering)
     next_serial: jnp.ndarray  # int32, the serial number of the next bar to enter
-    seen: jnp.ndarray  # (n_slots, n_segments) bool: a reading has set the piece since its bar entered
+    seen: jnp.ndarray  # (n_slots, n_segments) bool: a reading has set the piece since the tracker started (or its
+    #                   bar entered); the filter takes a piece no reading has seen to be at the limit
+    still: jnp.ndarray  # bool: the line reported "stopped" (held without the warm-hold strokes)
     updates: jnp.ndarray  # int32
 
 
@@ -92,18 +94,18 @@ class TrackedMeasurement(NamedTuple):
 
     pyrometer: jnp.ndarray  # (n_pyrometers,) C (a non-finite reading is no reading)
     present: jnp.ndarray  # (n_pyrometers,) bool, a bar is under the pyrometer
-    zone_power: jnp.ndarray  # (n_zones,) W applied during the period
+    zone_power: jnp.ndarray  # (n_zones,) W applied during the period (NaN: unknown, taken as the zone's maximum)
     front_tail: jnp.ndarray  # m, the front bar's tail now
     front_bar: jnp.ndarray  # int32, the front bar's serial number
-    stopped: jnp.ndarray  # bool, the line is stopped (warm-hold strokes) now
+    mode: jnp.ndarray  # int32, the line's mode now: NORMAL, WARM_HOLD (stopped, the strokes) or STOPPED (without)
     mode_time: jnp.ndarray  # s into the stop (stopped) or since the restart (running)
 
 
-def tracked_measurement(pyrometer, present, zone_power, front_tail, front_bar, stopped, mode_time):
+def tracked_measurement(pyrometer, present, zone_power, front_tail, front_bar, mode, mode_time):
     """A :class:`TrackedMeasurement` from host values (the dtypes the compiled update expects)."""
     return TrackedMeasurement(jnp.asarray(pyrometer, jnp.float32), jnp.asarray(present, bool),
                               jnp.asarray(zone_power, jnp.float32), jnp.asarray(front_tail, jnp.float32),
-                              jnp.asarray(front_bar, jnp.int32), jnp.asarray(stopped, bool),
+                              jnp.asarray(front_bar, jnp.int32), jnp.asarray(mode, jnp.int32),
                               jnp.asarray(mode_time, jnp.float32))
 
 
@@ -124,14 +126,16 @@ class BarTracker:
         return (m.front_tail - (serial - m.front_bar).astype(jnp.float32) * pitch).astype(jnp.float32)
 
     def _mode(self, ls: LineState, m: TrackedMeasurement) -> LineState:
-        stopped = jnp.asarray(m.stopped, bool)
+        """The line's mode as reported, "stopped" held as a warm hold (its strokes are taken out by ``still``)."""
+        stopped = jnp.asarray(m.mode) != NORMAL
         return ls.replace(mode=jnp.where(stopped, WARM_HOLD, NORMAL).astype(ls.mode.dtype),
                           mode_time=jnp.asarray(m.mode_time, ls.mode_time.dtype), hold_done=stopped)
 
     def init(self, params: TrackerParams, m: TrackedMeasurement, temperature_c) -> TrackerState:
         """A tracker started on a running line: the front bar and the ones behind it where ``m`` says, at
         ``temperature_c`` ((n_slots, n_segments) C, slot k the bar ``front_bar + k``: a prior such as the
-        recipe's trajectory), then corrected by ``m``'s readings.  Pieces already past the shear are cut."""
+        recipe's trajectory), then corrected by ``m``'s readings.  Pieces already past the shear are cut; no piece
+        counts as seen until a reading has set it."""
         n = self.line.config.n_bars
         lp = params.line
         serial = m.front_bar + jnp.arange(n, dtype=jnp.int32)
@@ -139,12 +143,13 @@ class BarTracker:
         tail = self._tails(params, serial, m)
         ls = self._mode(ls.replace(tail=tail, sheared=self.line.segment_centres(lp, tail) >= lp.line_length), m)
         state = TrackerState(line=ls, serial=serial, next_serial=m.front_bar + n,
-                             seen=jnp.zeros(ls.sheared.shape, bool), updates=jnp.asarray(0, jnp.int32))
+                             seen=jnp.zeros(ls.sheared.shape, bool), still=jnp.asarray(m.mode) == STOPPED,
+                             updates=jnp.asarray(0, jnp.int32))
         return self._correct(params, state, m)
 
     def update(self, params: TrackerParams, state: TrackerState, m: TrackedMeasurement) -> TrackerState:
-        """One control period: new bars into the slots that emptied, the twin's period at the measured zone
-        powers in the line's mode, the bars put where the line says, the readings' pieces set."""
+        """One control period: new bars into the slots that emptied, the period replayed at the measured zone
+        powers at every corner, the bars put where the line says, the readings' pieces set."""
         lp = params.line
         ls = state.line
         emptied = jnp.all(ls.sheared, axis=-1)
@@ -152,36 +157,44 @@ class BarTracker:
         serial = jnp.where(emptied, state.next_serial + jnp.cumsum(emptied) - 1, state.serial).astype(jnp.int32)
         next_serial = state.next_serial + jnp.sum(emptied).astype(jnp.int32)
         seen = state.seen & ~emptied[:, None]
-        power = jnp.where(jnp.isfinite(m.zone_power), m.zone_power, 0.0)
+        power = jnp.where(jnp.isfinite(m.zone_power), m.zone_power, lp.zone_max_power)  # unknown: the most
         tail = self._tails(params, serial, m)  # where the line says the bars are now
         # The period replayed as it went, now that the line has said: a stop that began inside it began
-        # ``control_period - mode_time`` s in (the time into the stop now), a restart likewise; then the twin's own
-        # movement (line speed, the strokes from the time into the stop) is the line's.  Each piece takes the
-        # hotter of the heating corner and the slow-cooling one.
+        # ``control_period - mode_time`` s in (the time into the stop now), taken at the sub-step boundary at or
+        # before (the twin's movement switches there; on a real line the stop is then early, so the replay cuts no
+        # piece the shear did not); a restart likewise.  Then the twin's own movement manager (line speed, the
+        # strokes from the time into the stop; none while "stopped") is the line's.  Time runs from 0 in every
+        # replay (float32 stays exact however long the line runs).
+        dt = lp.control_period / self.line.config.n_substeps
         was_stopped = ls.mode != NORMAL
+        now_stopped = jnp.asarray(m.mode) != NORMAL
         into = jnp.clip(lp.control_period - m.mode_time, 0.0, lp.control_period)
-        started = ~was_stopped & m.stopped
-        ended = was_stopped & ~m.stopped
+        started, ended = ~was_stopped & now_stopped, was_stopped & ~now_stopped
+        still = jnp.where(now_stopped, jnp.asarray(m.mode) == STOPPED, state.still)
+        start = ls.replace(time=jnp.zeros_like(ls.time))
         start_t = self.line.temperature(lp, ls)
 
         def period(lp_c):
             lp_c = lp_c.replace(
-                hold_start=jnp.where(started, ls.time + into, lp_c.hold_start).astype(lp_c.hold_start.dtype),
-                hold_duration=jnp.where(ended, ls.mode_time + into, lp_c.hold_duration).astype(lp_c.hold_duration.dtype))
-            end = self.line.step(lp_c, ls.replace(enthalpy=enthalpy(start_t, lp_c.cp_scale)), power)[0]
-            return end, self.line.temperature(lp_c, end)
+                hold_start=jnp.where(started, jnp.floor(into / dt + 1e-6) * dt, lp_c.hold_start).astype(
+                    lp_c.hold_start.dtype),
+                hold_duration=jnp.where(ended, ls.mode_time + into, lp_c.hold_duration).astype(lp_c.hold_duration.dtype),
+                hold_speed=jnp.where(still, 0.0, lp_c.hold_speed).astype(lp_c.hold_speed.dtype))
+            end = self.line.step(lp_c, start.replace(enthalpy=enthalpy(start_t, lp_c.cp_scale)), power)[0]
+            return end.sheared, self.line.temperature(lp_c, end)
 
-        end, t_hot = period(lp)
-        hottest = jnp.maximum(t_hot, period(params.line_slow)[1])
-        cut = ls.sheared | end.sheared | (self.line.segment_centres(lp, tail) >= lp.line_length)
+        cut_in_period, temps = jax.vmap(period)(params.corners)
+        hottest = jnp.max(temps, axis=0)
+        cut = ls.sheared | cut_in_period[0] | (self.line.segment_centres(lp, tail) >= lp.line_length)
         stepped = self._mode(ls.replace(enthalpy=jnp.where(ls.sheared, ls.enthalpy, enthalpy(hottest, lp.cp_scale)),
                                         tail=tail, sheared=cut, time=ls.time + lp.control_period), m)
         state = TrackerState(line=stepped, serial=serial, next_serial=next_serial, seen=seen,
-                             updates=state.updates + 1)
+                             still=jnp.asarray(m.mode) == STOPPED, updates=state.updates + 1)
         return self._correct(params, state, m)
 
     def _correct(self, params: TrackerParams, state: TrackerState, m: TrackedMeasurement) -> TrackerState:
-        """Each usable reading sets the piece under its pyrometer (on whichever bar is there)."""
+        """Each usable reading sets the piece under its pyrometer (on whichever bar is there; the hottest where
+        two pyrometers read one piece)."""
         lp, ls = params.line, state.line
         n_seg = self.line.config.n_segments
         reading = jnp.asarray(m.pyrometer, jnp.float32)
@@ -190,7 +203,7 @@ class BarTracker:
         live = on_bar & ~jnp.take_along_axis(ls.sheared, idx, axis=1) & usable[None, :]  # (n_slots, n_pyro)
         hit = (jnp.arange(n_seg)[None, None, :] == idx[:, :, None]) & live[:, :, None]  # (n_slots, n_pyro, n_seg)
         measured = jnp.any(hit, axis=1)
-        value = jnp.sum(jnp.where(hit, reading[None, :, None], 0.0), axis=1) / jnp.maximum(jnp.sum(hit, axis=1), 1)
+        value = jnp.max(jnp.where(hit, reading[None, :, None], -jnp.inf), axis=1)
         h = jnp.where(measured, enthalpy(value + params.reading_margin, lp.cp_scale), ls.enthalpy)
         return state.replace(line=ls.replace(enthalpy=h), seen=state.seen | measured)
 
