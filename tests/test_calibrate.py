@@ -10,7 +10,7 @@ from jaxforge.calibrate import (CalibrationConfig, Calibrator, PlantRun, exit_er
 from jaxforge.calibrate.cli import main
 from jaxforge.twin import default_line, load_line
 from jaxforge.twin.description import with_param_values
-from jaxforge.twin.linelog import read_log
+from jaxforge.twin.linelog import one_bar_at_a_time, read_log
 
 BASE = default_line()
 SEGMENTS = 20
@@ -110,13 +110,20 @@ def test_a_log_of_continuous_production_is_refused(tmp_path, capsys):
     write_log(PLANT, tmp_path / "fit.csv", PlantRun(n_segments=SEGMENTS, n_bars=1, seed=3))
     text = (tmp_path / "fit.csv").read_text().splitlines()
     header = text[0].split(",")
-    # A row with the bar's head past 12 m: pyrometer 1 (after zone 1's first coil) is behind its tail.
-    k = next(i for i, line in enumerate(text[1:], 1) if float(line.split(",")[header.index("head_position_m")]) > 12)
-    cells = text[k].split(",")
-    cells[header.index("pyrometer_1_c")] = "640.0"
-    bad = tmp_path / "production.csv"
-    bad.write_text("\n".join(text[:k] + [",".join(cells)] + text[k + 1:]) + "\n")
-    assert main([str(bad), "--out", str(tmp_path / "x.toml")]) == 2
+    # A row with the bar's head past 17 m: pyrometers 1-4 (zone 1, from 5.95 m) are behind its tail.
+    k = next(i for i, line in enumerate(text[1:], 1) if float(line.split(",")[header.index("head_position_m")]) > 17)
+    def with_readings(n):  # pyrometers 1..n read a bar in row k
+        cells = text[k].split(",")
+        for j in range(1, n + 1):
+            cells[header.index(f"pyrometer_{j}_c")] = "640.0"
+        path = tmp_path / f"readings{n}.csv"
+        path.write_text("\n".join(text[:k] + [",".join(cells)] + text[k + 1:]) + "\n")
+        return path
+
+    # Two hot readings behind the tail may be stuck pyrometers still showing the bar that passed: not refused here
+    # (the Huber loss of the fit takes them); three are other bars.
+    assert one_bar_at_a_time(read_log(with_readings(2), BASE), BASE) is None
+    assert main([str(with_readings(3)), "--out", str(tmp_path / "x.toml")]) == 2
     err = capsys.readouterr().err
     assert f"row {k + 1}, column 'pyrometer_1_c'" in err and "continuous production" in err
 

@@ -59,24 +59,30 @@ def cycle_fields(line) -> tuple:
 
 #: K above the ambient temperature: a reading this hot is of a bar.
 HOT_READING_K = 100.0
+#: Hot readings behind the logged bar's tail in one row that make it a row of several bars: one could be a stuck
+#: pyrometer still showing the bar that passed it (the faulty-sensor model sticks for about 6 periods).
+OTHER_BAR_READINGS = 3
 
 
 def one_bar_at_a_time(log: "LineLog", line) -> None:
-    """:class:`LogFileError` unless every row has one bar in the heater: a hot reading (``HOT_READING_K`` above
-    ambient) at a pyrometer behind the logged bar's tail (by more than half a metre) is of another bar, so the log
-    is one of continuous production (bars end to end), which a one-bar replay (the calibration's) would read as
-    nonsense."""
+    """:class:`LogFileError` unless every row has one bar in the heater: ``OTHER_BAR_READINGS`` hot readings
+    (``HOT_READING_K`` above ambient) in one row at pyrometers behind the logged bar's tail (by more than half a
+    metre and a period's travel) are of other bars, so the log is one of continuous production (bars end to end),
+    which a one-bar replay (the calibration's) would read as nonsense."""
     pos = np.asarray(line.pyrometer_positions(), np.float64)
     tail = log.head - line.bar_length
+    behind = 0.5 + line.line_speed * log.control_period
     hot = np.isfinite(log.pyrometer) & (log.pyrometer > line.ambient_temperature + HOT_READING_K)
-    other = hot & (pos[None, :] < tail[:, None] - 0.5)
-    if other.any():
-        i, j = np.argwhere(other)[0]
+    other = hot & (pos[None, :] < tail[:, None] - behind)
+    rows = np.flatnonzero(other.sum(axis=1) >= OTHER_BAR_READINGS)
+    if rows.size:
+        i = rows[0]
+        js = np.flatnonzero(other[i])
         row = int(log.file_rows[i]) if log.file_rows is not None else None
-        _fail(log.source, row, f"pyrometer_{j + 1}_c",
-              f"reads {log.pyrometer[i, j]:.0f} C at {pos[j]:.2f} m, behind bar {int(log.bar[i])}'s tail "
-              f"({tail[i]:.2f} m): another bar is in the heater, a log of continuous production; the calibration "
-              f"replays one bar at a time (a log of single bars: docs/line-log.md)")
+        _fail(log.source, row, f"pyrometer_{js[0] + 1}_c",
+              f"{len(js)} pyrometers (from {pos[js[0]]:.2f} m, {log.pyrometer[i, js[0]]:.0f} C) read a bar behind bar "
+              f"{int(log.bar[i])}'s tail ({tail[i]:.2f} m): other bars are in the heater, a log of continuous "
+              f"production; the calibration replays one bar at a time (a log of single bars: docs/line-log.md)")
 
 
 def pieces_path(path) -> Path:
