@@ -19,9 +19,11 @@ zone of the line file, with its status (``ControllerStatus``, ``PyrometerFlags``
 * Bad readings: a NaN, inf, implausible, stuck or far-off pyrometer is rejected by the estimator, flagged
   in the log and in ``PyrometerFlags``, and the controller goes on with the others.
 * Models: DRL_n in normal production; DRL_wh (``--hold-run``) from the moment a warm hold starts until
-  the bar that was held has left the line.  A continuous-production policy (on the pyrometers) alone, on a
-  ``serve-twin --mode production`` line: its observation has the line's state (``nodes.LINE_STATE``: s into the
-  shift, stopped, s into the stop or since the restart), the record every bar that leaves (docs/production.md).
+  the bar that was held has left the line.  A continuous-production policy (on the pyrometers or the bar tracker)
+  alone, on a ``serve-twin --mode production`` line: its observation has the line's state (``nodes.LINE_STATE``: s
+  into the shift, stopped, s into the stop or since the restart), its safety filter starts from the bar tracker
+  (:class:`HeaterTracker`: every bar in the heater, bounded from above between the pyrometers), the record has
+  every bar that leaves (docs/production.md).
 * Shadow mode (``shadow=True``, ``control --shadow``): everything is computed and logged beside the line's
   own setpoints, nothing is written, so a plant can watch the controller before it hands over.
 * Faults: no new cycle for ``stale_periods`` control periods -> the recipe powers are written and the
