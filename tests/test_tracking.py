@@ -91,10 +91,9 @@ def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts)
     over = (shifts["tracked"] - shifts["true"])[reach]
     assert np.median(over) < 5.0, f"median over-estimate {np.median(over):.1f} K"
     assert np.any(shifts["filtered"])  # random powers: the filter on the tracker acts
-    # The filter keeps every element at or below 1100 C - its 3 K margin, stops and restarts inside a period
-    # included (predicted as the period goes on and with the event at each sub-step; with the first alone the
-    # peak came to 1097.5 C on these shifts, 1097.8 C on 16).
-    assert np.max(shifts["peak"]) <= 1097.05, np.max(shifts["peak"])
+    # The filter keeps every element at or below 1100 C, stops and restarts inside a period included (predicted
+    # with the event at each sub-step, held at the limit; the period as it goes on at the limit - 3 K).
+    assert np.max(shifts["peak"]) <= 1100.0, np.max(shifts["peak"])
 
 
 def test_with_only_its_heating_corner_the_tracker_is_no_bound(short_stops):

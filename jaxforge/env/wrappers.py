@@ -532,9 +532,9 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     temperatures; a piece in the line that no reading has seen yet at the limit) at the hottest corner of
     ``uncertainty`` (default ``params.safety_uncertainty``) around the controller's twin (``params.estimator.line``),
     the fixed zones at their powers with the largest converter drift.  Nobody knows whether the line will stop (or
-    restart) inside the coming period, so the period is predicted as it goes on and with the stop (restart) at each
-    of its sub-steps, and each zone gets the least of the safe powers: less power never heats anything, so that is
-    safe whichever happens."""
+    restart) inside the coming period, so the period is predicted as it goes on (held at the limit minus
+    ``params.safety_margin``) and with the stop (restart) at each of its sub-steps (held at the limit), and each zone
+    gets the least of the safe powers: less power never heats anything, so that is safe whichever happens."""
     n_sub = env.line.config.n_substeps
     lp = tp.line
     ls = tracker_state.line.replace(time=jnp.zeros_like(tracker_state.line.time))
@@ -544,9 +544,13 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     ls = ls.replace(enthalpy=jnp.where(unseen, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
     stopped = ls.mode != NORMAL
     event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
-    nominal = params.replace(line=params.estimator.line)
+    # The period as it goes on is held at the limit minus the margin; a stop or restart nobody announced inside
+    # it at the limit itself (the next period's decision sees it; with the margin there as well the filter took
+    # 6 points of the pieces never in a stop out of the window, 1000 held-out shifts).
+    margin = jnp.where(jnp.isfinite(event), 0.0, params.safety_margin)
 
-    def hypothesis(at):
+    def hypothesis(at, margin_h):
+        nominal = params.replace(line=params.estimator.line, safety_margin=margin_h)
         lp_h = lp.replace(hold_start=jnp.where(stopped, jnp.inf, at).astype(lp.hold_start.dtype),
                           hold_duration=jnp.where(stopped, jnp.where(jnp.isfinite(at), ls.mode_time + at, lp.hold_duration),
                                                   lp.hold_duration).astype(lp.hold_duration.dtype),
@@ -555,7 +559,7 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
                          step=jnp.asarray(0, jnp.int32), extras={})
         return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty)
 
-    safe, flagged = jax.vmap(hypothesis)(event)
+    safe, flagged = jax.vmap(hypothesis)(event, margin)
     return jnp.min(safe, axis=0), jnp.any(flagged, axis=0)
 
 
