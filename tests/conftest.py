@@ -131,6 +131,25 @@ def free_endpoint():
     return _free_endpoint
 
 
+def line_with_stops(directory, shift_s: float, stop_duration_s: tuple, mean_time_between_stops_s: float) -> str:
+    """The default line's file with its ``[production]`` shifts and stops replaced, written into ``directory``:
+    many stops in a short test."""
+    from jaxforge.twin import default_line
+    from jaxforge.twin.description import line_to_toml
+
+    text = line_to_toml(default_line())
+    lo, hi = stop_duration_s
+    for old, new in (("shift_s = 3600.0", f"shift_s = {shift_s!r}"),
+                     ("stop_duration_s = [30.0, 1800.0]", f"stop_duration_s = [{lo!r}, {hi!r}]"),
+                     ("mean_time_between_stops_s = 1200.0",
+                      f"mean_time_between_stops_s = {mean_time_between_stops_s!r}")):
+        assert old in text
+        text = text.replace(old, new)
+    path = directory / "short_stops.toml"
+    path.write_text(text)
+    return str(path)
+
+
 def untrained_run(root, name: str, env: dict | None = None, **line):
     """``(run_dir, cfg)``: the run directory ``root/name`` of a tiny nominal-scenario experiment on ``line`` (the
     experiment's line section: file, segments) with its untrained policy saved: the deployment's plumbing

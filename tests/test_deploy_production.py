@@ -10,14 +10,12 @@ import pytest
 
 pytest.importorskip("asyncua")
 
-from conftest import untrained_run  # noqa: E402
+from conftest import line_with_stops, untrained_run  # noqa: E402
 
 from jaxforge.deploy.edge import EdgeController, HeaterTracker, PolicyModel  # noqa: E402
 from jaxforge.deploy.nodes import SetupError  # noqa: E402
 from jaxforge.deploy.plc import TwinPLC  # noqa: E402
 from jaxforge.experiment import build_env  # noqa: E402
-from jaxforge.twin import default_line  # noqa: E402
-from jaxforge.twin.description import line_to_toml  # noqa: E402
 
 SEGMENTS = 8
 
@@ -27,16 +25,9 @@ def production_run(tmp_path_factory):
     """An untrained production policy on the pyrometers, on a line whose shifts are 10 minutes with a stop every
     200 s on average (30-90 s long): many stops, and more than one shift draws, in a short test."""
     root = tmp_path_factory.mktemp("production")
-    text = line_to_toml(default_line())
-    for old, new in (("shift_s = 3600.0", "shift_s = 600.0"),
-                     ("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [30.0, 90.0]"),
-                     ("mean_time_between_stops_s = 1200.0", "mean_time_between_stops_s = 200.0")):
-        assert old in text
-        text = text.replace(old, new)
-    line = root / "short_stops.toml"
-    line.write_text(text)
+    line = line_with_stops(root, 600.0, (30.0, 90.0), 200.0)
     return untrained_run(root, "production", env=dict(mode="production", observation="pyrometer"),
-                         file=str(line), segments=SEGMENTS)
+                         file=line, segments=SEGMENTS)
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import line_with_stops
 
 from jaxforge.env import EnvConfig
 from jaxforge.estimate.tracking import BarTracker, tracker_params
 from jaxforge.experiment import Experiment, build_env
-from jaxforge.twin import HeatingLine, LineConfig, default_line
-from jaxforge.twin.description import line_to_toml
+from jaxforge.twin import HeatingLine, LineConfig
 
 STEPS = 160
 
@@ -19,15 +19,7 @@ STEPS = 160
 @pytest.fixture(scope="module")
 def short_stops(tmp_path_factory):
     """A line whose 10-minute shifts have a stop every 150 s on average (30-200 s long: the strokes' rest too)."""
-    text = line_to_toml(default_line())
-    for old, new in (("shift_s = 3600.0", "shift_s = 600.0"),
-                     ("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [30.0, 200.0]"),
-                     ("mean_time_between_stops_s = 1200.0", "mean_time_between_stops_s = 150.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path_factory.mktemp("line") / "short_stops.toml"
-    path.write_text(text)
-    return str(path)
+    return line_with_stops(tmp_path_factory.mktemp("line"), 600.0, (30.0, 200.0), 150.0)
 
 
 def _shifts(line_file, n_shifts=4):

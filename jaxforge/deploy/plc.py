@@ -418,8 +418,7 @@ class TwinPLC:
         readings, present = self.env.measured_pyrometers(state)  # through the plant's own (faulty) sensors
         if self.production:  # several bars: the front one (the next to be cut) is "the bar"
             serial = state.production.bar_number
-            done = jax.numpy.all(ls.sheared, axis=1)
-            front = jax.numpy.argmin(jax.numpy.where(done, jax.numpy.iinfo(serial.dtype).max, serial))
+            front = self.env.unwrapped.front_slot(ls, serial)
             return dict(readings=readings, present=present,
                         max_temperature=jax.numpy.max(jax.numpy.where(ls.sheared, -jax.numpy.inf, ls.max_temperature)),
                         sheared=ls.sheared[front], tail=ls.tail[front], head=ls.tail[front] + lp.bar_length,

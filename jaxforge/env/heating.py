@@ -63,6 +63,23 @@ SAFETY_ZONES = ("controlled", "all", "fixed")
 #: simulation) or the bar tracker's bound built from what the line measures (continuous production, as the edge
 #: controller runs it: :mod:`jaxforge.estimate.tracking`).
 SAFETY_STATES = ("twin", "tracked")
+
+
+def check_tracked(mode: str, observation: str, safety_filter: str, safety_zones: str, safety_state: str,
+                  where: str = "") -> None:
+    """ValueError unless the bar tracker's settings fit: the observation or safety state "tracked" needs continuous
+    production (several bars), and "tracked" safety the filter on with a controlled zone to filter.  ``where``
+    prefixes the field names ("EnvConfig.")."""
+    if observation == "tracked" and mode != "production":
+        raise ValueError(f"{where}observation 'tracked' is the bar tracker of continuous production (several bars): "
+                         f"it needs mode 'production', got {mode!r} (one bar: 'estimated')")
+    if safety_state == "tracked" and (mode != "production" or safety_filter != "on" or safety_zones == "fixed"):
+        raise ValueError(f"{where}safety_state 'tracked' is the filter on the bar tracker of continuous production: "
+                         f"it needs mode 'production' (got {mode!r}), safety_filter 'on' (got {safety_filter!r}) and "
+                         f"safety_zones 'controlled' or 'all' (got {safety_zones!r}: 'fixed' filters no controlled "
+                         f"zone)")
+
+
 PROFILE_POINTS = 301  # target profile grid (0.1 m on the 30 m line)
 OBS_TEMPERATURE_SCALE = 20.0  # K per unit of observed temperature deviation
 OBS_CLIP = 5.0
@@ -143,15 +160,8 @@ class EnvConfig:
                               ("safety_zones", SAFETY_ZONES), ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"EnvConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.observation == "tracked" and self.mode != "production":
-            raise ValueError(f"EnvConfig.observation 'tracked' is the bar tracker of continuous production (several "
-                             f"bars): it needs mode 'production', got {self.mode!r} (one bar: 'estimated')")
-        if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
-                                               or self.safety_zones == "fixed"):
-            raise ValueError(f"EnvConfig.safety_state 'tracked' is the filter on the bar tracker of continuous "
-                             f"production: it needs mode 'production' (got {self.mode!r}), safety_filter 'on' (got "
-                             f"{self.safety_filter!r}) and safety_zones 'controlled' or 'all' (got "
-                             f"{self.safety_zones!r}: 'fixed' filters no controlled zone)")
+        check_tracked(self.mode, self.observation, self.safety_filter, self.safety_zones, self.safety_state,
+                      "EnvConfig.")
         if not isinstance(self.safety_iterations, int) or not 1 <= self.safety_iterations <= 8:
             raise ValueError(f"EnvConfig.safety_iterations must be an integer in [1, 8], got {self.safety_iterations!r}")
         if self.line.n_bars != 1:

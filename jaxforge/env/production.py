@@ -168,14 +168,20 @@ class ProductionEnv(HeatingEnv):
                                                         cp_scale=nominal.cp_scale * c_k))(d, c)
         return tracker_params(hot, corners, hottest, 0.0)
 
+    @staticmethod
+    def front_slot(ls, bar_number):
+        """The slot of the front bar (the next to be cut: the lowest serial number with a piece still on the
+        line): what the line reports as "the bar"."""
+        done = jnp.all(ls.sheared, axis=1)
+        return jnp.argmin(jnp.where(done, jnp.iinfo(bar_number.dtype).max, bar_number))
+
     def line_measurement(self, state: EnvState, zone_power) -> TrackedMeasurement:
         """What the line reports at the end of a period (the twin PLC publishes the same): the pyrometers, the
         zone powers ``zone_power`` (W) applied in it, the front bar (the next to be cut: serial number and tail),
         the line's mode and for how long it has been stopped or running."""
         ls, sh = state.line, state.production
         readings, present = self.measured_pyrometers(state)
-        done = jnp.all(ls.sheared, axis=1)
-        front = jnp.argmin(jnp.where(done, jnp.iinfo(sh.bar_number.dtype).max, sh.bar_number))
+        front = self.front_slot(ls, sh.bar_number)
         return TrackedMeasurement(pyrometer=readings.astype(jnp.float32), present=present,
                                   zone_power=jnp.asarray(zone_power, jnp.float32),
                                   front_tail=ls.tail[front].astype(jnp.float32), front_bar=sh.bar_number[front],
@@ -186,9 +192,7 @@ class ProductionEnv(HeatingEnv):
         recipe's trajectory (the target profile) in the heater and at the entry temperature before it; the
         readings then correct them."""
         lp = tp.line
-        serial = m.front_bar + jnp.arange(self.n_slots, dtype=jnp.int32)
-        tail = m.front_tail - (serial - m.front_bar).astype(jnp.float32) * self.line.queue_pitch(lp)
-        centres = self.line.segment_centres(lp, tail)
+        centres = self.line.segment_centres(lp, self.tracker.tails(tp, self.tracker.start_serials(m), m))
         return jnp.where(centres > 0.0, self.target_at(centres, lp, params) + PRIOR_MARGIN, tp.entry_temperature)
 
     def start_tracker(self, params: EnvParams, m: TrackedMeasurement):

@@ -9,8 +9,9 @@ reads it is the filter, whose guarantee needs one:
 * **Between readings the twin runs at the corners of the physics ranges** with the measured zone powers, and
   each piece takes the hottest of them: the filter's own corner (``TrackerParams.line``,
   :func:`jaxforge.env.wrappers.worst_case_line`: thinnest bar, lowest specific heat, highest efficiency, lowest
-  emissivity, warmest air), which is hottest while a coil heats the piece, and the same with the thickest bar
-  and the highest specific heat (``line_slow``), which is hottest while it cools between coils; the movement is
+  emissivity, warmest air), which is hottest while a coil heats the piece, and the four corners of the bar's
+  diameter and specific heat (``corners``: the thickest bar with the highest specific heat is hottest while it
+  cools between coils, the mixed ones in between); the movement is
   the line's own, replayed once the line has said what the period held (a stop or a restart inside it began
   ``control_period - mode_time`` s in).  So a piece the pyrometers have not seen for a while is
   over-estimated rather than under-estimated.
@@ -121,9 +122,15 @@ class BarTracker:
                              f"slots), got {line.config.n_bars}")
         self.line = line
 
-    def _tails(self, params: TrackerParams, serial, m: TrackedMeasurement):
+    def tails(self, params: TrackerParams, serial, m: TrackedMeasurement):
+        """(len(serial),) m: where the bars ``serial`` have their tails when the front bar is where ``m`` says
+        (bars end to end, a pitch apart)."""
         pitch = self.line.queue_pitch(params.line)
         return (m.front_tail - (serial - m.front_bar).astype(jnp.float32) * pitch).astype(jnp.float32)
+
+    def start_serials(self, m: TrackedMeasurement):
+        """(n_slots,) the bars a tracker started on ``m`` holds: the front bar and those behind it, in slot order."""
+        return m.front_bar + jnp.arange(self.line.config.n_bars, dtype=jnp.int32)
 
     def _mode(self, ls: LineState, m: TrackedMeasurement) -> LineState:
         """The line's mode as reported, "stopped" held as a warm hold (its strokes are taken out by ``still``)."""
@@ -138,9 +145,9 @@ class BarTracker:
         counts as seen until a reading has set it."""
         n = self.line.config.n_bars
         lp = params.line
-        serial = m.front_bar + jnp.arange(n, dtype=jnp.int32)
+        serial = self.start_serials(m)
         ls = self.line.initial_state(lp, temperature_c=jnp.asarray(temperature_c, jnp.float32))
-        tail = self._tails(params, serial, m)
+        tail = self.tails(params, serial, m)
         ls = self._mode(ls.replace(tail=tail, sheared=self.line.segment_centres(lp, tail) >= lp.line_length), m)
         state = TrackerState(line=ls, serial=serial, next_serial=m.front_bar + n,
                              seen=jnp.zeros(ls.sheared.shape, bool), still=jnp.asarray(m.mode) == STOPPED,
@@ -158,7 +165,7 @@ class BarTracker:
         next_serial = state.next_serial + jnp.sum(emptied).astype(jnp.int32)
         seen = state.seen & ~emptied[:, None]
         power = jnp.where(jnp.isfinite(m.zone_power), m.zone_power, lp.zone_max_power)  # unknown: the most
-        tail = self._tails(params, serial, m)  # where the line says the bars are now
+        tail = self.tails(params, serial, m)  # where the line says the bars are now
         # The period replayed as it went, now that the line has said: a stop that began inside it began
         # ``control_period - mode_time`` s in (the time into the stop now), taken at the sub-step boundary at or
         # before (the twin's movement switches there; on a real line the stop is then early, so the replay cuts no

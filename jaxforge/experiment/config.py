@@ -17,7 +17,8 @@ from pathlib import Path
 from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
-from jaxforge.env.heating import MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_STATES, SAFETY_ZONES, SENSORS, SHIELDS
+from jaxforge.env.heating import (MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_STATES, SAFETY_ZONES, SENSORS, SHIELDS,
+                                  check_tracked)
 from jaxforge.evaluate.suite import EvalConfig
 from jaxforge.experiment.sweep import grid as sweep_grid
 from jaxforge.twin import LineFileError, resolve_line, resolve_test_plant
@@ -156,15 +157,7 @@ class EnvSection:
                               ("safety_state", SAFETY_STATES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.observation == "tracked" and self.mode != "production":
-            raise ValueError(f"observation 'tracked' (the bar tracker of continuous production) needs mode "
-                             f"'production', got {self.mode!r} (one bar: 'estimated')")
-        if self.safety_state == "tracked" and (self.mode != "production" or self.safety_filter != "on"
-                                               or self.safety_zones == "fixed"):
-            raise ValueError(f"safety_state 'tracked' (the filter on the bar tracker of continuous production) needs "
-                             f"mode 'production' (got {self.mode!r}), safety_filter 'on' (got "
-                             f"{self.safety_filter!r}) and safety_zones 'all' or 'controlled' (got "
-                             f"{self.safety_zones!r})")
+        check_tracked(self.mode, self.observation, self.safety_filter, self.safety_zones, self.safety_state)
         for name in ("w_even", "w_heat", "w_move", "w_exit"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
