@@ -114,7 +114,15 @@ def test_the_edge_tracks_the_bars_as_the_env_does(tracked_run):
     from_tracker = jax.jit(lambda tr, *ls: env.observation_from_tracker(params, tr, *ls))
     shift = int(round(env.config.plant.shift_duration / float(params.line.control_period)))
     stopped = 0
-    tracker.observe(plc.values())  # the line as the shift starts: where the env's tracker starts too
+    first = tracker.observe(plc.values())  # the line as the shift starts
+    # The env's shift starts with the edge already running (every piece bounded from the shift's own start); an
+    # edge started now holds the heater's pieces at no bound until a reading sets them.  From the same start the
+    # updates must be the same.
+    shift_start = plc._state.extras["tracker"]
+    in_heater = ~np.asarray(first.line.sheared) & (np.asarray(
+        env.unwrapped.line.segment_centres(params.line, first.line.tail)) >= 0.0)
+    assert np.all(np.asarray(shift_start.bounded)[in_heater]) and not np.all(np.asarray(first.bounded)[in_heater])
+    plc._state = plc._state.replace(extras=dict(plc._state.extras, tracker=first))
     for _ in range(shift - 1):
         plc.step()
         m = plc.values()

@@ -88,6 +88,40 @@ def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts)
     assert np.max(shifts["peak"]) <= 1100.0, np.max(shifts["peak"])
 
 
+def test_a_shift_starts_bounded_and_an_edge_start_holds_no_bound_until_the_readings(short_stops):
+    """A shift is production with the edge already running: its tracker starts from a bound of the shift's own
+    heater (every piece of 64 held-out starts at or below it, every piece bounded).  An edge started on the same
+    line holds the heater's pieces at no bound (the filter takes them at its limit) until a reading sets them;
+    the bars that enter later are bounded from the hottest stock."""
+    exp = Experiment().replace(line=dict(file=short_stops, segments=10),
+                               env=dict(mode="production", observation="pyrometer", safety_state="tracked")).validate()
+    env, params = build_env(exp, "held-out")
+    core = env.unwrapped
+
+    def start(key):
+        _, state = env.reset(key, params)
+        m = core.line_measurement(state, jnp.zeros(core.config.plant.n_zones, jnp.float32))
+        tp = core.tracker_params(params)
+        shift, edge = state.extras["tracker"], core.start_tracker(params, m)
+        ls = state.line
+        in_heater = ~ls.sheared & (core.line.segment_centres(state.params, ls.tail) >= 0.0)
+        match = (shift.serial[:, None] == state.production.bar_number[None, :]).astype(jnp.float32)  # (tracker, env)
+        tracked = jnp.einsum("ij,is->js", match, core.tracker.temperature(tp, shift))
+        in_heater = in_heater & (jnp.sum(match, 0)[:, None] > 0)
+        excess = jnp.where(in_heater, core.line.temperature(state.params, ls) - tracked, -jnp.inf)
+        tracked_in_heater = ~shift.line.sheared & (core.line.segment_centres(tp.line, shift.line.tail) >= 0.0)
+        gap = -jnp.sum(jnp.where(in_heater, excess, 0.0)) / jnp.sum(in_heater)
+        return (jnp.max(excess), gap, jnp.all(shift.bounded | ~tracked_in_heater),
+                jnp.sum(edge.bounded & tracked_in_heater) / jnp.sum(tracked_in_heater))
+
+    excess, gap, all_bounded, edge_bounded = jax.device_get(jax.jit(jax.vmap(start))(jax.random.split(
+        jax.random.PRNGKey(5), 64)))
+    assert np.max(excess) <= 1e-3, f"a piece {np.max(excess):.3f} K above the shift's start bound"
+    assert np.mean(gap) > 1.0  # a bound, not the truth itself (K on average over the heater's pieces)
+    assert np.all(all_bounded)
+    assert np.max(edge_bounded) < 0.5  # only the pieces under a pyrometer are read at the edge's first cycle
+
+
 def test_with_only_its_heating_corner_the_tracker_is_no_bound(short_stops):
     """The check above can fail: a tracker that steps only the heating corner under-estimates pieces that cool
     between coils (a thinner bar at a lower specific heat cools faster than the real one)."""

@@ -440,8 +440,9 @@ class HeaterTracker:
 
     ``observe(m)`` takes a cycle's published values (pyrometers, zone powers, the front bar's number and tail, the
     line's mode and ``HoldTime``/``RunTime``) and returns the tracker's state.  It starts on the first cycle it sees
-    (the bars on the recipe's trajectory plus a margin, then the readings; the filter takes a piece no reading has
-    seen yet to be at the limit), and starts again after a missed cycle (what the line did in it is not known), a
+    (the bars in the heater on the recipe's trajectory plus a margin, then the readings; the filter takes those
+    pieces to be at the limit until a reading has set them; every bar that enters later is a bound from the
+    hottest stock on), and starts again after a missed cycle (what the line did in it is not known), a
     cycle counter that went back, or a front bar it does not have (the line renumbered its bars)."""
 
     def __init__(self, model: "PolicyModel"):

@@ -196,9 +196,30 @@ class ProductionEnv(HeatingEnv):
         return jnp.where(centres > 0.0, self.target_at(centres, lp, params) + PRIOR_MARGIN, tp.entry_temperature)
 
     def start_tracker(self, params: EnvParams, m: TrackedMeasurement):
-        """A tracker started on the line's first report ``m`` (the edge's first cycle, a shift's start)."""
+        """A tracker started on the line's first report ``m`` (the edge's first cycle): the pieces in the heater on
+        the prior (:meth:`tracker_prior`), no bound until a reading has set them."""
         tp = self.tracker_params(params)
         return self.tracker.init(tp, m, self.tracker_prior(params, tp, m))
+
+    def shift_start_bound(self, params: EnvParams, tp: TrackerParams, m: TrackedMeasurement):
+        """(n_slots, n_segments) C: a bound of every piece at a shift's start, :meth:`reset`'s own heater (the
+        target trajectory plus the stock's deviation fading along the line) with every bar at the hottest stock
+        (``tp.entry_temperature``): that heater rises with the stock, so it lies above every shift the scenario
+        draws."""
+        lp = tp.line
+        centres = self.line.segment_centres(lp, self.tracker.tails(tp, self.tracker.start_serials(m), m))
+        along = jnp.clip(centres / lp.line_length, 0.0, 1.0)
+        start = self.target_at(0.0, lp, params)
+        return self.target_at(centres, lp, params) + (tp.entry_temperature - start) * (1.0 - along)
+
+    def shift_tracker(self, params: EnvParams, m: TrackedMeasurement):
+        """The tracker of a shift's start (:meth:`reset`): a shift is a stretch of production with the edge
+        already running, so every piece starts bounded (:meth:`shift_start_bound`), as a tracker that has followed
+        the bars since they entered holds them.  Where the edge itself starts (:meth:`start_tracker`) the pieces
+        in the heater are at the filter's limit until a reading sets them: docs/production.md gives what that
+        start costs."""
+        tp = self.tracker_params(params)
+        return self.tracker.init(tp, m, self.shift_start_bound(params, tp, m), bounded=True)
 
     # ------------------------------------------------------------------------------------- reset
     def _stock(self, key, scenario, n_bars: int):
@@ -244,7 +265,7 @@ class ProductionEnv(HeatingEnv):
                          step=jnp.asarray(0, jnp.int32), extras={}, production=shift)
         if self.tracking:
             m = self.line_measurement(state, jnp.zeros(self.config.plant.n_zones, jnp.float32))
-            state = state.replace(extras={"tracker": self.start_tracker(params, m)})
+            state = state.replace(extras={"tracker": self.shift_tracker(params, m)})
         return self.observation(state, params), state
 
     # ------------------------------------------------------------------------------ observation

@@ -529,7 +529,8 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     ``EnvConfig.safety_state = "tracked"``.
 
     The prediction starts from ``tracker_state`` (every bar where the line put it, in its mode, at the tracker's
-    temperatures; a piece in the line that no reading has seen yet at the limit) at the hottest corner of
+    temperatures; a piece the tracker holds no bound for, one that was in the heater when it started and that no
+    reading has set since, at the limit) at the hottest corner of
     ``uncertainty`` (default ``params.safety_uncertainty``) around the controller's twin (``params.estimator.line``),
     the fixed zones at their powers with the largest converter drift.  Nobody knows whether the line will stop (or
     restart) inside the coming period, so the period is predicted as it goes on (held at the limit minus
@@ -540,8 +541,8 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     ls = tracker_state.line.replace(time=jnp.zeros_like(tracker_state.line.time))
     dt = lp.control_period / n_sub
     limit = env.spec.max_temperature - params.safety_margin
-    unseen = ~tracker_state.seen & ~ls.sheared & (env.line.segment_centres(lp, ls.tail) >= 0.0)
-    ls = ls.replace(enthalpy=jnp.where(unseen, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
+    unbounded = ~tracker_state.bounded & ~ls.sheared & (env.line.segment_centres(lp, ls.tail) >= 0.0)
+    ls = ls.replace(enthalpy=jnp.where(unbounded, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
     stopped = ls.mode != NORMAL
     event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
     # The period as it goes on is held at the limit minus the margin; a stop or restart nobody announced inside

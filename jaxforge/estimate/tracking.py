@@ -84,8 +84,10 @@ class TrackerState:
     line: LineState  # every bar slot (the twin's production slots), at the line's positions and mode
     serial: jnp.ndarray  # (n_slots,) int32, the serial number of the bar in each slot (the line's numbering)
     next_serial: jnp.ndarray  # int32, the serial number of the next bar to enter
-    seen: jnp.ndarray  # (n_slots, n_segments) bool: a reading has set the piece since the tracker started (or its
-    #                   bar entered); the filter takes a piece no reading has seen to be at the limit
+    bounded: jnp.ndarray  # (n_slots, n_segments) bool: the piece's temperature is a bound: its bar entered the line
+    #                      under this tracker (at the hottest stock, stepped at the corners since), or a reading
+    #                      has set it.  Not yet for the pieces a tracker started with in the heater (a prior such as
+    #                      the recipe's trajectory is no bound): the filter takes those to be at the limit.
     still: jnp.ndarray  # bool: the line reported "stopped" (held without the warm-hold strokes)
     updates: jnp.ndarray  # int32
 
@@ -138,19 +140,24 @@ class BarTracker:
         return ls.replace(mode=jnp.where(stopped, WARM_HOLD, NORMAL).astype(ls.mode.dtype),
                           mode_time=jnp.asarray(m.mode_time, ls.mode_time.dtype), hold_done=stopped)
 
-    def init(self, params: TrackerParams, m: TrackedMeasurement, temperature_c) -> TrackerState:
+    def init(self, params: TrackerParams, m: TrackedMeasurement, temperature_c, bounded=False) -> TrackerState:
         """A tracker started on a running line: the front bar and the ones behind it where ``m`` says, at
         ``temperature_c`` ((n_slots, n_segments) C, slot k the bar ``front_bar + k``: a prior such as the
-        recipe's trajectory), then corrected by ``m``'s readings.  Pieces already past the shear are cut; no piece
-        counts as seen until a reading has set it."""
+        recipe's trajectory), then corrected by ``m``'s readings.  Pieces already past the shear are cut; pieces
+        not yet in the heater are at ``entry_temperature`` (as every bar that enters later), and those in it are
+        no bound (``TrackerState.bounded``) until a reading has set them, unless ``bounded`` says that
+        ``temperature_c`` is one (True, or per piece: a simulated shift whose start is known to lie below it)."""
         n = self.line.config.n_bars
         lp = params.line
         serial = self.start_serials(m)
-        ls = self.line.initial_state(lp, temperature_c=jnp.asarray(temperature_c, jnp.float32))
         tail = self.tails(params, serial, m)
-        ls = self._mode(ls.replace(tail=tail, sheared=self.line.segment_centres(lp, tail) >= lp.line_length), m)
+        centres = self.line.segment_centres(lp, tail)
+        before = centres < 0.0  # not yet in the heater: a bar entering, at the hottest stock
+        temperature_c = jnp.where(before, params.entry_temperature, jnp.asarray(temperature_c, jnp.float32))
+        ls = self.line.initial_state(lp, temperature_c=temperature_c)
+        ls = self._mode(ls.replace(tail=tail, sheared=centres >= lp.line_length), m)
         state = TrackerState(line=ls, serial=serial, next_serial=m.front_bar + n,
-                             seen=jnp.zeros(ls.sheared.shape, bool), still=jnp.asarray(m.mode) == STOPPED,
+                             bounded=before | jnp.asarray(bounded, bool), still=jnp.asarray(m.mode) == STOPPED,
                              updates=jnp.asarray(0, jnp.int32))
         return self._correct(params, state, m)
 
@@ -163,7 +170,7 @@ class BarTracker:
         ls = self.line.feed(lp, ls, params.entry_temperature)
         serial = jnp.where(emptied, state.next_serial + jnp.cumsum(emptied) - 1, state.serial).astype(jnp.int32)
         next_serial = state.next_serial + jnp.sum(emptied).astype(jnp.int32)
-        seen = state.seen & ~emptied[:, None]
+        bounded = state.bounded | emptied[:, None]  # a new bar: at the hottest stock, a bound
         power = jnp.where(jnp.isfinite(m.zone_power), m.zone_power, lp.zone_max_power)  # unknown: the most
         tail = self.tails(params, serial, m)  # where the line says the bars are now
         # The period replayed as it went, now that the line has said: a stop that began inside it began
@@ -195,7 +202,7 @@ class BarTracker:
         cut = ls.sheared | cut_in_period[0] | (self.line.segment_centres(lp, tail) >= lp.line_length)
         stepped = self._mode(ls.replace(enthalpy=jnp.where(ls.sheared, ls.enthalpy, enthalpy(hottest, lp.cp_scale)),
                                         tail=tail, sheared=cut, time=ls.time + lp.control_period), m)
-        state = TrackerState(line=stepped, serial=serial, next_serial=next_serial, seen=seen,
+        state = TrackerState(line=stepped, serial=serial, next_serial=next_serial, bounded=bounded,
                              still=jnp.asarray(m.mode) == STOPPED, updates=state.updates + 1)
         return self._correct(params, state, m)
 
@@ -212,7 +219,7 @@ class BarTracker:
         measured = jnp.any(hit, axis=1)
         value = jnp.max(jnp.where(hit, reading[None, :, None], -jnp.inf), axis=1)
         h = jnp.where(measured, enthalpy(value + params.reading_margin, lp.cp_scale), ls.enthalpy)
-        return state.replace(line=ls.replace(enthalpy=h), seen=state.seen | measured)
+        return state.replace(line=ls.replace(enthalpy=h), bounded=state.bounded | measured)
 
     # -------------------------------------------------------------------------------- output
     def temperature(self, params: TrackerParams, state: TrackerState):
