@@ -169,6 +169,12 @@ def test_bad_production_settings_are_refused_with_the_key():
     bad = text.replace("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [1.0, 1800.0]")
     with pytest.raises(LineFileError, match="production.stop_duration_s"):
         line_from_dict(tomllib.loads(bad), "bad.toml")
+    # A stop shorter than the control period (5 s on the default line) could pass between two reports of the line.
+    slow = text.replace("control_period_s = 5.0", "control_period_s = 40.0")
+    assert slow != text
+    with pytest.raises(LineFileError, match="production.stop_duration_s.*control_period_s = 40"):
+        line_from_dict(tomllib.loads(slow.replace("stop_duration_s = [30.0, 1800.0]", "stop_duration_s = [30.0, 60.0]")),
+                       "bad.toml")
     bad = text.replace("shift_s = 3600.0", "shift_s = 10.0")
     with pytest.raises(LineFileError, match="production.shift_s"):
         line_from_dict(tomllib.loads(bad), "bad.toml")

@@ -19,7 +19,9 @@ reads it is the filter, whose guarantee needs one:
   twin's ideal pyrometers).  After each coil of the default line there is one (0.55 m apart in zones 3-5), so
   every piece is re-measured within a few periods in production and on every stroke in a stop.
 * **A bar enters** at ``entry_temperature`` (the stock yard's hottest, for a bound) and is measured after its
-  first coil.
+  first coil; its pieces are bounds from the entry on (``TrackerState.bounded``), read or not.  Only a tracker
+  started on a running line holds pieces that are no bound (its prior for the bars already in the heater): the
+  filter takes those at its limit until a reading sets them.
 * **Where the bars are** is measured: the line reports the front bar (the next to be cut: its serial number and
   tail), and bars run end to end a pitch apart (bar length + gap), so bar ``s`` has its tail at
   ``front_tail - (s - front_bar) * pitch``.  The tracker's own movement is only its guess within a period; every

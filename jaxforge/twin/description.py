@@ -426,8 +426,12 @@ def line_from_dict(data: dict, source: str = "<dict>") -> LineDescription:
         fail("warm_hold.strokes_s", f"strokes adding up to <= warm_hold.duration_s = {hold['duration_s']}",
              hold["strokes_s"])
     stop_lo, stop_hi = production["stop_duration_s"]
-    if not 5 <= stop_lo <= stop_hi <= 86400:
-        fail("production.stop_duration_s", "[low, high] s with 5 <= low <= high <= 86400", [stop_lo, stop_hi])
+    # The line reports its mode once a control period: a stop shorter than one could begin and end between two
+    # reports, and the edge (its bar tracker, its filter's prediction) would never know the bars had stopped.
+    period = line["control_period_s"]
+    if not (max(5.0, period) <= stop_lo <= stop_hi <= 86400):
+        fail("production.stop_duration_s", f"[low, high] s with max(5, line.control_period_s = {period:g}) <= low "
+             f"<= high <= 86400", [stop_lo, stop_hi])
     lo_d, hi_d = limits["desired_c"]
     lo_r, hi_r = limits["required_c"]
     if not (lo_r <= lo_d <= limits["target_c"] <= hi_d <= hi_r <= limits["max_temperature_c"]):
