@@ -155,8 +155,10 @@ def time_production(cycles: int) -> dict:
     rows = {k: _stats(v) for k, v in lat.items()}
     return {"rows": rows, "filtered_cycles": filtered, "stopped_cycles": stopped,
             "period_s": float(params.line.control_period), "restarts": tracker.restarts,
-            "filter_cost_p95_ms": rows["cycle_on"]["p95_ms"] - rows["decide_off"]["p95_ms"],
-            "filter_cost_median_ms": rows["cycle_on"]["median_ms"] - rows["decide_off"]["median_ms"]}
+            "filter_cost_p95_ms": rows["decide_on"]["p95_ms"] - rows["decide_off"]["p95_ms"],
+            "filter_cost_median_ms": rows["decide_on"]["median_ms"] - rows["decide_off"]["median_ms"],
+            "with_tracker_cost_p95_ms": rows["cycle_on"]["p95_ms"] - rows["decide_off"]["p95_ms"],
+            "with_tracker_cost_median_ms": rows["cycle_on"]["median_ms"] - rows["decide_off"]["median_ms"]}
 
 
 def write_production_section(results: dict, path: Path) -> None:
@@ -175,10 +177,13 @@ def write_production_section(results: dict, path: Path) -> None:
     for k, label in names.items():
         r = p["rows"][k]
         lines.append(f"| {label} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | {r['max_ms']:.2f} |")
-    lines += ["", f"The filter's cost per cycle (tracker + decision with the filter, minus the decision without): "
-              f"median {p['filter_cost_median_ms']:.2f} ms, p95 {p['filter_cost_p95_ms']:.2f} ms, "
-              f"{100 * p['filter_cost_p95_ms'] / (1e3 * p['period_s']):.2f} % of the {p['period_s']:g} s control "
-              f"period.", MARK_PRODUCTION, ""]
+    lines += ["", f"The filter's cost per cycle (the decision with the filter on the tracker's state, minus the "
+              f"decision without; the single-bar rows above likewise leave the estimator out): median "
+              f"{p['filter_cost_median_ms']:.2f} ms, p95 {p['filter_cost_p95_ms']:.2f} ms. With the bar tracker it "
+              f"starts from (a pyrometer policy needs it only for the filter): median "
+              f"{p['with_tracker_cost_median_ms']:.2f} ms, p95 {p['with_tracker_cost_p95_ms']:.2f} ms, "
+              f"{100 * p['with_tracker_cost_p95_ms'] / (1e3 * p['period_s']):.2f} % of the {p['period_s']:g} s "
+              f"control period.", MARK_PRODUCTION, ""]
     from throughput import replace_section
 
     replace_section(path, MARK_PRODUCTION, lines)
