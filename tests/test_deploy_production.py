@@ -105,6 +105,8 @@ def test_the_edge_tracks_the_bars_as_the_env_does(tracked_run):
     """The edge's bar tracker, from the values the PLC publishes, is the env's own (the one a "tracked" policy was
     trained and evaluated on) through a shift with stops and restarts, and so is the policy's observation."""
     run_dir, cfg = tracked_run
+    # A run trained behind the filter on the tracker deploys on a line that runs none (the filter is the edge's).
+    assert _plc(cfg.replace(env={"safety_state": "tracked"}).validate()).env.config.safety_state == "twin"
     plc = _plc(cfg)
     model = PolicyModel.load(run_dir)
     assert model.needs_tracker and model.observation == "tracked"

@@ -126,7 +126,10 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
     belongs to the controller)."""
     scenario = scenario or exp.env.scenario
     if safety_filter is not None:
-        exp = exp.replace(env={"safety_filter": safety_filter}).validate()
+        # "off": the line a twin PLC plays, which applies what it is sent; a filter on the bar tracker is the
+        # controller's, so the line's env runs none (its interlock on the fixed zones stays the twin's).
+        state = {"safety_state": "twin"} if safety_filter == "off" else {}
+        exp = exp.replace(env={"safety_filter": safety_filter, **state}).validate()
     test_plant = resolve_test_plant(plant) if plant is not None else (
         test_plant_of(exp) if scenario in TEST_PLANT_SCENARIOS else None)
     if test_plant is not None:
