@@ -3,7 +3,7 @@ line time with stops nobody announces, and what came out (docs/production.md, "D
 
 The twin PLC (``serve-twin --mode production``: bars end to end, stops drawn without end from the line file's
 ``[production]``, the line's interlock on the fixed zones) and the edge controller (``control RUN_DIR``: the
-policy on the pyrometers, the shield, the safety filter on the bar tracker; one process, OPC-UA on loopback, no security: a measurement of the
+policy on the pyrometers or on the bar tracker, the shield, the safety filter on the bar tracker; one process, OPC-UA on loopback, no security: a measurement of the
 control, not of the channel) for ``--hours`` of line time at ``--speedup``.  The figures are the PLC's own running
 counts over every piece it cut after the controller took the line (the env's bookkeeping: desired and required
 windows, pieces in the heater during a stop), the hottest element, the stops, and the controller's latency; the
