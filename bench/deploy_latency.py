@@ -89,14 +89,16 @@ async def reading_clients(endpoint: str, n: int, period: float, pki: str | None,
     await asyncio.gather(count(), *(one(k) for k in range(n)))
 
 
-def tiny_run(root: Path) -> Path:
+def tiny_run(root: Path, name: str = "bench", **env) -> Path:
+    """The run directory ``root/name`` of an untrained policy on the default line (nominal scenario; ``env``: more
+    of the experiment's env section, e.g. ``mode="production"``): the deployment's plumbing without learning."""
     from jaxforge.experiment import Experiment, describe
     from jaxforge.experiment.rundir import save_checkpoint, save_config
     from jaxforge.training import Trainer
 
-    cfg = Experiment().replace(run=dict(name="bench", runs_dir=str(root)), env=dict(scenario="nominal"),
+    cfg = Experiment().replace(run=dict(name=name, runs_dir=str(root)), env=dict(scenario="nominal", **env),
                                ppo=dict(num_envs=16, num_steps=8, num_minibatches=2))
-    run_dir = root / "bench"
+    run_dir = root / name
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(run_dir, cfg, describe(cfg))
     save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})

@@ -86,22 +86,6 @@ def time_decisions(model, inputs, offset: float) -> dict:
             "max_ms": float(lat.max()), "filtered_cycles": filtered, "shielded_cycles": shielded}
 
 
-def production_run(root: Path) -> Path:
-    """An untrained continuous-production policy on the pyrometers, on the default line (40 segments)."""
-    from jaxforge.experiment import Experiment, describe
-    from jaxforge.experiment.rundir import save_checkpoint, save_config
-    from jaxforge.training import Trainer
-
-    cfg = Experiment().replace(run=dict(name="bench-production", runs_dir=str(root)),
-                               env=dict(mode="production", observation="pyrometer", scenario="nominal"),
-                               ppo=dict(num_envs=16, num_steps=8, num_minibatches=2))
-    run_dir = root / "bench-production"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(run_dir, cfg, describe(cfg))
-    save_checkpoint(run_dir, Trainer(cfg).initial_state(), cfg, {"env_steps": 0})
-    return run_dir, cfg
-
-
 def _stats(lat) -> dict:
     lat = np.asarray(lat)
     return {"cycles": int(lat.size), "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)),
@@ -113,13 +97,16 @@ def time_production(cycles: int) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from deploy_latency import tiny_run
+
     from jaxforge.deploy.edge import HeaterTracker, PolicyModel
     from jaxforge.deploy.plc import TwinPLC
     from jaxforge.env.wrappers import tracked_safe_power
-    from jaxforge.experiment import build_env
+    from jaxforge.experiment import build_env, load_config
 
-    with tempfile.TemporaryDirectory() as d:
-        run_dir, cfg = production_run(Path(d))
+    with tempfile.TemporaryDirectory() as d:  # an untrained pyrometer policy of continuous production
+        run_dir = tiny_run(Path(d), "bench-production", mode="production", observation="pyrometer")
+        cfg = load_config(run_dir)
         on = PolicyModel.load(run_dir, safety_filter=True)
         off = PolicyModel.load(run_dir, safety_filter=False)
     env, params = build_env(cfg, "nominal", safety_filter="off")

@@ -191,9 +191,12 @@ class ProductionEnv(HeatingEnv):
         """(n_slots, n_segments) C: the bars a tracker starts with on a running line, ``PRIOR_MARGIN`` above the
         recipe's trajectory (the target profile) in the heater and at the entry temperature before it; the
         readings then correct them."""
-        lp = tp.line
-        centres = self.line.segment_centres(lp, self.tracker.tails(tp, self.tracker.start_serials(m), m))
-        return jnp.where(centres > 0.0, self.target_at(centres, lp, params) + PRIOR_MARGIN, tp.entry_temperature)
+        centres = self._start_centres(tp, m)
+        return jnp.where(centres > 0.0, self.target_at(centres, tp.line, params) + PRIOR_MARGIN, tp.entry_temperature)
+
+    def _start_centres(self, tp: TrackerParams, m: TrackedMeasurement):
+        """(n_slots, n_segments) m: the segment centres of the bars a tracker started on ``m`` holds."""
+        return self.line.segment_centres(tp.line, self.tracker.tails(tp, self.tracker.start_serials(m), m))
 
     def start_tracker(self, params: EnvParams, m: TrackedMeasurement):
         """A tracker started on the line's first report ``m`` (the edge's first cycle): the pieces in the heater on
@@ -206,11 +209,7 @@ class ProductionEnv(HeatingEnv):
         target trajectory plus the stock's deviation fading along the line) with every bar at the hottest stock
         (``tp.entry_temperature``): that heater rises with the stock, so it lies above every shift the scenario
         draws."""
-        lp = tp.line
-        centres = self.line.segment_centres(lp, self.tracker.tails(tp, self.tracker.start_serials(m), m))
-        along = jnp.clip(centres / lp.line_length, 0.0, 1.0)
-        start = self.target_at(0.0, lp, params)
-        return self.target_at(centres, lp, params) + (tp.entry_temperature - start) * (1.0 - along)
+        return self._shift_heater(tp.line, params, self._start_centres(tp, m), tp.entry_temperature)
 
     def shift_tracker(self, params: EnvParams, m: TrackedMeasurement):
         """The tracker of a shift's start (:meth:`reset`): a shift is a stretch of production with the edge
@@ -222,6 +221,15 @@ class ProductionEnv(HeatingEnv):
         return self.tracker.init(tp, m, self.shift_start_bound(params, tp, m), bounded=True)
 
     # ------------------------------------------------------------------------------------- reset
+    def _shift_heater(self, lp: LineParams, params: EnvParams, centres, stock):
+        """(n_slots, n_segments) C: the heater a shift starts with, the segments at ``centres`` (m) of bars of
+        ``stock`` (C): the target trajectory plus the stock's deviation from its entry value, fading to nothing at
+        the shear; the stock itself before the entry.  Rises with ``stock``."""
+        along = jnp.clip(centres / lp.line_length, 0.0, 1.0)
+        start = self.target_at(0.0, lp, params)
+        warm = self.target_at(centres, lp, params) + (stock - start) * (1.0 - along)
+        return jnp.where(centres < 0.0, stock, warm)
+
     def _stock(self, key, scenario, n_bars: int):
         """(n_bars, n_segments) C: the stock profiles of ``n_bars`` new bars, each its own draw."""
         keys = jax.random.split(key, n_bars)
@@ -248,10 +256,7 @@ class ProductionEnv(HeatingEnv):
         tail = lp.line_length - pitch * (jnp.arange(n) + u)  # the front bar is partly past the shear
         stock = self._stock(k_bars, params.scenario, n)
         centres = self.line.segment_centres(lp, tail)
-        along = jnp.clip(centres / lp.line_length, 0.0, 1.0)
-        start = self.target_at(0.0, lp, params)
-        warm = self.target_at(centres, lp, params) + (stock - start) * (1.0 - along)
-        temperature = jnp.where(centres < 0.0, stock, warm)
+        temperature = self._shift_heater(lp, params, centres, stock)
         ls = self.line.initial_state(lp, temperature_c=temperature)
         gone = centres >= lp.line_length  # left before the shift: not judged
         ls = ls.replace(tail=tail, sheared=gone, peak_temperature=jnp.max(jnp.where(gone, -jnp.inf, temperature)),
