@@ -9,11 +9,14 @@ it came from).  What bench/RESULTS.md says about where the time goes was found t
     python bench/profile_trace.py twin --num-envs 8192
     python bench/profile_trace.py train --num-envs 2048
     python bench/profile_trace.py env --num-envs 2048 --line radial8.toml [--safety-filter off]
+    python bench/profile_trace.py env --num-envs 2048 --env mode=production --env observation=tracked
 
 ``env``: the full env step with auto-reset (what training runs); ``twin``: the twin's step alone;
 ``train``: one jitted PPO training chunk (rollout, GAE, epochs), default network and update settings.
 ``--line``: another line file (the radial model: a line with ``radial_rings``); ``--safety-filter``: the
-experiment's filter setting replaced (env), to see what the filter's predictions cost.
+experiment's filter setting replaced (env), to see what the filter's predictions cost; ``--env KEY=VALUE``: an
+env setting of the experiment (the production env on the bar tracker: ``mode=production``,
+``observation=tracked``, ``safety_state=tracked``).
 """
 
 from __future__ import annotations
@@ -40,7 +43,8 @@ _RUNTIME = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjR
 _CONTROL_FLOW = re.compile(r"^(while|conditional|call)(\.\d+)?$")
 
 
-def _program(kind: str, num_envs: int, steps: int, line_file: str = "", safety_filter: str | None = None):
+def _program(kind: str, num_envs: int, steps: int, line_file: str = "", safety_filter: str | None = None,
+             env_settings: dict | None = None):
     """(compiled, args, env steps per call) of the program to profile."""
     if kind == "train":
         cfg = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=1,
@@ -49,14 +53,16 @@ def _program(kind: str, num_envs: int, steps: int, line_file: str = "", safety_f
         state = trainer.initial_state()
         return trainer.chunk_jit.lower(state, trainer.hp).compile(), (state, trainer.hp), num_envs * cfg.ppo.num_steps
     exp = Experiment().replace(line=dict(file=line_file)) if line_file else Experiment()
+    exp = exp.replace(env=dict(env_settings or {})).validate()
     env, params = build_env(exp, safety_filter=safety_filter)
     _, state = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.PRNGKey(0), num_envs), params)
     zone_power = jnp.asarray(env.config.plant.recipe_power, jnp.float32)
+    action = jnp.zeros(env.action_space(params).shape, jnp.float32)
 
     def body(s, k):
         if kind == "twin":
             return s.replace(line=jax.vmap(lambda p, l: env.line.step(p, l, zone_power)[0])(s.params, s.line)), None
-        return jax.vmap(env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, jnp.zeros(env.num_actions), params)[1], None
+        return jax.vmap(env.step, (0, 0, None, None))(jax.random.split(k, num_envs), s, action, params)[1], None
 
     def run(s, key):
         return jax.lax.scan(body, s, jax.random.split(key, steps))[0]
@@ -74,8 +80,8 @@ def _describe(hlo: str, name: str) -> tuple[str, str]:
 
 
 def profile(kind: str, num_envs: int, steps: int = 20, top: int = 25, line_file: str = "",
-            safety_filter: str | None = None) -> dict:
-    compiled, args, env_steps = _program(kind, num_envs, steps, line_file, safety_filter)
+            safety_filter: str | None = None, env_settings: dict | None = None) -> dict:
+    compiled, args, env_steps = _program(kind, num_envs, steps, line_file, safety_filter, env_settings)
     jax.block_until_ready(compiled(*args))  # warm-up
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args))
@@ -112,10 +118,18 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--line", default="", help="line file (default: the default line)")
     ap.add_argument("--safety-filter", choices=("on", "off"), default=None, help="replace the experiment's filter")
+    ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
+                    help="an env setting of the experiment (repeatable), e.g. mode=production")
     args = ap.parse_args(argv)
     if args.num_envs < 1 or args.steps < 1 or args.top < 1:
         raise SystemExit("--num-envs, --steps and --top must be >= 1")
-    out = profile(args.kind, args.num_envs, args.steps, args.top, args.line, args.safety_filter)
+    env_settings = {}
+    for item in args.env:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--env takes KEY=VALUE (an env setting of the experiment), got {item!r}")
+        env_settings[key.replace("-", "_")] = value
+    out = profile(args.kind, args.num_envs, args.steps, args.top, args.line, args.safety_filter, env_settings)
     if args.json:
         print(json.dumps(out))
         return 0
