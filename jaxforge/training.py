@@ -472,6 +472,9 @@ def train(exp: Experiment, out=sys.stderr) -> Path:
         exp = _resumed(exp, run_dir)
     elif (run_dir / CHECKPOINT).exists():
         raise ValueError(f"{run_dir} already holds a run: pass --resume to continue it or --name for a new one")
+    # The fine-tuning count as resolved by the mode now, saved in config.json: a later change of the default leaves
+    # what the run is (and what --resume does with it) alone.
+    exp = exp.replace(finetune={"steps": exp.finetune_resolved().steps})
     trainer = Trainer(exp)
     writer = is_writer()
     if not writer:  # another process of a multi-process run: it computes, process 0 writes and prints

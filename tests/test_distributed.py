@@ -17,7 +17,7 @@ from jaxforge.experiment.rundir import read_checkpoint
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--segments", "10", "--num-envs", "16", "--num-steps", "8", "--num-minibatches", "2", "--update-epochs", "1",
         "--updates-per-chunk", "2", "--total-timesteps", str(16 * 8 * 4), "--hidden", "16", "--eval-episodes", "0",
-        "--safety-filter", "off"]
+        "--finetune-steps", "0", "--safety-filter", "off"]
 
 
 def _free_port() -> int:

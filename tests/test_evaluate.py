@@ -142,7 +142,7 @@ def test_cli_evaluates_a_tiny_run_and_writes_eval_json_and_figures(tmp_path):
     cfg = Experiment().replace(run=dict(name="tiny", runs_dir=str(tmp_path)), line=dict(segments=10),
                                ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, update_epochs=1,
                                         updates_per_chunk=2, total_timesteps=16 * 8 * 2, hidden=(16,)),
-                               eval=dict(episodes=0), env=dict(safety_filter="off"))
+                               eval=dict(episodes=0), env=dict(safety_filter="off"), finetune=dict(steps=0))
     run_dir = train(cfg)
     out = tmp_path / "eval"
     assert main([str(run_dir), "--episodes", "3", "--optimum-episodes", "2", "--optimum-iterations", "2",
@@ -183,5 +183,7 @@ def test_readme_table_is_generated_from_eval_json(tmp_path):
     assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")
     assert "| normal-0 | train | pid | - | 10 | 50.00 % | 100.00 % | 0 | 1 | 2.00 K | 9.0 K | 450.0 |" in text
     assert "python train.py --num-envs 2048 --name normal-0" in text
+    # The evaluation's own scenarios (train alone), not the run's default ones (its training scenario first).
+    assert f"python -m jaxforge.evaluate {run} --scenarios train" in text
     (tmp_path / "plain.md").write_text("no markers")
     assert table.main([str(run / "eval.json"), "--readme", str(tmp_path / "plain.md")]) == 2

@@ -22,7 +22,7 @@ def experiment(tmp_path, **env):
         run=dict(name="four", runs_dir=str(tmp_path)), line=dict(file=FOUR_ZONES, segments=10),
         env=dict(scenario="nominal", **env), ppo=dict(num_envs=16, num_steps=8, num_minibatches=2, hidden=(16,),
                                                       total_timesteps=16 * 8 * 2, updates_per_chunk=2),
-        eval=dict(episodes=0))
+        eval=dict(episodes=0), finetune=dict(steps=0))
 
 
 def test_the_twin_cli_takes_one_power_per_controlled_zone(capsys):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxforge import training
-from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS
+from jaxforge.agents.finetune import NORMAL_FINETUNE_STEPS, WARM_HOLD_FINETUNE_STEPS
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.experiment import Experiment, experiment_from_args, load_checkpoint
 from jaxforge.experiment.cli import build_parser, flag_name
@@ -28,12 +28,12 @@ _, FLAGS = build_parser()
 
 def tiny(tmp_path, **kw):
     """A tiny experiment; keywords are flag names (num_envs, segments, finetune_steps, eval_episodes, ...).
-    The safety filter off: what these tests check (checkpoints, resumption, seeds, fine-tuning, init-from) does
+    No fine-tuning unless a test asks for it (the default runs 100 steps in normal mode).  The safety filter off: what these tests check (checkpoints, resumption, seeds, fine-tuning, init-from) does
     not depend on it, and it doubles every env program's compile; training with it on runs in
     tests/test_docs.py (docs/api/training.md's example), reverse mode through it in tests/test_safety.py."""
     base = dict(name="tiny", runs_dir=str(tmp_path), segments=10, num_envs=16, num_steps=8, num_minibatches=2,
                 update_epochs=2, updates_per_chunk=2, total_timesteps=16 * 8 * 4, hidden=(16,), eval_episodes=0,
-                finetune_steps_per_chunk=2, safety_filter="off")
+                finetune_steps=0, finetune_steps_per_chunk=2, safety_filter="off")
     base.update(kw)
     per = {}
     for name, value in base.items():
@@ -255,15 +255,26 @@ def test_tensorboard_event_files_hold_the_csv_scalars(tmp_path):
     np.testing.assert_allclose([v for _, v in events], [float(r["value_loss"]) for r in rows], rtol=1e-6)
 
 
-def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tmp_path):
+def test_finetuning_through_the_twin_lowers_its_objective_and_is_checkpointed(tmp_path, monkeypatch):
     from jaxforge.agents.finetune import FinetuneConfig, make_finetune
     from jaxforge.agents.ppo import normalizer
+    import jaxforge.experiment.config as config_module
+    from jaxforge.experiment.rundir import load_config
 
-    cfg = tiny(tmp_path, finetune_steps=4, finetune_episodes=4, finetune_lr=3e-3)
-    assert cfg.finetune_resolved().steps == 4 and tiny(tmp_path).finetune_resolved().steps == 0  # normal: off
-    assert tiny(tmp_path, mode="warm-hold").finetune_resolved().steps == WARM_HOLD_FINETUNE_STEPS
+    assert tiny(tmp_path, finetune_steps=4).finetune_resolved().steps == 4 and tiny(tmp_path).finetune_resolved().steps == 0
+    by_mode = {mode: Experiment().replace(env=dict(mode=mode)).finetune_resolved().steps
+               for mode in ("normal", "warm-hold", "production")}  # the defaults (-1) by mode
+    assert by_mode == {"normal": NORMAL_FINETUNE_STEPS, "warm-hold": WARM_HOLD_FINETUNE_STEPS, "production": 0}
+    # The run takes normal mode's default (made 4 here), and saves it resolved: the default changed afterwards does
+    # not change the run.
+    monkeypatch.setattr(config_module, "NORMAL_FINETUNE_STEPS", 4)
+    cfg = tiny(tmp_path, finetune_steps=-1, finetune_episodes=4, finetune_lr=3e-3)
+    assert cfg.finetune_resolved().steps == 4
     run_dir = train(cfg)
-    trainer = Trainer(cfg)
+    monkeypatch.setattr(config_module, "NORMAL_FINETUNE_STEPS", 5)
+    saved = load_config(run_dir)
+    assert saved.finetune.steps == 4 and saved.finetune_resolved().steps == 4
+    trainer = Trainer(saved)
     template = trainer.initial_state()
     state, _, meta = load_checkpoint(run_dir, template)
     ft_state = load_finetune(run_dir, trainer.initial_finetune(template))

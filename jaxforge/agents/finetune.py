@@ -38,6 +38,9 @@ from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 #: Fine-tuning steps that train.py runs by default after PPO in warm-hold mode (DRL_wh).
 WARM_HOLD_FINETUNE_STEPS = 800
+#: ... and in normal mode (DRL_n): enough to take the last hot pieces off PPO's held-out tail on five seeds
+#: (docs/training.md, "Bars that enter hot"), about a quarter of the PPO run's time.
+NORMAL_FINETUNE_STEPS = 100
 
 
 def _f(default, help, **kw):
@@ -49,8 +52,8 @@ class FinetuneConfig:
     """Gradient fine-tuning settings: one declaration, documented per field (train.py's ``--finetune-*``)."""
 
     steps: int = _f(-1, "gradient steps that fine-tune the policy through the differentiable twin after PPO "
-                        f"(docs/training.md); -1: {WARM_HOLD_FINETUNE_STEPS} in warm-hold mode, 0 (none) in normal "
-                        "mode (resolved by the experiment before make_finetune)")
+                        f"(docs/training.md); -1: {WARM_HOLD_FINETUNE_STEPS} in warm-hold mode, {NORMAL_FINETUNE_STEPS} in "
+                        "normal mode, 0 (none) in production mode (resolved by the experiment before make_finetune)")
     episodes: int = _f(64, "episodes per fine-tuning step")
     lr: float = _f(1e-4, "Adam learning rate of the fine-tuning (cosine-decayed to a tenth)")
     max_grad_norm: float = _f(1.0, "global gradient-norm clip of the fine-tuning")

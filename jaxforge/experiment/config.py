@@ -14,7 +14,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-from jaxforge.agents.finetune import WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
+from jaxforge.agents.finetune import NORMAL_FINETUNE_STEPS, WARM_HOLD_FINETUNE_STEPS, FinetuneConfig
 from jaxforge.agents.ppo import PPOConfig
 from jaxforge.env import SCENARIOS
 from jaxforge.env.heating import (MODES, OBSERVATIONS, SAFETY_FILTERS, SAFETY_STATES, SAFETY_ZONES, SENSORS, SHIELDS,
@@ -218,7 +218,8 @@ class Experiment:
         """The fine-tuning settings with ``steps = -1`` resolved by the mode, a chunk no longer than the run."""
         steps = self.finetune.steps
         if steps == -1:
-            steps = WARM_HOLD_FINETUNE_STEPS if self.env.mode == "warm-hold" else 0
+            # Production shifts are an hour of line time: a gradient through a whole one is not what it is for.
+            steps = {"warm-hold": WARM_HOLD_FINETUNE_STEPS, "normal": NORMAL_FINETUNE_STEPS}.get(self.env.mode, 0)
         return dataclasses.replace(self.finetune, steps=steps,
                                    steps_per_chunk=max(1, min(self.finetune.steps_per_chunk, steps)))
 
