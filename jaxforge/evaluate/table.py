@@ -78,7 +78,7 @@ def table(evals: list[tuple[str, dict]]) -> str:
 def block(paths: list[Path]) -> str:
     evals = [(Path(p).parent.name, json.loads(Path(p).read_text())) for p in paths]
     cmds = "\n".join(_train_command(Path(p).parent) + f"\npython -m jaxforge.evaluate {Path(p).parent}"
-                     + _eval_flags(ev) for p, (_, ev) in zip(paths, evals))
+                     + _eval_flags(ev, Path(p).parent) for p, (_, ev) in zip(paths, evals))
     files = " ".join(str(p) for p in paths)
     note = ("A policy's row covers all its training seeds (Seeds): with more than one, each figure is the mean over "
             "the seeds with the 95 % bootstrap interval of that mean in brackets, counts per seed "
@@ -87,11 +87,20 @@ def block(paths: list[Path]) -> str:
             f"python -m jaxforge.evaluate.table {files} --readme README.md\n```\n{END}")
 
 
-def _eval_flags(ev: dict) -> str:
-    """The evaluation flags that differ from the defaults (:class:`EvalConfig`), from eval.json's settings."""
+def _eval_flags(ev: dict, run_dir: Path | None = None) -> str:
+    """The evaluation flags that differ from the defaults (:class:`EvalConfig`), from eval.json's settings; the
+    scenarios where they differ from what the evaluation runs by default for the run in ``run_dir`` (its training
+    scenario first)."""
     default = EvalConfig()
     settings = ev.get("settings", {})
     flags = ""
+    scenarios = list(ev.get("scenarios", {}))
+    if run_dir is not None and (run_dir / "config.json").is_file():
+        default_scenarios = list(load_config(run_dir).eval_resolved().scenarios)
+    else:
+        default_scenarios = list(default.scenarios)
+    if scenarios and scenarios != default_scenarios:
+        flags += " --scenarios " + " ".join(scenarios)
     if ev.get("episodes", default.episodes) != default.episodes:
         flags += f" --episodes {ev['episodes']}"
     for key in ("optimum_episodes", "optimum_iterations"):
@@ -120,7 +129,7 @@ def _train_command(run_dir: Path) -> str:
     exp, default = load_config(run_dir), Experiment()
     flags = [f"--name {run_dir.name}"]
     shown = {("env", "mode"), ("env", "hold_pattern"), ("env", "observation"), ("run", "preset"),
-             ("ppo", "total_timesteps"), ("run", "seed"), ("line", "file")}
+             ("ppo", "total_timesteps"), ("run", "seed"), ("run", "num_seeds"), ("line", "file"), ("env", "scenario")}
     for section, field in sorted(shown):
         value, base = getattr(getattr(exp, section), field), getattr(getattr(default, section), field)
         if value != base and not (field == "hold_pattern" and exp.env.mode != "warm-hold"):
