@@ -219,6 +219,11 @@ def test_bad_filter_settings_are_rejected_with_the_field_named():
         Experiment().replace(env=dict(safety_margin=500.0)).validate()
     with pytest.raises(ValueError, match="safety_filter"):
         Experiment().replace(env=dict(safety_filter="sometimes")).validate()
+    with pytest.raises(ValueError, match=r"window_margin must be in \[0, 200\] K or inf"):
+        make().default_params(window_margin=-1.0)
+    with pytest.raises(ValueError, match=r"window_margin must be in \[0, 200\] K or inf"):
+        Experiment().replace(env=dict(window_margin=float("nan"))).validate()
+    assert float(make().default_params(window_margin=float("inf")).window_margin) == float("inf")  # off
 
 
 def test_the_bound_that_skips_the_check_never_skips_a_period_the_check_flags():

@@ -33,6 +33,7 @@ def _shifts(line_file, n_shifts=4):
     tracker = core.tracker
     tp = core.tracker_params(params)
     zone3 = params.line.coil_start[2 * core.config.line.coils_per_zone]
+    zone2_end = params.line.coil_end[2 * core.config.line.coils_per_zone - 1]
 
     def shift(key):
         _, state = env.reset(key, params)
@@ -49,7 +50,10 @@ def _shifts(line_file, n_shifts=4):
             ls = state.line
             centres = core.line.segment_centres(state.params, ls.tail)
             reach = (jnp.sum(match, 0)[:, None] > 0) & ~ls.sheared & (centres >= zone3 - 1.0)
+            # Past the fixed zones' last coil: under the controlled zones alone.
+            controlled = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
             return state, dict(true=core.line.temperature(state.params, ls), tracked=tracked, reach=reach,
+                               controlled=controlled,
                                tail=ls.tail, tracked_tail=tracked_tail, matched=jnp.sum(match, 0) > 0,
                                cut=ls.sheared, tracked_cut=tracked_cut, stopped=ls.mode != 0,
                                filtered=jnp.any(info["filter_active"]), peak=ls.peak_temperature)
@@ -86,6 +90,27 @@ def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts)
     # The filter keeps every element at or below 1100 C, stops and restarts inside a period included (predicted
     # with the event at each sub-step, held at the limit; the period as it goes on at the limit - 3 K).
     assert np.max(shifts["peak"]) <= 1100.0, np.max(shifts["peak"])
+
+
+def test_the_filter_on_the_tracker_holds_the_controlled_zones_within_reach_of_the_window(shifts):
+    """In every period in which the line neither stopped nor restarted, no piece under zones 3-5 (past zone 2's last
+    coil) was heated above the required window's top plus ``EnvParams.window_margin`` (1093 C on the default line; a
+    piece hotter there leaves the shear above the window): it ends the period at most there, or no hotter than it
+    began it.  A period with a stop or restart inside is held at the 1100 C limit alone (above), so a piece may come
+    out of one hotter, and then only cools; so may one that zone 2 (the line's interlock at 1097 C, not this filter)
+    heated past 1093 C on the held-out physics.  With ``window_margin = inf`` the same shifts heat a piece under
+    zones 3-5 to 1096.8 C in a steady period (3.5 K above both), and the check fails."""
+    stopped = shifts["stopped"]
+    steady = np.zeros_like(stopped)
+    steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
+    under = shifts["controlled"]
+    both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]  # the same slot's piece there at both ends
+    true = shifts["true"]
+    heated = np.where(both, true[:, 1:] - np.maximum(true[:, :-1], 1090.0 + 3.0), -np.inf)
+    assert both.sum() > 1000
+    hottest = np.max(np.where(both, true[:, 1:], -np.inf))
+    assert np.max(heated) <= 0.05, f"a piece heated to {hottest:.2f} C under the controlled zones"
+    assert hottest > 1080.0  # random powers up to full: the pieces are driven up to the window's limit
 
 
 def test_a_shift_starts_bounded_and_an_edge_start_holds_no_bound_until_the_readings(short_stops):

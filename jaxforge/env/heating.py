@@ -63,6 +63,11 @@ SAFETY_ZONES = ("controlled", "all", "fixed")
 #: simulation) or the bar tracker's bound built from what the line measures (continuous production, as the edge
 #: controller runs it: :mod:`jaxforge.estimate.tracking`).
 SAFETY_STATES = ("twin", "tracked")
+#: K above the required window's top (1090 C on the default line) that the filter on the bar tracker lets an element
+#: under a controlled zone reach in continuous production.  A piece hotter than that there leaves the shear above the
+#: window: the tracked policy's 22 scrapped pieces of 200 held-out shifts all peaked at 1094.7-1096.3 C (under the
+#: 1097 C the temperature limit allows) and left at 1090.0-1091.8 C; held at 1093 C none did (docs/production.md).
+WINDOW_MARGIN_K = 3.0
 
 
 def check_tracked(mode: str, observation: str, safety_filter: str, safety_zones: str, safety_state: str,
@@ -236,6 +241,8 @@ class EnvParams:
     max_steps: jnp.ndarray  # int32, time limit (truncation)
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
     safety_margin: jnp.ndarray  # K below the maximum temperature the safety filter keeps every predicted element
+    window_margin: jnp.ndarray  # K above the required window's top the filter on the bar tracker lets an element under
+    #                             a controlled zone reach (continuous production; inf: the temperature limit alone)
     safety_uncertainty: scn.Uncertainty  # the physics ranges the safety filter holds against (default: the scenario's)
     estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
     pyrometer_faults: pyr.PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)
@@ -326,6 +333,7 @@ class HeatingEnv:
             max_steps=steps,
             shield_margin=10.0,
             safety_margin=3.0,
+            window_margin=WINDOW_MARGIN_K,
         )
         unknown = set(overrides) - set(values)
         if unknown:
@@ -344,6 +352,7 @@ class HeatingEnv:
             max_steps=jnp.asarray(values["max_steps"], jnp.int32),
             shield_margin=f(values["shield_margin"]),
             safety_margin=f(values["safety_margin"]),
+            window_margin=f(values["window_margin"]),
             safety_uncertainty=uncertainty,
             estimator=estimator,
             pyrometer_faults=pyr.make_faults(plant.n_pyrometers, **faults),
@@ -372,6 +381,8 @@ class HeatingEnv:
         for name in ("shield_margin", "safety_margin"):
             if not 0 <= float(values[name]) <= 200:
                 bad(name, "in [0, 200] K", values[name])
+        if not (0 <= float(values["window_margin"]) <= 200 or float(values["window_margin"]) == math.inf):
+            bad("window_margin", "in [0, 200] K or inf (off)", values["window_margin"])
 
     def nominal_profile(self, line_params: LineParams, n_points: int = PROFILE_POINTS) -> np.ndarray:
         """Target temperature along the line: the nominal recipe's trajectory, ending at 1070 C at the shear.

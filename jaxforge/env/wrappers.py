@@ -534,21 +534,25 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     ``uncertainty`` (default ``params.safety_uncertainty``) around the controller's twin (``params.estimator.line``),
     the fixed zones at their powers with the largest converter drift.  Nobody knows whether the line will stop (or
     restart) inside the coming period, so the period is predicted as it goes on (held at the limit minus
-    ``params.safety_margin``) and with the stop (restart) at each of its sub-steps (held at the limit), and each zone
+    ``params.safety_margin``, and at most ``params.window_margin`` above the required window's top: a piece hotter
+    under a controlled zone leaves the shear above the window) and with the stop (restart) at each of its sub-steps
+    (held at the limit), and each zone
     gets the least of the safe powers: less power never heats anything, so that is safe whichever happens."""
     n_sub = env.line.config.n_substeps
     lp = tp.line
     ls = tracker_state.line.replace(time=jnp.zeros_like(tracker_state.line.time))
     dt = lp.control_period / n_sub
+    margin_on = jnp.maximum(params.safety_margin, env.spec.max_temperature - env.spec.required_high - params.window_margin)
     limit = env.spec.max_temperature - params.safety_margin
     unbounded = ~tracker_state.bounded & ~ls.sheared & (env.line.segment_centres(lp, ls.tail) >= 0.0)
     ls = ls.replace(enthalpy=jnp.where(unbounded, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
     stopped = ls.mode != NORMAL
     event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
-    # The period as it goes on is held at the limit minus the margin; a stop or restart nobody announced inside
+    # The period as it goes on is held at the limit minus the margin (or the window's top plus its margin, the lower);
+    # a stop or restart nobody announced inside
     # it at the limit itself (the next period's decision sees it; with the margin there as well the pyrometer
     # policy scrapped 2221 / 2519 pieces of 1000 held-out shifts instead of 1715 / 2034, docs/production.md).
-    margin = jnp.where(jnp.isfinite(event), 0.0, params.safety_margin)
+    margin = jnp.where(jnp.isfinite(event), 0.0, margin_on)
 
     def hypothesis(at, margin_h):
         nominal = params.replace(line=params.estimator.line, safety_margin=margin_h)

@@ -143,7 +143,8 @@ def build_env(exp: Experiment, scenario: str | None = None, observation: str | N
         overrides["model_line"] = lp
         lp = line_params(test_plant, cfg.line, **line_overrides)
     e = exp.env
-    overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit, safety_margin=e.safety_margin)
+    overrides.update(even=e.w_even, heat=e.w_heat, move=e.w_move, exit=e.w_exit, safety_margin=e.safety_margin,
+                     window_margin=e.window_margin)
     if exp.run.preset == "paper":
         overrides["zone_weights"] = (1.0,) * cfg.plant.n_zones
     if pyrometer_faults:

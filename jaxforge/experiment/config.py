@@ -141,6 +141,9 @@ class EnvSection:
                                    "bar tracker's bound from the pyrometers, powers and bar positions, what the edge "
                                    "controller has; docs/production.md)", choices=SAFETY_STATES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
+    window_margin: float = _f(3.0, "production, the filter on the bar tracker (--safety-state tracked): K above the "
+                                   "required window's top that an element under a controlled zone may reach (a piece "
+                                   "hotter there leaves the shear above the window; inf: the temperature limit alone)")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
     hold_pattern: str = _f("searched", "warm-hold movement: 'searched' (the grid-search result shipped in "
                                        "jaxforge/data/warm_hold_pattern.json), 'paper' (the line file's pattern: the "
@@ -165,6 +168,9 @@ class EnvSection:
         m = self.safety_margin
         if not (isinstance(m, (int, float)) and not isinstance(m, bool) and 0 <= m <= 200):
             raise ValueError(f"safety_margin must be in [0, 200] K, got {m!r}")
+        w = self.window_margin
+        if not (isinstance(w, (int, float)) and not isinstance(w, bool) and (0 <= w <= 200 or w == math.inf)):
+            raise ValueError(f"window_margin must be in [0, 200] K or inf (off), got {w!r}")
         k = self.safety_iterations
         if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 8:
             raise ValueError(f"safety_iterations must be an integer in [1, 8], got {k!r}")
