@@ -548,10 +548,10 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     ls = ls.replace(enthalpy=jnp.where(unbounded, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
     stopped = ls.mode != NORMAL
     event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
-    # The period as it goes on is held at the limit minus the margin (or the window's top plus its margin, the lower);
-    # a stop or restart nobody announced inside
-    # it at the limit itself (the next period's decision sees it; with the margin there as well the pyrometer
-    # policy scrapped 2221 / 2519 pieces of 1000 held-out shifts instead of 1715 / 2034, docs/production.md).
+    # The period as it goes on is held at the limit minus the margin (or the window's top plus its margin, the
+    # lower); a stop or restart nobody announced inside it at the limit itself (the next period's decision sees it;
+    # with the margin there as well the pyrometer policy scrapped 2221 / 2519 pieces of 1000 held-out shifts instead
+    # of 1715 / 2034, docs/production.md).
     margin = jnp.where(jnp.isfinite(event), 0.0, margin_on)
 
     def hypothesis(at, margin_h):
