@@ -248,7 +248,8 @@ def test_the_aggregator_says_bad_while_the_plc_is_down_and_recovers(line, free_e
                 assert await state.read_value() == "connected" and agg.connections == 2
                 await wait_for(lambda: (hmi.state == "connected"), 5, f"the HMI back: {hmi.error}")
                 assert hmi.connections == 1  # its session to the aggregator was never lost
-                assert statuses[-1] == "Good"
+                # The subscription's notification of the good value may arrive after the read above saw it.
+                await wait_for(lambda: statuses[-1] == "Good", 5, f"notified good again: {statuses[-5:]}")
         finally:
             stop.set()
             await asyncio.gather(agg_task, *([hmi_task] if hmi_task else []))
