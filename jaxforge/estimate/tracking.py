@@ -107,11 +107,13 @@ class TrackedMeasurement(NamedTuple):
 
 
 def tracked_measurement(pyrometer, present, zone_power, front_tail, front_bar, mode, mode_time):
-    """A :class:`TrackedMeasurement` from host values (the dtypes the compiled update expects)."""
-    return TrackedMeasurement(jnp.asarray(pyrometer, jnp.float32), jnp.asarray(present, bool),
-                              jnp.asarray(zone_power, jnp.float32), jnp.asarray(front_tail, jnp.float32),
-                              jnp.asarray(front_bar, jnp.int32), jnp.asarray(mode, jnp.int32),
-                              jnp.asarray(mode_time, jnp.float32))
+    """A :class:`TrackedMeasurement` from host values, as numpy arrays of the dtypes the compiled update expects
+    (a jitted call takes numpy arguments over in one transfer; seven ``jnp.asarray`` calls cost the edge's cycle
+    0.46 ms, more than half the tracker's update, bench/NOTES.md)."""
+    return TrackedMeasurement(np.asarray(pyrometer, np.float32), np.asarray(present, bool),
+                              np.asarray(zone_power, np.float32), np.asarray(front_tail, np.float32),
+                              np.asarray(front_bar, np.int32), np.asarray(mode, np.int32),
+                              np.asarray(mode_time, np.float32))
 
 
 class BarTracker:
