@@ -113,6 +113,49 @@ def test_the_filter_on_the_tracker_holds_the_controlled_zones_within_reach_of_th
     assert hottest > 1080.0  # random powers up to full: the pieces are driven up to the window's limit
 
 
+def test_the_filter_on_the_twin_holds_the_controlled_zones_within_reach_of_the_window_too(short_stops):
+    """The filter on the twin's own state (``safety_state = "twin"``, production's default in training) holds the
+    same top under zones 3-5 as the filter on the tracker: no piece past zone 2's last coil heated above the
+    required window's top plus ``window_margin`` in a period without a stop or restart, under random powers up to
+    full on the held-out physics; the fixed zones' interlock stays at the limit (1100 C - 3 K).  With
+    ``window_margin = inf`` (the limit alone) the same shifts heat such a piece above it."""
+    def hottest_heating(window_margin):
+        exp = Experiment().replace(line=dict(file=short_stops, segments=10),
+                                   env=dict(mode="production", observation="pyrometer", safety_state="twin",
+                                            window_margin=window_margin)).validate()
+        env, params = build_env(exp, "held-out")
+        core = env.unwrapped
+        zone2_end = params.line.coil_end[2 * core.config.line.coils_per_zone - 1]
+
+        def shift(key):
+            _, state = env.reset(key, params)
+
+            def body(state, k):
+                k_act, k_step = jax.random.split(k)
+                action = jax.random.uniform(k_act, (env.num_actions,), minval=-0.2, maxval=1.0)
+                _, state, _, _, _, _ = env.step_env(k_step, state, action, params)
+                ls = state.line
+                centres = core.line.segment_centres(state.params, ls.tail)
+                under = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
+                return state, (core.line.temperature(state.params, ls), under, ls.mode != 0, ls.peak_temperature)
+
+            return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
+
+        true, under, stopped, peak = jax.device_get(jax.jit(jax.vmap(shift))(jax.random.split(jax.random.PRNGKey(3), 4)))
+        steady = np.zeros_like(stopped)
+        steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
+        both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]
+        assert both.sum() > 1000
+        heated = np.where(both, true[:, 1:] - np.maximum(true[:, :-1], 1090.0 + 3.0), -np.inf)
+        return np.max(heated), np.max(np.where(both, true[:, 1:], -np.inf)), np.max(peak)
+
+    heated, hottest, peak = hottest_heating(3.0)
+    assert heated <= 0.05, f"a piece heated to {hottest:.2f} C under the controlled zones"
+    assert hottest > 1080.0 and peak <= 1100.0, (hottest, peak)
+    heated_off, hottest_off, _ = hottest_heating(float("inf"))
+    assert heated_off > 0.5, f"without the margin the same shifts reach only {hottest_off:.2f} C"
+
+
 def test_a_shift_starts_bounded_and_an_edge_start_holds_no_bound_until_the_readings(short_stops):
     """A shift is production with the edge already running: its tracker starts from a bound of the shift's own
     heater (every piece of 64 held-out starts at or below it, every piece bounded).  An edge started on the same

@@ -241,8 +241,9 @@ class EnvParams:
     max_steps: jnp.ndarray  # int32, time limit (truncation)
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
     safety_margin: jnp.ndarray  # K below the maximum temperature the safety filter keeps every predicted element
-    window_margin: jnp.ndarray  # K above the required window's top the filter on the bar tracker lets an element under
-    #                             a controlled zone reach (continuous production; inf: the temperature limit alone)
+    window_margin: jnp.ndarray  # K above the required window's top the safety filter lets an element under a
+    #                             controlled zone reach (continuous production, on the twin or the bar tracker; inf:
+    #                             the temperature limit alone)
     safety_uncertainty: scn.Uncertainty  # the physics ranges the safety filter holds against (default: the scenario's)
     estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
     pyrometer_faults: pyr.PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)

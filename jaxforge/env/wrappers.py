@@ -245,10 +245,12 @@ def _filter_inputs(line, lp_worst, line_state, temperature, zone_power, controll
                    iterations: int = 1, aim: float = 0.1):
     """:func:`safe_zone_power`'s arguments as the arrays its rounds read (``ops``) and the rest (``static``),
     and the rounds' loop state before round 0 (nothing flagged, every factor 1)."""
-    ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
-               zone_lo=zone_lo, zone_hi=zone_hi, limit=jnp.asarray(limit, temperature.dtype))
     static = dict(line=line, controlled=tuple(controlled), n_rounds=2 + iterations, aim=aim)
     n, shape = len(static["controlled"]), temperature.shape
+    # One limit per filtered zone (a scalar: the same for every zone).
+    limit = jnp.broadcast_to(jnp.asarray(limit, temperature.dtype), (n,))
+    ops = dict(lp=lp_worst, line_state=line_state, temperature=temperature, zone_power=zone_power,
+               zone_lo=zone_lo, zone_hi=zone_hi, limit=limit)
     ones, no = jnp.ones(n, zone_power.dtype), jnp.zeros(n, bool)
     c0 = dict(peak_hi=jnp.zeros(shape, temperature.dtype), peak_lo=jnp.zeros(shape, temperature.dtype),
               reach=jnp.zeros((n,) + shape, bool), flagged=no, off=ones, searchable=no,
@@ -279,8 +281,8 @@ def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_roun
         return peak, reach
 
     def excess(peak, reach):
-        """(n_controlled,) K: the hottest predicted element under each controlled zone, above ``limit``."""
-        return jnp.max(jnp.where(reach, peak[None] - limit, -jnp.inf), axis=(1, 2))
+        """(n_controlled,) K: the hottest predicted element under each controlled zone, above its ``limit``."""
+        return jnp.max(jnp.where(reach, peak[None] - per_zone(limit), -jnp.inf), axis=(1, 2))
 
     def per_zone(x):
         return x[:, None, None]
@@ -292,10 +294,10 @@ def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_roun
         # heat an element takes in over one period is nearly linear in its zone's power), and each zone's
         # trial the lowest crossing among its elements.  Per element, not on the zone's hottest element: which
         # element is hottest changes with the power (a cooling one at 0 W, a heated one at full power).
-        rise = c["peak_hi"] - c["peak_lo"]
-        frac = jnp.where(c["peak_hi"] > target,
-                         jnp.clip((target - c["peak_lo"]) / jnp.maximum(rise, 1e-6), 0.0, 1.0), 1.0)
-        cross = per_zone(c["lo"]) + per_zone(c["hi"] - c["lo"]) * frac[None]
+        rise = c["peak_hi"][None] - c["peak_lo"][None]
+        frac = jnp.where(c["peak_hi"][None] > per_zone(target),
+                         jnp.clip((per_zone(target) - c["peak_lo"][None]) / jnp.maximum(rise, 1e-6), 0.0, 1.0), 1.0)
+        cross = per_zone(c["lo"]) + per_zone(c["hi"] - c["lo"]) * frac
         s_try = jnp.min(jnp.where(c["reach"], cross, per_zone(c["hi"])), axis=(1, 2))
         return jnp.where(c["searchable"], s_try, c["off"])
 
@@ -360,7 +362,7 @@ def _may_pass_limit(line, ops: dict, slack: float = 0.05):
     if not _has_peak_bound(line):
         return jnp.asarray(True)
     bound, checked = peak_bound(line, ops)
-    return jnp.any(checked & (bound[None] > ops["limit"] - slack))
+    return jnp.any(checked & (bound[None] > ops["limit"][:, None, None] - slack))
 
 
 def _only_where_needed(f, needed, ops: dict, c: dict):
@@ -422,14 +424,16 @@ def _only_where_needed(f, needed, ops: dict, c: dict):
 
 
 def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False,
-                        fixed_only: bool = False):
+                        fixed_only: bool = False, window: bool = False):
     """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
     requested powers (W): ``(safe controlled powers W, flagged)``.  ``with_fixed`` (static): the fixed zones are
     filtered in the same predictions (the line's interlock: in continuous production, where a warm-hold stroke
     takes pieces that have passed a fixed zone back under it, and with ``EnvConfig.safety_zones = "all"``); then
     also ``(fixed zones' factors, their flags)``.  ``fixed_only`` (static): only the fixed zones may be reduced,
     the controlled zones kept at ``controlled_power`` in the prediction; returns ``(fixed zones' factors, their
-    flags)`` (:func:`fixed_zone_interlock`)."""
+    flags)`` (:func:`fixed_zone_interlock`).  ``window`` (static): the controlled zones' elements are held at most
+    ``params.window_margin`` above the required window's top as well (continuous production, as the filter on the
+    bar tracker holds them; the fixed zones at the limit alone)."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
@@ -449,6 +453,11 @@ def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_
     else:
         zones = env.config.controlled
         lo, hi = controlled_zone_bounds(env, params.line)
+    if window and not fixed_only:
+        # A piece heated past the window's top plus the margin under a controlled zone leaves the shear above the
+        # window (docs/production.md, "The window's top under the controlled zones").
+        ctrl = np.isin(np.asarray(zones, int), np.asarray(env.config.controlled, int))
+        limit = jnp.where(jnp.asarray(ctrl), jnp.minimum(limit, env.spec.required_high + params.window_margin), limit)
     temperature = env.line.temperature(lp, ls)
     if env.line.config.n_radial > 1:
         ls = rings_under(ls, lp.cp_scale, lp_worst.cp_scale)
@@ -599,7 +608,7 @@ class SafetyFilter(Wrapper):
             # The line's interlock: the fixed zones in the same predictions.
             requested, _ = self.action_to_power(action, params)
             safe_ctrl, flagged, fixed_scale, fixed_flag = _filter_zone_powers(self, params, state, requested, None,
-                                                                              with_fixed=True)
+                                                                              with_fixed=True, window=production)
             a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
             safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
             cut = jnp.where(flagged, requested - safe_ctrl, 0.0)
