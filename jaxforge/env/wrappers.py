@@ -173,8 +173,10 @@ def rings_under(line_state, cp_scale, cp_scale_model):
     re-expressed under ``cp_scale_model`` (the prediction's): the same ring temperatures.  The prediction then
     starts where the bar is; read under a lower specific heat the same enthalpy is a hotter bar (at 1050 C
     about 50 K hotter for 5 % less), and the filter cut zones whose hottest ring was 45 K below the limit."""
-    ring_t = temperature_of(line_state.enthalpy, cp_scale)
-    return line_state.replace(enthalpy=enthalpy(ring_t, cp_scale_model))
+    # The enthalpy tables scale with the specific heat (h = cp_scale h_ref(T)), so the same temperatures under
+    # another scale are the enthalpies times the ratio: no look-up, and no round trip through two tables.
+    ratio = jnp.asarray(cp_scale_model, line_state.enthalpy.dtype) / jnp.asarray(cp_scale, line_state.enthalpy.dtype)
+    return line_state.replace(enthalpy=line_state.enthalpy * ratio)
 
 
 def zone_reach(line, lp, tail_start, tail_end, sheared, zone_lo, zone_hi):

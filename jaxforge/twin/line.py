@@ -210,15 +210,18 @@ class HeatingLine:
             if temperature_c is None:
                 temperature_c = params.ambient_temperature
             t0 = jnp.broadcast_to(jnp.asarray(temperature_c, dtype), shape)
-            rings = jnp.broadcast_to(t0, (cfg.n_radial,) + shape)
+            rings = None  # every ring of a segment at its temperature: one look-up per segment, below
         pitch = params.bar_length + params.bar_gap
         tail = head_position - params.bar_length - pitch * jnp.arange(cfg.n_bars, dtype=dtype)
         segment_mass = params.mass_per_metre * self.segment_length(params)
         if cfg.n_radial == 1:
-            h0 = enthalpy(rings[0], params.cp_scale)
+            h0 = enthalpy(t0 if rings is None else rings[0], params.cp_scale)
             initial_heat = jnp.sum(h0) * segment_mass
         else:
-            h0 = enthalpy(rings, params.cp_scale)
+            if rings is None:
+                h0 = jnp.broadcast_to(enthalpy(t0, params.cp_scale), (cfg.n_radial,) + shape)
+            else:
+                h0 = enthalpy(rings, params.cp_scale)
             initial_heat = jnp.sum(h0 * self._ring_area_fraction(dtype)) * segment_mass
         zero = jnp.zeros((), dtype)
         return LineState(
@@ -264,7 +267,7 @@ class HeatingLine:
             per_bar = lambda h: jnp.sum(h, axis=-1)  # noqa: E731
             refill = done[:, None]
         else:
-            h_new = enthalpy(jnp.broadcast_to(t0, (cfg.n_radial,) + t0.shape), params.cp_scale)
+            h_new = jnp.broadcast_to(enthalpy(t0, params.cp_scale), (cfg.n_radial,) + t0.shape)
             per_bar = lambda h: jnp.sum(h * self._ring_area_fraction(dtype), axis=(0, 2))  # noqa: E731
             refill = done[None, :, None]
         h = jnp.where(refill, h_new, state.enthalpy)
