@@ -199,8 +199,9 @@ def safe_zone_power(line, lp_worst, line_state, temperature, zone_power, control
     ``zone_power`` (n_zones,) W is what is about to be applied; ``controlled`` (static) the indices of the
     zones that may be reduced, ``zone_lo``/``zone_hi`` (n_controlled,) m their coil spans.  The twin ``line``
     with ``lp_worst`` (:func:`worst_case_line`) predicts the coming period from ``temperature``; an element
-    under a controlled zone whose predicted peak passes ``limit`` (C) flags the zone, and each flagged zone's
-    power is scaled by the largest factor found that keeps its elements at or below ``limit``.  With rings the
+    under a controlled zone whose predicted peak passes ``limit`` (C: one for every zone, or (n_controlled,), one
+    per zone) flags the zone, and each flagged zone's power is scaled by the largest factor found that keeps its
+    elements at or below its limit.  With rings the
     heat content is ``line_state``'s ring enthalpies, which must be expressed under ``lp_worst``'s specific heat
     (:func:`rings_under`; the env's filter does so).
 
