@@ -35,6 +35,29 @@ def _shifts(line_file, n_shifts=4):
     zone3 = params.line.coil_start[2 * core.config.line.coils_per_zone]
     zone2_end = params.line.coil_end[2 * core.config.line.coils_per_zone - 1]
 
+    def record(state, info):
+        tk = state.extras["tracker"]
+        match = (tk.serial[:, None] == state.production.bar_number[None, :]).astype(jnp.float32)  # (tracker, env)
+        tracked = jnp.einsum("ij,is->js", match, tracker.temperature(tp, tk))
+        tracked_tail = jnp.einsum("ij,i->j", match, tk.line.tail)
+        tracked_cut = jnp.einsum("ij,is->js", match, tk.line.sheared.astype(jnp.float32)) > 0.5
+        ls = state.line
+        centres = core.line.segment_centres(state.params, ls.tail)
+        reach = (jnp.sum(match, 0)[:, None] > 0) & ~ls.sheared & (centres >= zone3 - 1.0)
+        # Past the fixed zones' last coil: under the controlled zones alone.
+        controlled = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
+        return dict(true=core.line.temperature(state.params, ls), tracked=tracked, reach=reach,
+                    controlled=controlled,
+                    tail=ls.tail, tracked_tail=tracked_tail, matched=jnp.sum(match, 0) > 0,
+                    cut=ls.sheared, tracked_cut=tracked_cut, stopped=ls.mode != 0,
+                    filtered=jnp.any(info["filter_active"]), peak=ls.peak_temperature)
+
+    return _random_power_shifts(env, params, record, n_shifts)
+
+
+def _random_power_shifts(env, params, record, n_shifts=4):
+    """``n_shifts`` shifts of ``STEPS`` periods at random zone powers (up to full), ``record(state, info)`` of every
+    step stacked over steps and shifts."""
     def shift(key):
         _, state = env.reset(key, params)
 
@@ -42,21 +65,7 @@ def _shifts(line_file, n_shifts=4):
             k_act, k_step = jax.random.split(k)
             action = jax.random.uniform(k_act, (env.num_actions,), minval=-0.2, maxval=1.0)
             _, state, _, _, _, info = env.step_env(k_step, state, action, params)
-            tk = state.extras["tracker"]
-            match = (tk.serial[:, None] == state.production.bar_number[None, :]).astype(jnp.float32)  # (tracker, env)
-            tracked = jnp.einsum("ij,is->js", match, tracker.temperature(tp, tk))
-            tracked_tail = jnp.einsum("ij,i->j", match, tk.line.tail)
-            tracked_cut = jnp.einsum("ij,is->js", match, tk.line.sheared.astype(jnp.float32)) > 0.5
-            ls = state.line
-            centres = core.line.segment_centres(state.params, ls.tail)
-            reach = (jnp.sum(match, 0)[:, None] > 0) & ~ls.sheared & (centres >= zone3 - 1.0)
-            # Past the fixed zones' last coil: under the controlled zones alone.
-            controlled = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
-            return state, dict(true=core.line.temperature(state.params, ls), tracked=tracked, reach=reach,
-                               controlled=controlled,
-                               tail=ls.tail, tracked_tail=tracked_tail, matched=jnp.sum(match, 0) > 0,
-                               cut=ls.sheared, tracked_cut=tracked_cut, stopped=ls.mode != 0,
-                               filtered=jnp.any(info["filter_active"]), peak=ls.peak_temperature)
+            return state, record(state, info)
 
         return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
 
@@ -127,21 +136,13 @@ def test_the_filter_on_the_twin_holds_the_controlled_zones_within_reach_of_the_w
         core = env.unwrapped
         zone2_end = params.line.coil_end[2 * core.config.line.coils_per_zone - 1]
 
-        def shift(key):
-            _, state = env.reset(key, params)
+        def record(state, info):
+            ls = state.line
+            centres = core.line.segment_centres(state.params, ls.tail)
+            under = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
+            return core.line.temperature(state.params, ls), under, ls.mode != 0, ls.peak_temperature
 
-            def body(state, k):
-                k_act, k_step = jax.random.split(k)
-                action = jax.random.uniform(k_act, (env.num_actions,), minval=-0.2, maxval=1.0)
-                _, state, _, _, _, _ = env.step_env(k_step, state, action, params)
-                ls = state.line
-                centres = core.line.segment_centres(state.params, ls.tail)
-                under = ~ls.sheared & (centres - 0.5 * core.line.segment_length(state.params) >= zone2_end)
-                return state, (core.line.temperature(state.params, ls), under, ls.mode != 0, ls.peak_temperature)
-
-            return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
-
-        true, under, stopped, peak = jax.device_get(jax.jit(jax.vmap(shift))(jax.random.split(jax.random.PRNGKey(3), 4)))
+        true, under, stopped, peak = _random_power_shifts(env, params, record)
         steady = np.zeros_like(stopped)
         steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
         both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]
