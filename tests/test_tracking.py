@@ -101,6 +101,17 @@ def test_the_tracker_bounds_every_piece_in_reach_of_the_controlled_zones(shifts)
     assert np.max(shifts["peak"]) <= 1100.0, np.max(shifts["peak"])
 
 
+def _heated_past_window(true, under, stopped, top=1090.0 + 3.0):
+    """Over the periods without a stop or restart and the pieces under the controlled zones at both ends: how far
+    the hottest was heated past ``top`` (K: its end minus the larger of ``top`` and its start), its end temperature,
+    and how many such piece-periods there are."""
+    steady = np.zeros_like(stopped)
+    steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
+    both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]  # the same slot's piece there at both ends
+    heated = np.where(both, true[:, 1:] - np.maximum(true[:, :-1], top), -np.inf)
+    return np.max(heated), np.max(np.where(both, true[:, 1:], -np.inf)), int(both.sum())
+
+
 def test_the_filter_on_the_tracker_holds_the_controlled_zones_within_reach_of_the_window(shifts):
     """In every period in which the line neither stopped nor restarted, no piece under zones 3-5 (past zone 2's last
     coil) was heated above the required window's top plus ``EnvParams.window_margin`` (1093 C on the default line; a
@@ -109,16 +120,9 @@ def test_the_filter_on_the_tracker_holds_the_controlled_zones_within_reach_of_th
     out of one hotter, and then only cools; so may one that zone 2 (the line's interlock at 1097 C, not this filter)
     heated past 1093 C on the held-out physics.  With ``window_margin = inf`` the same shifts heat a piece under
     zones 3-5 to 1096.8 C in a steady period (3.5 K above both), and the check fails."""
-    stopped = shifts["stopped"]
-    steady = np.zeros_like(stopped)
-    steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
-    under = shifts["controlled"]
-    both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]  # the same slot's piece there at both ends
-    true = shifts["true"]
-    heated = np.where(both, true[:, 1:] - np.maximum(true[:, :-1], 1090.0 + 3.0), -np.inf)
-    assert both.sum() > 1000
-    hottest = np.max(np.where(both, true[:, 1:], -np.inf))
-    assert np.max(heated) <= 0.05, f"a piece heated to {hottest:.2f} C under the controlled zones"
+    heated, hottest, n = _heated_past_window(shifts["true"], shifts["controlled"], shifts["stopped"])
+    assert n > 1000
+    assert heated <= 0.05, f"a piece heated to {hottest:.2f} C under the controlled zones"
     assert hottest > 1080.0  # random powers up to full: the pieces are driven up to the window's limit
 
 
@@ -143,12 +147,9 @@ def test_the_filter_on_the_twin_holds_the_controlled_zones_within_reach_of_the_w
             return core.line.temperature(state.params, ls), under, ls.mode != 0, ls.peak_temperature
 
         true, under, stopped, peak = _random_power_shifts(env, params, record)
-        steady = np.zeros_like(stopped)
-        steady[:, 1:] = stopped[:, 1:] == stopped[:, :-1]
-        both = under[:, 1:] & under[:, :-1] & steady[:, 1:, None, None]
-        assert both.sum() > 1000
-        heated = np.where(both, true[:, 1:] - np.maximum(true[:, :-1], 1090.0 + 3.0), -np.inf)
-        return np.max(heated), np.max(np.where(both, true[:, 1:], -np.inf)), np.max(peak)
+        heated, hottest, n = _heated_past_window(true, under, stopped)
+        assert n > 1000
+        return heated, hottest, np.max(peak)
 
     heated, hottest, peak = hottest_heating(3.0)
     assert heated <= 0.05, f"a piece heated to {hottest:.2f} C under the controlled zones"

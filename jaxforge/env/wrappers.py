@@ -435,8 +435,8 @@ def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_
     also ``(fixed zones' factors, their flags)``.  ``fixed_only`` (static): only the fixed zones may be reduced,
     the controlled zones kept at ``controlled_power`` in the prediction; returns ``(fixed zones' factors, their
     flags)`` (:func:`fixed_zone_interlock`).  ``window`` (static): the controlled zones' elements are held at most
-    ``params.window_margin`` above the required window's top as well (continuous production, as the filter on the
-    bar tracker holds them; the fixed zones at the limit alone)."""
+    ``params.window_margin`` above the required window's top as well (continuous production, on the twin's state
+    and on the bar tracker's; the fixed zones at the limit alone)."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
@@ -554,29 +554,31 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
     lp = tp.line
     ls = tracker_state.line.replace(time=jnp.zeros_like(tracker_state.line.time))
     dt = lp.control_period / n_sub
-    margin_on = jnp.maximum(params.safety_margin, env.spec.max_temperature - env.spec.required_high - params.window_margin)
     limit = env.spec.max_temperature - params.safety_margin
     unbounded = ~tracker_state.bounded & ~ls.sheared & (env.line.segment_centres(lp, ls.tail) >= 0.0)
     ls = ls.replace(enthalpy=jnp.where(unbounded, jnp.maximum(ls.enthalpy, enthalpy(limit, lp.cp_scale)), ls.enthalpy))
     stopped = ls.mode != NORMAL
     event = jnp.concatenate([jnp.full((1,), jnp.inf), jnp.arange(n_sub) * dt])  # none, then at each sub-step
-    # The period as it goes on is held at the limit minus the margin (or the window's top plus its margin, the
-    # lower); a stop or restart nobody announced inside it at the limit itself (the next period's decision sees it;
-    # with the margin there as well the pyrometer policy scrapped 2221 / 2519 pieces of 1000 held-out shifts instead
-    # of 1715 / 2034, docs/production.md).
-    margin = jnp.where(jnp.isfinite(event), 0.0, margin_on)
+    # The period as it goes on is held at the limit minus the margin and at the window's top plus its margin; a stop
+    # or restart nobody announced inside it at the limit itself (the next period's decision sees it; with the margin
+    # there as well the pyrometer policy scrapped 2221 / 2519 pieces of 1000 held-out shifts instead of 1715 / 2034,
+    # docs/production.md).
+    event_h = jnp.isfinite(event)
+    margin = jnp.where(event_h, 0.0, params.safety_margin)
+    window = jnp.where(event_h, jnp.inf, params.window_margin)
 
-    def hypothesis(at, margin_h):
-        nominal = params.replace(line=params.estimator.line, safety_margin=margin_h)
+    def hypothesis(at, margin_h, window_h):
+        nominal = params.replace(line=params.estimator.line, safety_margin=margin_h, window_margin=window_h)
         lp_h = lp.replace(hold_start=jnp.where(stopped, jnp.inf, at).astype(lp.hold_start.dtype),
                           hold_duration=jnp.where(stopped, jnp.where(jnp.isfinite(at), ls.mode_time + at, lp.hold_duration),
                                                   lp.hold_duration).astype(lp.hold_duration.dtype),
                           hold_speed=jnp.where(tracker_state.still, 0.0, lp.hold_speed).astype(lp.hold_speed.dtype))
         state = EnvState(line=ls, params=lp_h, upstream_scale=jnp.ones(len(env.config.fixed), jnp.float32),
                          step=jnp.asarray(0, jnp.int32), extras={})
-        return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty)
+        return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty,
+                                   window=True)
 
-    safe, flagged = jax.vmap(hypothesis)(event, margin)
+    safe, flagged = jax.vmap(hypothesis)(event, margin, window)
     return jnp.min(safe, axis=0), jnp.any(flagged, axis=0)
 
 

@@ -215,13 +215,11 @@ class HeatingLine:
         tail = head_position - params.bar_length - pitch * jnp.arange(cfg.n_bars, dtype=dtype)
         segment_mass = params.mass_per_metre * self.segment_length(params)
         if cfg.n_radial == 1:
-            h0 = enthalpy(t0 if rings is None else rings[0], params.cp_scale)
+            h0 = enthalpy(t0, params.cp_scale)  # the one ring's temperature (its own maximum)
             initial_heat = jnp.sum(h0) * segment_mass
         else:
-            if rings is None:
-                h0 = jnp.broadcast_to(enthalpy(t0, params.cp_scale), (cfg.n_radial,) + shape)
-            else:
-                h0 = enthalpy(rings, params.cp_scale)
+            h0 = (jnp.broadcast_to(enthalpy(t0, params.cp_scale), (cfg.n_radial,) + shape) if rings is None
+                  else enthalpy(rings, params.cp_scale))
             initial_heat = jnp.sum(h0 * self._ring_area_fraction(dtype)) * segment_mass
         zero = jnp.zeros((), dtype)
         return LineState(
