@@ -29,6 +29,7 @@ from jaxforge.agents.distributed import initialize as initialize_distributed
 from jaxforge.agents.finetune import make_finetune
 from jaxforge.agents.ppo import initial_params, make_train, normalizer
 from jaxforge.devices import batch_mesh, mesh_size
+from jaxforge.env.heating import READS_FULL
 from jaxforge.experiment import Experiment, build_env, describe, experiment_from_args
 from jaxforge.experiment import sweep as sweeps
 from jaxforge.experiment.artifact import load_policy_state, policy_templates
@@ -394,8 +395,10 @@ class FinetunePhase(Phase):
 NETWORK_FIELDS = (("hidden", "--hidden"), ("activation", "--activation"), ("normalize_obs", "--normalize-obs"))
 INIT_FROM_ALLOWED = ("Allowed: another line file of the same layout (zones, coils per zone, pyrometers, controlled "
                      "zones: a calibrated or refitted twin of the same line), another mode, scenario, reward, PPO "
-                     "settings, seeds; the observation (--observation, and --segments for a segment observation) "
-                     "and the network (--hidden, --activation, --normalize-obs) must be the source run's")
+                     "settings, seeds; the observation (--observation, and --segments for a segment observation; "
+                     "a 'full' source may start an 'estimated' or 'tracked' run, the same observation read from "
+                     "an estimate) and the network (--hidden, --activation, --normalize-obs) must be the source "
+                     "run's")
 
 
 def _layout(desc: dict, line_file) -> dict:
@@ -432,7 +435,8 @@ def check_init_from(exp: Experiment) -> Path:
     layout = [f"{k} {a[k]} vs {b[k]}" for k in a if k in b and None not in (a[k], b[k]) and a[k] != b[k]]
     if layout:
         diffs.append(f"line layout ({src_desc.get('line_file')} vs {desc['line_file']}): " + ", ".join(layout))
-    if src_desc["observation"] != desc["observation"]:
+    if src_desc["observation"] != desc["observation"] and not (src_desc["observation"] == "full"
+                                                               and desc["observation"] in READS_FULL):
         diffs.append(f"observation {src_desc['observation']!r} vs {desc['observation']!r} (--observation)")
     if src_desc["num_actions"] != desc["num_actions"]:
         diffs.append(f"action size {src_desc['num_actions']} vs {desc['num_actions']} (one per controlled zone)")

@@ -53,6 +53,11 @@ from jaxforge.twin import pyrometers as pyr
 
 MODES = ("normal", "warm-hold", "production")
 OBSERVATIONS = ("full", "pyrometer", "estimated", "tracked")
+#: The observations that are the "full" one read from an estimate instead of the twin's own temperatures: the
+#: same grid, the same layout and scale ("estimated": the ensemble filter's segment temperatures of one bar;
+#: "tracked": the bar tracker's bound along the line).  A policy trained on "full" reads them as they are
+#: (``--init-from`` carries it over, docs/training.md).
+READS_FULL = ("estimated", "tracked")
 SENSORS = ("ideal", "faulty")
 SHIELDS = ("auto", "on", "off")
 SAFETY_FILTERS = ("on", "off")
