@@ -422,7 +422,8 @@ def test_init_from_refuses_another_layout_observation_or_network_before_compilin
         assert training.check_init_from(tiny(tmp_path, init_from=str(source_run), mode="warm-hold", lr=1e-4,
                                              line=str(_fitted_line(tmp_path)))) == source_run
         # And the full observation read from an estimate (the same grid): a 'full' source starts an 'estimated' run.
-        assert training.check_init_from(tiny(tmp_path, init_from=str(source_run), observation="estimated")) == source_run
+        estimated = tiny(tmp_path, init_from=str(source_run), observation="estimated")
+        assert training.check_init_from(estimated) == source_run
     assert seen.compiled == [] and seen.traced == []
     assert not (tmp_path / "adapted").exists()
 
