@@ -223,3 +223,96 @@ def test_the_planner_on_a_radial_line_starts_from_the_bars_rings(tmp_path):
     # One period's solve from there: a plan within the power bounds, cheaper than the recipe's.
     action, _, best = jax.jit(planner.act)(bar, recipe)
     assert np.all(np.abs(np.asarray(action)) <= 1.0) and float(best) < float(jax.jit(planner.cost)(recipe, bar))
+
+
+# ------------------------------------------------------------------------------------------ production
+def _production(max_steps=60, stop_interval=120.0, stop_duration=(30.0, 200.0), **env_config):
+    from jaxforge.env import core_env
+    from jaxforge.twin import default_line, line_config
+
+    plant = dataclasses.replace(default_line(), stop_interval=stop_interval, stop_duration=stop_duration)
+    cfg = EnvConfig(line=line_config(plant, n_segments=8), mode="production", plant=plant, **env_config)
+    env = wrap(core_env(cfg))
+    return env, env.default_params("nominal", max_steps=max_steps)
+
+
+def test_the_shift_planner_cost_is_the_envs_objective_over_every_bar():
+    """On the nominal line (the planner's twin is the plant) the horizon's tracking cost of a schedule, without
+    the terminal term, equals the production env's own objective over the same periods: every bar in the heater,
+    the pieces cut at the shear and a slot refilled within the horizon (the run lasts long enough for one)."""
+    from jaxforge.control import ShiftPlanner
+    from jaxforge.env import episode_objective
+    from jaxforge.env.heating import OBJECTIVE_TERMS
+
+    env, params = _production()
+    core = env.unwrapped
+    planner = ShiftPlanner(env, params, MpcConfig(horizon=30, iterations=1, terminal_weight=0.0))
+    _, state = core.reset(jax.random.PRNGKey(5), params)
+    state = core.without_stops(state)
+    recipe = planner.initial_plan()
+    actions = recipe + 0.2 * jnp.sin(jnp.arange(30.0))[:, None] * jnp.asarray([1.0, -1.0, 0.5])
+
+    def env_objective(state):
+        def body(carry, a):
+            s, sums, cut = carry
+            _, s2, _, _, _, info = core.step(jax.random.PRNGKey(0), s, a, params)
+            emptied = jnp.any(jnp.all(s2.line.sheared, axis=-1) & ~jnp.all(s.line.sheared, axis=-1))
+            return (s2, tuple(t + info[k] for t, k in zip(sums, OBJECTIVE_TERMS)), cut | emptied), None
+
+        zero = jnp.asarray(0.0, jnp.float32)
+        (_, sums, emptied), _ = jax.lax.scan(body, (state, (zero, zero, zero), jnp.asarray(False)), actions)
+        return episode_objective(*sums, overheat_weight=planner.cfg.overheat_weight), sums[1], emptied
+
+    want, pieces, emptied = jax.jit(env_objective)(state)
+    track, growth = jax.jit(planner.member_cost)(actions, jax.tree.map(lambda x: x[0], planner.members),
+                                                 planner.upstream[0], planner.line_from_env(state))
+    assert float(pieces) >= 8 and bool(emptied)  # a whole bar cut within the horizon, its slot refilled
+    assert float(track) == pytest.approx(float(want), rel=1e-4, abs=1e-5)
+    assert float(growth) == 0.0  # far below the limit at these powers
+
+
+def test_the_shift_planner_does_not_read_how_long_a_stop_lasts():
+    """Two shifts alike but for how long the stop under way will last (the env's draws): the MPC's action is the
+    same; a stop 60 s further on (where the strokes have taken the bars) gives another (the comparison can see
+    a difference)."""
+    env, params = _production()
+    core = env.unwrapped
+    _, state = core.reset(jax.random.PRNGKey(2), params)
+    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    state = state.replace(params=state.params.replace(hold_start=f32(0.0), hold_duration=f32(100.0)))
+    step = jax.jit(lambda s: core.step(jax.random.PRNGKey(0), s, jnp.zeros(3), params)[1])
+    for _ in range(4):
+        state = step(state)
+    assert int(state.line.mode) != 0  # stopped
+    longer = state.replace(params=state.params.replace(hold_duration=f32(1500.0)),
+                           production=state.production.replace(
+                               stop_duration=state.production.stop_duration.at[:].set(1500.0)))
+    mpc = ctl.mpc(env, params, MpcConfig(horizon=6, iterations=3))
+    act = jax.jit(lambda s: mpc.act(mpc.params, mpc.init(mpc.params, s), None, s, jax.random.PRNGKey(0))[0])
+    a, b = np.asarray(act(state)), np.asarray(act(longer))
+    np.testing.assert_array_equal(a, b)
+    later = state
+    for _ in range(12):
+        later = step(later)
+    assert int(later.line.mode) != 0 and not np.array_equal(np.asarray(act(later)), a)
+
+
+def test_the_mpc_on_shifts_keeps_every_piece_closer_than_the_recipe():
+    """Closed loop on two short shifts with stops (every controller on the same ones, the line's interlock on every
+    zone as in an experiment: a warm-hold stroke takes pieces back under zone 2, which no controlled zone can
+    cool): the MPC over every bar in the heater puts the pieces closer to 1070 C than the recipe, every one in
+    the required window and none above the limit."""
+    from jaxforge.evaluate.shifts import run_shifts, shift_metrics
+
+    env, params = _production(max_steps=80, stop_interval=100.0, stop_duration=(30.0, 120.0), safety_filter="on",
+                              safety_zones="all")
+    keys = episode_keys(jax.random.PRNGKey(11), 2)
+    recipe_w = env.controlled_power(jnp.asarray(env.config.plant.recipe_power, jnp.float32))
+    rows = {}
+    for c in (ctl.recipe(env, params, recipe_w, 0.15e6), ctl.mpc(env, params, MpcConfig(horizon=8, iterations=3))):
+        rows[c.name] = shift_metrics(run_shifts(env, params, c, keys), env.spec)
+    m, r = rows["mpc"], rows["recipe"]
+    assert m["pieces"] == r["pieces"] > 0 and m["pieces_stop"] > 0  # the same bars through the same stops
+    assert m["stops_per_shift"] >= 1
+    assert m["mean_abs_error"] < 0.7 * r["mean_abs_error"]
+    assert m["shifts_overheated"] == 0 and m["fraction_required"] == 1.0

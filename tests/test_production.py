@@ -193,8 +193,9 @@ def test_the_evaluation_suite_hands_a_production_env_to_the_shift_evaluation(mon
     env, params = _production(max_steps=20)
     make_env = lambda scenario, observation=None: (env, params)  # noqa: E731
     assert suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1))["mode"] == "production" and len(calls) == 1
-    with pytest.raises(ValueError, match="MPC"):
-        suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1, mpc=True))
+    # The MPC rows go with it (the shift planner: tests/test_mpc.py).
+    assert suite.evaluate(make_env, [], EvalConfig(episodes=2, seed=1, mpc=True))["mode"] == "production"
+    assert len(calls) == 2 and calls[1][2].mpc
 
 
 def test_production_runs_on_another_line():

@@ -34,6 +34,12 @@ mode.  It learns of a downstream stop when the line reports it (as the PID does:
 :meth:`~jaxforge.env.HeatingEnv.is_holding`); in a warm hold the pattern and its end are known (they are the
 line's).
 
+Continuous production (:class:`ShiftPlanner`, on a :class:`~jaxforge.env.production.ProductionEnv`): the same
+solve over every bar in the heater (:class:`MeasuredLine`), the bars that empty a slot within the horizon replaced
+by new ones at the trajectory's entry temperature.  A stop is known only as the line reports it (stopped, and for
+how long), never how long it will last: the model holds the line's mode over the horizon (running: no stop;
+stopped: the warm-hold strokes go on), and the plan follows the line when it changes.
+
 The control layer knows the env and the twin, never the evaluation or an application: the evaluation wraps
 :class:`Planner` as a controller (:func:`jaxforge.evaluate.controllers.mpc`), the edge controller calls
 :meth:`Planner.compiled` directly.
@@ -281,3 +287,123 @@ class Planner:
             return 0.5 * (action + 1.0) * self.p_max, nxt, best
 
         return jax.jit(next_powers)
+
+
+@struct.dataclass
+class MeasuredLine:
+    """What the shift planner starts from in continuous production: every bar slot of the heater (the production
+    env's layout) and the line's mode as the line reports it.  No stop's end: nobody knows it."""
+
+    temperature: jnp.ndarray  # (n_slots, n_segments) C; on a radial twin (n_slots, n_segments, n_radial), core first
+    sheared: jnp.ndarray  # (n_slots, n_segments) bool: cut at the shear (or left before the shift)
+    tail: jnp.ndarray  # (n_slots,) m, each bar's tail
+    time: jnp.ndarray  # s into the shift
+    mode: jnp.ndarray  # int32, NORMAL (running) or WARM_HOLD (stopped)
+    mode_time: jnp.ndarray  # s in that mode: into the stop, or since the restart
+
+
+class ShiftPlanner(Planner):
+    """:class:`Planner` for continuous production (module docstring): the horizon's cost over every bar in the
+    heater.  ``env`` a production env (:class:`~jaxforge.env.production.ProductionEnv`, wrapped or not)."""
+
+    def __init__(self, env, env_params, cfg: MpcConfig = MpcConfig()):
+        if env.config.mode != "production":
+            raise ValueError(f"ShiftPlanner plans continuous production: EnvConfig.mode must be 'production', got "
+                             f"{env.config.mode!r} (the one-bar episode has Planner)")
+        super().__init__(env, env_params, cfg)
+        self.n_slots = getattr(env, "unwrapped", env).n_slots
+        self.model = HeatingLine(dataclasses.replace(env.config.model, n_bars=self.n_slots, hold_repeat=True))
+
+    def line_from_env(self, env_state) -> MeasuredLine:
+        """Every bar of a production env state as the twin has it (its surface temperatures, every ring on a radial
+        twin), and the line's mode.  Nothing of the shift's stop draws (``state.production``) is read."""
+        lp, ls = env_state.params, env_state.line
+        radial = self.model.config.n_radial > 1
+        temps = (self.env.line.ring_temperature if radial else self.env.line.temperature)(lp, ls)
+        return MeasuredLine(temperature=temps, sheared=ls.sheared, tail=ls.tail, time=ls.time, mode=ls.mode,
+                            mode_time=ls.mode_time)
+
+    def line_from_tracker(self, env_state) -> MeasuredLine:
+        """Every bar as the bar tracker of a production env state has it (``state.extras["tracker"]``, built from
+        what the line measures: an upper bound of each piece, :mod:`jaxforge.estimate.tracking`), the line's mode
+        as the line reports it."""
+        core = getattr(self.env, "unwrapped", self.env)
+        if "tracker" not in env_state.extras:
+            raise ValueError("ShiftPlanner.line_from_tracker needs an env that tracks the bars (EnvConfig.observation "
+                             "or safety_state 'tracked')")
+        tracker = env_state.extras["tracker"]
+        tl = tracker.line
+        temps = core.tracker.temperature(core.tracker_params(self.env_params), tracker)
+        return MeasuredLine(temperature=temps, sheared=tl.sheared, tail=tl.tail, time=env_state.line.time,
+                            mode=jnp.where(env_state.line.mode != NORMAL, WARM_HOLD, NORMAL).astype(jnp.int32),
+                            mode_time=env_state.line.mode_time)
+
+    @staticmethod
+    def measured(temperature, sheared, tail, time_s, stopped, mode_time) -> MeasuredLine:
+        """A :class:`MeasuredLine` from host values: every slot's segment temperatures (C) and whether each piece is
+        cut, the tails (m), the shift time (s), whether the line is stopped and for how long it has been stopped
+        (or running since the restart), s."""
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return MeasuredLine(temperature=f(temperature), sheared=jnp.asarray(sheared, bool), tail=f(tail),
+                            time=f(time_s), mode=jnp.asarray(WARM_HOLD if stopped else NORMAL, jnp.int32),
+                            mode_time=f(mode_time))
+
+    def _model_params(self, lp):
+        """A member's line with the line's mode held over the horizon: no stop starts (``hold_start`` inf) and a
+        stop under way does not end (``hold_duration`` inf), its strokes repeating every pattern
+        (``hold_cycle``, the line's pattern)."""
+        inf = jnp.asarray(jnp.inf, lp.hold_start.dtype)
+        return lp.replace(hold_cycle=lp.hold_duration, hold_start=inf, hold_duration=inf)
+
+    def _line_state(self, lp, line: MeasuredLine):
+        n_radial = self.model.config.n_radial
+        want = (self.n_slots, self.model.config.n_segments) + ((n_radial,) if n_radial > 1 else ())
+        if line.temperature.shape != want:
+            raise ValueError(f"MeasuredLine.temperature must have shape {want} (every bar slot" + (
+                ", every ring of every segment, core first" if n_radial > 1 else "") + f"), got "
+                f"{line.temperature.shape}")
+        rings = dict(ring_temperature_c=line.temperature) if n_radial > 1 else dict(temperature_c=line.temperature)
+        ls = self.model.initial_state(lp, **rings)
+        return ls.replace(tail=jnp.asarray(line.tail, ls.tail.dtype), sheared=line.sheared,
+                          time=jnp.asarray(line.time, ls.time.dtype), mode=line.mode,
+                          mode_time=jnp.asarray(line.mode_time, ls.mode_time.dtype),
+                          hold_done=jnp.asarray(line.mode != NORMAL))
+
+    def member_cost(self, actions, lp, upstream, line: MeasuredLine):
+        """(tracking cost, K of growth above limit - margin) of ``actions`` (horizon, n) for one member, over every
+        piece of every bar: the pieces cut within the horizon, the live pieces' growth above the limit's margin,
+        and at the horizon's end the pieces in the controlled zones against the target profile."""
+        env, env_params, cfg = self.env, self.env_params, self.cfg
+        lp = self._model_params(lp)
+        ls0 = self._line_state(lp, line)
+        st0 = EnvState(line=ls0, params=lp, upstream_scale=upstream, step=jnp.asarray(0, jnp.int32), extras={})
+        # A slot that empties within the horizon takes a bar at the trajectory's entry temperature: it enters far
+        # from the controlled zones, so within a horizon only its place in the queue matters.
+        stock = jnp.broadcast_to(env.target_at(0.0, lp, env_params), ls0.max_temperature.shape)
+        limit = env.spec.max_temperature - cfg.constraint_margin
+
+        def live_excess(ls, sheared):
+            return jnp.sum(jnp.where(sheared, 0.0, jax.nn.relu(ls.max_temperature - limit)))
+
+        def body(carry, a):
+            st, sums, growth = carry
+            fed = st.replace(line=self.model.feed(lp, st.line, stock))
+            controlled = 0.5 * (jnp.clip(a, -1.0, 1.0) + 1.0) * self.p_max
+            ls, _ = self.model.step(lp, fed.line, env.zone_powers(fed, env_params, controlled))
+            new = fed.replace(line=ls)
+            terms = env.objective_terms(fed, new, env_params)
+            # Growth above the margin of the pieces on the line this period (a refilled slot's old maxima go).
+            growth = growth + live_excess(ls, fed.line.sheared) - live_excess(fed.line, fed.line.sheared)
+            return (new, tuple(s + terms[k] for s, k in zip(sums, OBJECTIVE_TERMS)), growth), None
+
+        zero = jnp.asarray(0.0, jnp.float32)
+        (st, sums, growth), _ = jax.lax.scan(body, (st0, (zero, zero, zero), zero), actions)
+        track = episode_objective(*sums, overheat_weight=cfg.overheat_weight)
+        if cfg.terminal_weight > 0:
+            ls = st.line
+            centres = self.model.segment_centres(lp, ls.tail)
+            inside = ~ls.sheared & (centres >= self._controlled_start) & (centres < lp.line_length)
+            dev = (self.model.temperature(lp, ls) - env.target_at(centres, lp, env_params)) / EXIT_ERROR_SCALE
+            track = track + cfg.terminal_weight * jnp.sum(jnp.where(inside, dev**2, 0.0)) / jnp.maximum(
+                jnp.sum(inside), 1)
+        return track, growth

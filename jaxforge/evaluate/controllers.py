@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.control import MpcConfig, Planner
+from jaxforge.control import MpcConfig, Planner, ShiftPlanner
 from jaxforge.devices import map_batches
 from jaxforge.evaluate.rollout import Controller, cost, run_episodes_jax
 
@@ -206,17 +206,31 @@ def mpc(env, env_params, cfg: MpcConfig = MpcConfig(), estimated: bool | None = 
     periods optimised on the twin from the bar as it is now, the first applied, the rest (shifted) the next
     period's warm start (the controller's memory).  ``estimated``: start from the estimator's mean instead of
     the twin's state (default: when the env's observation is "estimated"); ``initial_plan`` (horizon, n)
-    actions: the first period's warm start (default: the recipe), the controller's params."""
-    planner = Planner(env, env_params, cfg)
-    estimated = env.config.observation == "estimated" if estimated is None else estimated
-    if estimated and env.config.observation != "estimated":
-        raise ValueError("mpc estimated=True needs an env with observation 'estimated' (the estimator in the loop)")
+    actions: the first period's warm start (default: the recipe), the controller's params.  On a production env
+    (:class:`jaxforge.control.ShiftPlanner`) every bar in the heater: from the bar tracker's bound where the env
+    tracks the bars (what the line measures; ``estimated`` default True there), else from the twin's state."""
+    production = env.config.mode == "production"
+    planner = (ShiftPlanner if production else Planner)(env, env_params, cfg)
+    if production:  # what the line measures: the bar tracker's bound, where the env tracks the bars
+        tracks = getattr(env, "unwrapped", env).tracking
+        estimated = tracks if estimated is None else estimated
+        if estimated and not tracks:
+            raise ValueError("mpc estimated=True on a production env needs the bar tracker (observation or "
+                             "safety_state 'tracked')")
+    else:
+        estimated = env.config.observation == "estimated" if estimated is None else estimated
+        if estimated and env.config.observation != "estimated":
+            raise ValueError("mpc estimated=True needs an env with observation 'estimated' (the estimator in the loop)")
 
     def init(params, env_state):
         return {"plan": params}
 
     def act(params, memory, obs, env_state, key):
-        action, plan, _ = planner.act(planner.bar_from_env(env_state, estimated), memory["plan"])
+        if production:
+            start = planner.line_from_tracker(env_state) if estimated else planner.line_from_env(env_state)
+        else:
+            start = planner.bar_from_env(env_state, estimated)
+        action, plan, _ = planner.act(start, memory["plan"])
         return action, {"plan": plan}
 
     plan = planner.initial_plan() if initial_plan is None else jnp.asarray(initial_plan, jnp.float32)

@@ -10,6 +10,7 @@ the electrical energy per tonne sheared.  The classical controllers (recipe, PID
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -22,6 +23,10 @@ from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_families, run_per_key
 from jaxforge.evaluate.seeds import seed_summary
+
+#: Shifts per compiled batch of an MPC row (the memory of its backward passes through every bar: about 5 MB per
+#: shift at the default horizon).
+MPC_BATCH = 100
 
 COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired",
           "pieces_stop_required", "abs_error_sum", "stops_started", "tonnes")
@@ -168,7 +173,10 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
     result = {"mode": "production", "shifts": cfg.episodes, "seed": cfg.seed, "primary_scenario": primary,
               "settings": {"recipe_w": recipe_w.tolist(), "pid": gains, "hold_w": hold_w, "tune_shifts": n_tune,
                            "optimum_shifts": min(cfg.optimum_episodes, cfg.episodes),
-                           "optimum_iterations": cfg.optimum_iterations},
+                           "optimum_iterations": cfg.optimum_iterations,
+                           **({"mpc": {name: dataclasses.asdict(c) for name, c in cfg.mpc_configs()},
+                               "mpc_shifts": {name: cfg.mpc_row_episodes(name) for name, _ in cfg.mpc_configs()}}
+                              if cfg.mpc_configs() else {})},
               "scenarios": {}}
     first_shift = {}
     for scenario in cfg.scenarios:
@@ -182,6 +190,20 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
         rows.update({name: shift_metrics(r, env.spec) for name, r in records.items()})
         log(f"{scenario}: {', '.join(records)} on {cfg.episodes} shifts ({time.time() - t0:.0f} s)")
         entry = {"controllers": rows, "seeds": seed_summary(rows)}
+        n_mpc = 0
+        for name, mpc_cfg in cfg.mpc_configs():  # receding horizon over every bar (jaxforge.control.ShiftPlanner)
+            n_mpc = max(n_mpc, cfg.mpc_row_episodes(name))
+            t0 = time.time()
+            planner = ctl.mpc(env, env_params, mpc_cfg, name=name)
+            records[name] = run_shifts(env, env_params, planner, eval_keys[:cfg.mpc_row_episodes(name)],
+                                       batch=MPC_BATCH)
+            rows[name] = dict(shift_metrics(records[name], env.spec), seconds=time.time() - t0)
+            log(f"{scenario}: {name} on the first {cfg.mpc_row_episodes(name)} shifts (horizon {mpc_cfg.horizon} "
+                f"periods, {mpc_cfg.iterations} Adam steps per period, {mpc_cfg.members} member(s), "
+                f"{time.time() - t0:.0f} s)")
+        if 0 < n_mpc < cfg.episodes:  # every controller on the MPC's shifts: a paired comparison
+            entry["mpc_shifts"] = {name: shift_metrics(jax.tree.map(lambda x: x[:n_mpc], r), env.spec)
+                                   for name, r in records.items() if len(r["pieces"]) >= n_mpc}
         n = min(cfg.optimum_episodes, cfg.episodes)
         if n:
             t0 = time.time()
@@ -194,7 +216,7 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
                                    initial_loss=float(np.mean(losses["initial_loss"])),
                                    final_loss=float(np.mean(losses["final_loss"])))
             entry["optimum_shifts"] = {name: shift_metrics(jax.tree.map(lambda x: x[:n], r), env.spec)
-                                       for name, r in records.items()}
+                                       for name, r in records.items() if len(r["pieces"]) >= n}
             log(f"{scenario}: optimum on the first {n} shifts, {cfg.optimum_iterations} Adam steps (loss "
                 f"{rows['optimum']['initial_loss']:.3g} -> {rows['optimum']['final_loss']:.3g}, "
                 f"{time.time() - t0:.0f} s)")
@@ -204,6 +226,8 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
                         + (f" (optimum: first {n})" if n else "")))
         if n:
             log(shift_table(entry["optimum_shifts"], f"the same controllers on the optimum's {n} shifts"))
+        if "mpc_shifts" in entry:
+            log(shift_table(entry["mpc_shifts"], f"the same controllers on the MPC's {n_mpc} shifts"))
         # The shift the figures show: among the first 50, the one with the most stops (at most 3).
         stops = np.minimum(records["recipe"]["stops_started"][:50], 3)
         first_shift[scenario] = (env, env_params, int(np.argmax(stops)))
@@ -216,6 +240,8 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
             figures = []
             env, env_params, i = first_shift[primary]
             shown = [p for p in policies if p.name.endswith("deterministic")][:1] or list(policies)[:1]
+            shown += [ctl.mpc(env, env_params, c, name=name) for name, c in cfg.mpc_configs()[:1]
+                      if i < cfg.mpc_row_episodes(name)]
             for c in shown + [ctl.recipe(env, env_params, recipe_w, hold_w)]:
                 _, traj = run_shifts(env, env_params, c, eval_keys[i:i + 1], trajectory=True)
                 path = out_dir / f"shift_{c.name}_{primary}.png"

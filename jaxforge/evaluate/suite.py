@@ -130,8 +130,6 @@ def evaluate(make_env: Callable, policies: list[Controller], cfg: EvalConfig, ou
         raise ValueError(f"evaluate needs episodes >= 1 and a resolved seed >= 0, got {cfg.episodes}, {cfg.seed}")
     cfg = dataclasses.replace(cfg, optimum_episodes=min(cfg.optimum_episodes, cfg.episodes))
     if getattr(make_env(cfg.scenarios[0])[0], "episode_metric_names", None) == PRODUCTION_METRICS:
-        if cfg.mpc_configs():
-            raise ValueError("evaluation mpc/mpc_robust: the MPC plans one bar; it has no production (shift) mode yet")
         return evaluate_shifts(make_env, policies, cfg, out_dir, hold_w, training_csv, log)
     t_start = time.time()
     root = jax.random.PRNGKey(cfg.seed)
