@@ -8,7 +8,10 @@ control, not of the channel) for ``--hours`` of line time at ``--speedup``.  The
 counts over every piece it cut after the controller took the line (the env's bookkeeping: desired and required
 windows, pieces in the heater during a stop), the hottest element, the stops, and the controller's latency; the
 controller's record is checked to hold every bar that left the line while it ran, each piece as the PLC cut it.
-The edge's safety filter runs on its bar tracker (``--safety-filter off`` to leave it out).
+The edge's safety filter runs on its bar tracker (``--safety-filter off`` to leave it out).  ``--controller mpc``:
+the shift planner (``control RUN_DIR --controller mpc``: receding horizon over every bar on the edge's bar tracker)
+in place of the run's policy, on the same line; its own section of RESULTS.md.  Its solve takes tens of ms a cycle
+(bench/mpc.py): run it at a speed-up that leaves the period longer than that (``--speedup 50``: 100 ms).
 
 Prints JSON, writes bench/deploy_production.json and its section of bench/RESULTS.md.  About 2 minutes of wall time
 per 10 hours of line time at speed-up 500 (the edge's cycle takes ~10 ms of the 10 ms period there: it keeps up
@@ -33,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MARK = "<!-- bench/deploy_production.py -->"
+MARK_MPC = "<!-- bench/deploy_production.py mpc -->"
 COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired", "pieces_stop_required",
           "stops_started")
 
@@ -46,7 +50,7 @@ def free_endpoint() -> str:
 
 
 def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, record: Path,
-        safety_filter: bool = True) -> dict:
+        safety_filter: bool = True, controller: str = "policy") -> dict:
     from jaxforge.deploy.edge import EdgeController, PolicyModel
     from jaxforge.deploy.plc import TwinPLC
     from jaxforge.experiment import build_env, load_config
@@ -57,7 +61,12 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
     env, params = build_env(exp, scenario, observation="full", safety_filter="off")
     endpoint = free_endpoint()
     plc = TwinPLC(env, params, endpoint=endpoint, speedup=speedup, seed=seed)
-    model = PolicyModel.load(run_dir, safety_filter=safety_filter)  # on: the filter on the edge's bar tracker
+    if controller == "mpc":  # the shift planner on the edge's bar tracker (control --controller mpc)
+        from jaxforge.control import MpcConfig
+
+        model = PolicyModel.mpc(run_dir, MpcConfig(), safety_filter=safety_filter)
+    else:
+        model = PolicyModel.load(run_dir, safety_filter=safety_filter)  # on: the filter on the edge's bar tracker
     ctl = EdgeController(model, endpoint=endpoint, record=record, request_timeout=2.0, max_backoff=0.5)
     cycles = int(round(hours * 3600.0 / float(params.line.control_period)))
     start = {}
@@ -98,8 +107,8 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
     no_stop = d["pieces"] - d["pieces_stop"]
     lat = np.asarray(ctl.latencies_ms)
     return {
-        "run": str(run_dir), "scenario": scenario, "seed": seed, "hours": hours, "speedup": speedup,
-        "safety_filter": "on (the bar tracker)" if safety_filter else "off",
+        "run": str(run_dir), "controller_kind": controller, "scenario": scenario, "seed": seed, "hours": hours,
+        "speedup": speedup, "safety_filter": "on (the bar tracker)" if safety_filter else "off",
         "cycles": plc.cycle - start["cycle"], "wall_seconds": wall, "stops": int(d["stops_started"]),
         "pieces": int(d["pieces"]), "pieces_stop": int(d["pieces_stop"]),
         "fraction_desired": d["pieces_desired"] / max(d["pieces"], 1),
@@ -120,8 +129,12 @@ def run(run_dir: Path, hours: float, speedup: float, scenario: str, seed: int, r
 
 def write_section(results: dict, path: Path) -> None:
     m, r = results["machine"], results
-    lines = [MARK, f"## A production policy deployed (`python bench/deploy_production.py {r['run']} --hours "
-                   f"{r['hours']:g} --scenario {r['scenario']}`, {m['cpu']}, {m['cores']} cores, {m['date']})", "",
+    mpc = r.get("controller_kind") == "mpc"
+    mark = MARK_MPC if mpc else MARK
+    title = ("The shift planner (MPC) deployed" if mpc else "A production policy deployed") + (
+        f" (`python bench/deploy_production.py {r['run']}" + (" --controller mpc" if mpc else "")
+        + f" --hours {r['hours']:g} --speedup {r['speedup']:g} --scenario {r['scenario']}`")
+    lines = [mark, f"## {title}, {m['cpu']}, {m['cores']} cores, {m['date']})", "",
              f"The twin PLC in continuous production ({r['scenario']} scenario, seed {r['seed']}) and the edge "
              f"controller over OPC-UA on loopback, {r['hours']:g} h of line time at speed-up {r['speedup']:g} "
              f"({r['wall_seconds']:.0f} s wall); figures from the PLC's counts of every piece cut after the "
@@ -135,10 +148,10 @@ def write_section(results: dict, path: Path) -> None:
              f"{100 * r['fraction_desired_stop']:.2f} % | {100 * r['fraction_required']:.2f} % | "
              f"{r['outside_required']} | {r['peak_element_c']:.1f} | {r['recorded_bars']} | "
              f"{len(r['bars_missing'])} of {r['bars_checked']} | "
-             f"{r['controller']['latency_ms_median']:.1f} / {r['controller']['latency_ms_p95']:.1f} |", MARK, ""]
+             f"{r['controller']['latency_ms_median']:.1f} / {r['controller']['latency_ms_p95']:.1f} |", mark, ""]
     from throughput import replace_section
 
-    replace_section(path, MARK, lines)
+    replace_section(path, mark, lines)
 
 
 def main():
@@ -151,6 +164,8 @@ def main():
     ap.add_argument("--seed", type=int, default=1000003, help="the PLC's draws (default: the evaluation's seed)")
     ap.add_argument("--safety-filter", choices=("on", "off"), default="on",
                     help="the edge's safety filter on its bar tracker (default on; off: the policy and the shield alone)")
+    ap.add_argument("--controller", choices=("policy", "mpc"), default="policy",
+                    help="the run's policy, or the shift planner (MPC) on its line (control --controller mpc)")
     ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file)")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_production.json"))
     ap.add_argument("--results", type=Path, default=Path(__file__).with_name("RESULTS.md"))
@@ -164,7 +179,7 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         record = args.record or Path(d) / "record.sqlite"
         results = {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
-                                               record, args.safety_filter == "on")}
+                                               record, args.safety_filter == "on", args.controller)}
     args.out.write_text(json.dumps(results, indent=2))
     write_section(results, args.results)
     print(json.dumps(results, indent=2))

@@ -139,6 +139,7 @@ def time_production(cycles: int) -> dict:
         filtered += int(np.any(flagged))
         stopped += int(m["Mode"] != "normal")
         plc.setpoints = np.asarray(power, np.float64)  # the line applies what the edge sends
+        plc._last_write = time.monotonic()  # and the edge's heartbeat with it (no OPC-UA here): no watchdog recipe
     rows = {k: _stats(v) for k, v in lat.items()}
     return {"rows": rows, "filtered_cycles": filtered, "stopped_cycles": stopped,
             "period_s": float(params.line.control_period), "restarts": tracker.restarts,

@@ -281,6 +281,13 @@ def write_results(results: dict, path: Path) -> None:
                   f"{'met' if d['meets_1_s_p95'] else 'NOT met'}. The policy's inference (64x64 actor-critic, one "
                   f"observation, jitted): median {pol['inference_ms_median']:.3f} ms, p95 "
                   f"{pol['inference_ms_p95']:.3f} ms.", ""]
+        if "production" in m:
+            q = m["production"]
+            lines += [f"Continuous production (`ShiftPlanner`: every bar in the heater, {q['bar_slots']} slots of "
+                      f"{q['segments']} segments), horizon {q['horizon']}, {q['iterations']} steps, {q['calls']} calls "
+                      f"along a held-out shift under the recipe ({q['stopped_calls']} of them stopped): median "
+                      f"{q['solve_ms_median']:.1f} ms, p95 {q['solve_ms_p95']:.1f} ms, compile {q['compile_s']:.1f} s.",
+                      ""]
     radial = path.with_name("radial.json")
     if radial.is_file():
         rad = json.loads(radial.read_text())

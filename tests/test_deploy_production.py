@@ -3,6 +3,7 @@ the edge controller on a production policy over OPC-UA on loopback.  Needs the d
 
 import asyncio
 import sqlite3
+import time
 
 import jax
 import numpy as np
@@ -213,3 +214,38 @@ def test_a_production_policy_needs_the_production_line(production_run, free_endp
 
     with pytest.raises(SetupError, match="serve-twin --mode production"):
         asyncio.run(main())
+
+
+def test_the_edge_runs_the_shift_planner_on_the_bar_tracker(production_run):
+    """``control --controller mpc`` on a production run: the shift planner from the edge's bar tracker (every bar in
+    the heater, from what the line publishes), the shield and the filter after it.  Driving the twin PLC through
+    stops it keeps the pieces closer to 1070 C than the recipe on the same line draws (the PLC's recipe alone, no
+    filter: some of its pieces leave above 1090 C after a stop), every one in 1010-1090 C."""
+    from jaxforge.control import MpcConfig
+
+    run_dir, cfg = production_run
+    model = PolicyModel.mpc(run_dir, MpcConfig(horizon=8, iterations=3))
+    assert model.production and model.needs_tracker and model.safety_filter
+    p_max = model.p_max
+    errors = {}
+    for name in ("recipe", "mpc"):
+        plc = _plc(cfg)
+        tracker = HeaterTracker(model)
+        stopped, powers = 0, []
+        for _ in range(200):
+            plc.step()
+            m = plc.values()
+            if name == "mpc":
+                power, _, _ = model.decide_measured(m, tracker.observe(m))
+                assert np.all((power >= 0) & (power <= p_max + 1e-6))
+                plc.setpoints = np.asarray(power, np.float64)
+                plc._last_write = time.monotonic()  # the edge's heartbeat (no OPC-UA here): no watchdog recipe
+                powers.append(power)
+            stopped += m["Mode"] != "normal"
+        exits = np.concatenate([np.asarray(t) for _, t in plc.history])
+        errors[name] = np.mean(np.abs(exits - 1070.0))
+        assert len(exits) >= 4 * SEGMENTS
+    assert np.all((exits >= 1010.0) & (exits <= 1090.0)), exits
+    assert stopped > 10 and tracker.restarts == 0
+    assert np.ptp(np.asarray(powers), axis=0).max() > 1e4  # the plan follows the line, not a constant
+    assert errors["mpc"] < 0.7 * errors["recipe"], errors

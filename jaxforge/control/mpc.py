@@ -324,19 +324,25 @@ class ShiftPlanner(Planner):
                             mode_time=ls.mode_time)
 
     def line_from_tracker(self, env_state) -> MeasuredLine:
-        """Every bar as the bar tracker of a production env state has it (``state.extras["tracker"]``, built from
-        what the line measures: an upper bound of each piece, :mod:`jaxforge.estimate.tracking`), the line's mode
-        as the line reports it."""
-        core = getattr(self.env, "unwrapped", self.env)
+        """Every bar as the bar tracker of a production env state has it (``state.extras["tracker"]``), the line's
+        mode as the line reports it (:meth:`line_from_tracker_state`)."""
         if "tracker" not in env_state.extras:
             raise ValueError("ShiftPlanner.line_from_tracker needs an env that tracks the bars (EnvConfig.observation "
                              "or safety_state 'tracked')")
-        tracker = env_state.extras["tracker"]
-        tl = tracker.line
-        temps = core.tracker.temperature(core.tracker_params(self.env_params), tracker)
-        return MeasuredLine(temperature=temps, sheared=tl.sheared, tail=tl.tail, time=env_state.line.time,
-                            mode=jnp.where(env_state.line.mode != NORMAL, WARM_HOLD, NORMAL).astype(jnp.int32),
-                            mode_time=env_state.line.mode_time)
+        ls = env_state.line
+        return self.line_from_tracker_state(env_state.extras["tracker"], ls.time, ls.mode != NORMAL, ls.mode_time)
+
+    def line_from_tracker_state(self, tracker_state, time_s, stopped, mode_time) -> MeasuredLine:
+        """Every bar as a bar tracker has it (:mod:`jaxforge.estimate.tracking`, built from what the line measures:
+        an upper bound of each piece), at the line's state: ``time_s`` into the shift, ``stopped``, ``mode_time`` s
+        into the stop (or since the restart).  What the edge controller plans from."""
+        core = getattr(self.env, "unwrapped", self.env)
+        tl = tracker_state.line
+        temps = core.tracker.temperature(core.tracker_params(self.env_params), tracker_state)
+        f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        return MeasuredLine(temperature=temps, sheared=tl.sheared, tail=tl.tail, time=f(time_s),
+                            mode=jnp.where(jnp.asarray(stopped, bool), WARM_HOLD, NORMAL).astype(jnp.int32),
+                            mode_time=f(mode_time))
 
     @staticmethod
     def measured(temperature, sheared, tail, time_s, stopped, mode_time) -> MeasuredLine:

@@ -324,8 +324,7 @@ class PolicyModel:
         art = load_policy(run_dir)
         env, params = art.env, art.env_params
         if env.config.mode == "production":
-            raise SetupError(f"--controller mpc plans one bar; {run_dir} is a continuous-production run (several bars "
-                             f"in the heater): control it with its policy")
+            return PolicyModel._production_mpc(run_dir, art, config or MpcConfig(), shield_margin, safety_filter)
         if env.config.observation == "pyrometer":
             raise SetupError(f"--controller mpc plans on the segment temperatures; {run_dir} is a pyrometer-only run "
                              f"(train it with --observation full or estimated, whose env carries the estimator)")
@@ -353,6 +352,46 @@ class PolicyModel:
                             env.config.line.n_segments, env, params, safety_filter, needs_rings=radial)
         model.warm_up()
         carried.update(plan=planner.initial_plan(), time=np.inf)  # the warm-up's call is not a bar
+        return model
+
+    @staticmethod
+    def _production_mpc(run_dir: Path, art, config, shield_margin: float, safety_filter: bool) -> "PolicyModel":
+        """The shift planner (:class:`jaxforge.control.ShiftPlanner`) on a continuous-production run's line: every
+        bar in the heater from the bar tracker's bound (what the line measures), the line's mode as it reports it;
+        the plan carried from cycle to cycle as the next warm start; the shield on the pyrometers and (``safety_filter``)
+        the env's filter on the tracker after it, as for the run's policy."""
+        from jaxforge.control import ShiftPlanner
+
+        env, params = art.env, art.env_params
+        lp = params.line
+        planner = ShiftPlanner(env, params, config)  # validates the settings
+        tp = env.tracker_params(params)
+        shield = _shield(env, lp, env.config.plant.spec.max_temperature - shield_margin, segments=False)
+
+        @jax.jit
+        def plan_and_check(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state, plan):
+            line = planner.line_from_tracker_state(tracker_state, time_s, stopped, mode_time)
+            action, plan, _ = planner.act(line, plan)
+            power = 0.5 * (action + 1.0) * planner.p_max
+            power, shielded = shield(power, pyrometers, present, 0.0, pyrometers, pyrometer_ok)
+            if not safety_filter:
+                return power, shielded, jnp.zeros(power.shape, bool), plan
+            power, filtered = tracked_safe_power(env, params, tp, tracker_state, power)
+            return power, shielded, filtered, plan
+
+        carried = {"plan": planner.initial_plan()}
+
+        def decide(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state):
+            power, shielded, filtered, carried["plan"] = plan_and_check(
+                pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state, carried["plan"])
+            return power, shielded, filtered
+
+        model = PolicyModel(f"mpc({run_dir.name})", decide, "tracked",
+                            np.asarray(env.controlled_power(lp.zone_max_power), np.float64), env.config.plant,
+                            env.config.line.n_segments, env, params, safety_filter, production=True,
+                            needs_tracker=True)
+        model.warm_up()
+        carried["plan"] = planner.initial_plan()  # the warm-up's call is not the line's
         return model
 
     def warm_up(self):
