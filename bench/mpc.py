@@ -7,7 +7,8 @@
   at the deployed settings (the ``deployed`` entry).
 * Continuous production (``--production``, on by default): the shift planner
   (:class:`jaxforge.control.ShiftPlanner`, every bar in the heater) at the deployed settings, on states along a
-  held-out shift of the default line (40 segments, 9 bar slots) under the recipe, stops included.
+  held-out shift of the default line (40 segments, 9 bar slots) under the recipe (stopped ones where the shift
+  draws a stop within them: the JSON counts them).
 * For comparison: the policy's inference (the actor-critic of the default size, 64x64, random weights: what
   a trained policy costs is the same), jitted, one observation.
 
@@ -77,7 +78,7 @@ def bench_solve(env, params, states, horizon: int, iterations: int, members: int
 
 def bench_production(calls: int, horizon: int, iterations: int) -> dict:
     """The shift planner's solve on the production line, on ``calls`` states of one held-out shift under the
-    recipe (every 7th period: running and stopped), the warm start carried as in deployment."""
+    recipe (every 7th period), the warm start carried as in deployment."""
     from jaxforge.experiment import Experiment, build_env
 
     env, params = build_env(Experiment().replace(env=dict(mode="production")), "held-out")

@@ -316,3 +316,43 @@ def test_the_mpc_on_shifts_keeps_every_piece_closer_than_the_recipe():
     assert m["stops_per_shift"] >= 1
     assert m["mean_abs_error"] < 0.7 * r["mean_abs_error"]
     assert m["shifts_overheated"] == 0 and m["fraction_required"] == 1.0
+
+
+def test_the_shift_planner_starts_from_the_tracker_and_holds_a_still_line_at_rest():
+    """From the bar tracker (what the line measures): every live piece in the heater at or above the twin's own
+    temperature (the tracker is an upper bound), matched bar by bar; and a line stopped without its strokes
+    ("stopped", ``MeasuredLine.still``) stays at rest in the planner's model, where a warm hold moves the bars."""
+    from jaxforge.control import ShiftPlanner
+    from jaxforge.twin import WARM_HOLD
+
+    env, params = _production(observation="tracked")
+    core = env.unwrapped
+    planner = ShiftPlanner(env, params, MpcConfig(horizon=4, iterations=2))
+    _, state = jax.jit(core.reset)(jax.random.PRNGKey(4), params)
+    step = jax.jit(lambda s: core.step(jax.random.PRNGKey(0), s, jnp.zeros(3), params)[1])
+    for _ in range(6):
+        state = step(state)
+    line = planner.line_from_tracker(state)
+    serial = np.asarray(state.extras["tracker"].serial)
+    bars = np.asarray(state.production.bar_number)
+    truth = np.asarray(core.line.temperature(state.params, state.line))
+    centres = np.asarray(core.line.segment_centres(state.params, state.line.tail))
+    checked = 0
+    for j, s in enumerate(serial):
+        (i,) = np.flatnonzero(bars == s)
+        live = ~np.asarray(state.line.sheared)[i] & (centres[i] >= 0.0)
+        assert np.all(np.asarray(line.temperature)[j][live] >= truth[i][live] - 0.01)  # to float32 rounding
+        checked += int(live.sum())
+    assert checked > 20
+    member = jax.tree.map(lambda x: x[0], planner.members)
+    zone_power = jnp.asarray(env.config.plant.recipe_power, jnp.float32)
+
+    def tails_after(still):
+        held = line.replace(mode=jnp.asarray(WARM_HOLD, jnp.int32), mode_time=jnp.asarray(0.0), still=jnp.asarray(still))
+        lp = planner._model_params(member, held)
+        return np.asarray(planner.model.step(lp, planner._line_state(lp, held), zone_power)[0].tail)
+
+    np.testing.assert_array_equal(tails_after(True), np.asarray(line.tail))
+    assert not np.allclose(tails_after(False), np.asarray(line.tail))
+    power, plan, _ = planner.compiled()(line, planner.initial_plan())
+    assert np.all(np.isfinite(np.asarray(power))) and plan.shape == (4, 3)

@@ -59,7 +59,7 @@ from jaxforge.env import episode_objective
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EXIT_ERROR_SCALE, OBJECTIVE_TERMS, EnvState
 from jaxforge.env.wrappers import randomise_line
-from jaxforge.twin import NORMAL, WARM_HOLD, HeatingLine
+from jaxforge.twin import NORMAL, STOPPED, WARM_HOLD, HeatingLine
 
 
 def _f(default, help, **kw):
@@ -300,6 +300,7 @@ class MeasuredLine:
     time: jnp.ndarray  # s into the shift
     mode: jnp.ndarray  # int32, NORMAL (running) or WARM_HOLD (stopped)
     mode_time: jnp.ndarray  # s in that mode: into the stop, or since the restart
+    still: jnp.ndarray = False  # bool: stopped without the warm-hold strokes (the line's "stopped"), the bars at rest
 
 
 class ShiftPlanner(Planner):
@@ -320,8 +321,9 @@ class ShiftPlanner(Planner):
         lp, ls = env_state.params, env_state.line
         radial = self.model.config.n_radial > 1
         temps = (self.env.line.ring_temperature if radial else self.env.line.temperature)(lp, ls)
-        return MeasuredLine(temperature=temps, sheared=ls.sheared, tail=ls.tail, time=ls.time, mode=ls.mode,
-                            mode_time=ls.mode_time)
+        return MeasuredLine(temperature=temps, sheared=ls.sheared, tail=ls.tail, time=ls.time,
+                            mode=jnp.where(ls.mode != NORMAL, WARM_HOLD, NORMAL).astype(jnp.int32),
+                            mode_time=ls.mode_time, still=ls.mode == STOPPED)
 
     def line_from_tracker(self, env_state) -> MeasuredLine:
         """Every bar as the bar tracker of a production env state has it (``state.extras["tracker"]``), the line's
@@ -340,26 +342,28 @@ class ShiftPlanner(Planner):
         tl = tracker_state.line
         temps = core.tracker.temperature(core.tracker_params(self.env_params), tracker_state)
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+        stopped = jnp.asarray(stopped, bool)
         return MeasuredLine(temperature=temps, sheared=tl.sheared, tail=tl.tail, time=f(time_s),
-                            mode=jnp.where(jnp.asarray(stopped, bool), WARM_HOLD, NORMAL).astype(jnp.int32),
-                            mode_time=f(mode_time))
+                            mode=jnp.where(stopped, WARM_HOLD, NORMAL).astype(jnp.int32), mode_time=f(mode_time),
+                            still=stopped & tracker_state.still)
 
     @staticmethod
-    def measured(temperature, sheared, tail, time_s, stopped, mode_time) -> MeasuredLine:
+    def measured(temperature, sheared, tail, time_s, stopped, mode_time, still=False) -> MeasuredLine:
         """A :class:`MeasuredLine` from host values: every slot's segment temperatures (C) and whether each piece is
         cut, the tails (m), the shift time (s), whether the line is stopped and for how long it has been stopped
-        (or running since the restart), s."""
+        (or running since the restart), s; ``still``: stopped without the strokes."""
         f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
         return MeasuredLine(temperature=f(temperature), sheared=jnp.asarray(sheared, bool), tail=f(tail),
                             time=f(time_s), mode=jnp.asarray(WARM_HOLD if stopped else NORMAL, jnp.int32),
-                            mode_time=f(mode_time))
+                            mode_time=f(mode_time), still=jnp.asarray(bool(stopped) and bool(still)))
 
-    def _model_params(self, lp):
+    def _model_params(self, lp, line: MeasuredLine):
         """A member's line with the line's mode held over the horizon: no stop starts (``hold_start`` inf) and a
         stop under way does not end (``hold_duration`` inf), its strokes repeating every pattern
-        (``hold_cycle``, the line's pattern)."""
+        (``hold_cycle``, the line's pattern), none where the line is stopped still (``hold_speed`` 0)."""
         inf = jnp.asarray(jnp.inf, lp.hold_start.dtype)
-        return lp.replace(hold_cycle=lp.hold_duration, hold_start=inf, hold_duration=inf)
+        speed = jnp.where(jnp.asarray(line.still, bool), 0.0, lp.hold_speed).astype(lp.hold_speed.dtype)
+        return lp.replace(hold_cycle=lp.hold_duration, hold_start=inf, hold_duration=inf, hold_speed=speed)
 
     def _line_state(self, lp, line: MeasuredLine):
         n_radial = self.model.config.n_radial
@@ -380,7 +384,7 @@ class ShiftPlanner(Planner):
         piece of every bar: the pieces cut within the horizon, the live pieces' growth above the limit's margin,
         and at the horizon's end the pieces in the controlled zones against the target profile."""
         env, env_params, cfg = self.env, self.env_params, self.cfg
-        lp = self._model_params(lp)
+        lp = self._model_params(lp, line)
         ls0 = self._line_state(lp, line)
         st0 = EnvState(line=ls0, params=lp, upstream_scale=upstream, step=jnp.asarray(0, jnp.int32), extras={})
         # A slot that empties within the horizon takes a bar at the trajectory's entry temperature: it enters far

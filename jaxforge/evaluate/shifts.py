@@ -192,14 +192,17 @@ def evaluate_shifts(make_env, policies: list, cfg, out_dir=None, hold_w: float =
         entry = {"controllers": rows, "seeds": seed_summary(rows)}
         n_mpc = 0
         for name, mpc_cfg in cfg.mpc_configs():  # receding horizon over every bar (jaxforge.control.ShiftPlanner)
-            n_mpc = max(n_mpc, cfg.mpc_row_episodes(name))
+            n_mpc = min(n_mpc or cfg.episodes, cfg.mpc_row_episodes(name))  # the shifts every MPC row ran
             t0 = time.time()
             planner = ctl.mpc(env, env_params, mpc_cfg, name=name)
             records[name] = run_shifts(env, env_params, planner, eval_keys[:cfg.mpc_row_episodes(name)],
                                        batch=MPC_BATCH)
-            rows[name] = dict(shift_metrics(records[name], env.spec), seconds=time.time() - t0)
-            log(f"{scenario}: {name} on the first {cfg.mpc_row_episodes(name)} shifts (horizon {mpc_cfg.horizon} "
-                f"periods, {mpc_cfg.iterations} Adam steps per period, {mpc_cfg.members} member(s), "
+            # What it plans from: the bar tracker's bound (what the line measures) or, without one, the twin's state
+            # of every piece (which no line measures: an upper bound of what an MPC can do there).
+            start = "tracker" if getattr(env, "unwrapped", env).tracking else "twin state"
+            rows[name] = dict(shift_metrics(records[name], env.spec), seconds=time.time() - t0, start=start)
+            log(f"{scenario}: {name} on the first {cfg.mpc_row_episodes(name)} shifts from the {start} (horizon "
+                f"{mpc_cfg.horizon} periods, {mpc_cfg.iterations} Adam steps per period, {mpc_cfg.members} member(s), "
                 f"{time.time() - t0:.0f} s)")
         if 0 < n_mpc < cfg.episodes:  # every controller on the MPC's shifts: a paired comparison
             entry["mpc_shifts"] = {name: shift_metrics(jax.tree.map(lambda x: x[:n_mpc], r), env.spec)
