@@ -78,7 +78,8 @@ def write_section(results: dict, path: Path) -> None:
              f"{r['shifts']} {r['scenario']} shifts of the evaluation's seed {r['seed']} ({r['wall_seconds']:.0f} s)"
              + ("; the other rows from the run's evaluation of the same shifts" if r.get("against") else "") + ".", "",
              "| controller | pieces | never in a stop, 1060-1080 C | in a stop, 1060-1080 C | 1010-1090 C | scrapped | "
-             "shifts > 1100 C | hottest element (C) | kWh/t |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "shifts > 1100 C | hottest element (C) | kWh/t |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, x in rows.items():
         if x.get("tune_shifts") is not None:
             name = f"{name} (tuned on {x['tune_shifts']} training shift{'s' if x['tune_shifts'] != 1 else ''})"

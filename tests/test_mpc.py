@@ -348,7 +348,8 @@ def test_the_shift_planner_starts_from_the_tracker_and_holds_a_still_line_at_res
     zone_power = jnp.asarray(env.config.plant.recipe_power, jnp.float32)
 
     def tails_after(still):
-        held = line.replace(mode=jnp.asarray(WARM_HOLD, jnp.int32), mode_time=jnp.asarray(0.0), still=jnp.asarray(still))
+        held = line.replace(mode=jnp.asarray(WARM_HOLD, jnp.int32), mode_time=jnp.asarray(0.0),
+                            still=jnp.asarray(still))
         lp = planner._model_params(member, held)
         return np.asarray(planner.model.step(lp, planner._line_state(lp, held), zone_power)[0].tail)
 

@@ -358,8 +358,8 @@ class PolicyModel:
     def _production_mpc(run_dir: Path, art, config, shield_margin: float, safety_filter: bool) -> "PolicyModel":
         """The shift planner (:class:`jaxforge.control.ShiftPlanner`) on a continuous-production run's line: every
         bar in the heater from the bar tracker's bound (what the line measures), the line's mode as it reports it;
-        the plan carried from cycle to cycle as the next warm start; the shield on the pyrometers and (``safety_filter``)
-        the env's filter on the tracker after it, as for the run's policy."""
+        the plan carried from cycle to cycle as the next warm start; the shield on the pyrometers and
+        (``safety_filter``) the env's filter on the tracker after it, as for the run's policy."""
         from jaxforge.control import ShiftPlanner
 
         env, params = art.env, art.env_params
