@@ -216,7 +216,7 @@ class Planner:
 
         def body(carry, a):
             st, sums = carry
-            controlled = 0.5 * (jnp.clip(a, -1.0, 1.0) + 1.0) * self.p_max
+            controlled = self.action_power(a)
             ls, _ = self.model.step(lp, st.line, env.zone_powers(st, env_params, controlled))
             new = st.replace(line=ls)
             terms = env.objective_terms(st, new, env_params)
@@ -268,6 +268,10 @@ class Planner:
         better = final_l < best_l
         return jnp.where(better, a, best_a), jnp.where(better, final_l, best_l), hist
 
+    def action_power(self, action):
+        """The controlled zones' powers (W) of actions in [-1, 1] (clipped there): [0, P_max]."""
+        return 0.5 * (jnp.clip(action, -1.0, 1.0) + 1.0) * self.p_max
+
     @staticmethod
     def shift(plan):
         """The plan one period on: drop the period just applied, repeat the last."""
@@ -284,7 +288,7 @@ class Planner:
 
         def next_powers(bar, warm):
             action, nxt, best = self.act(bar, warm)
-            return 0.5 * (action + 1.0) * self.p_max, nxt, best
+            return self.action_power(action), nxt, best
 
         return jax.jit(next_powers)
 
@@ -398,7 +402,7 @@ class ShiftPlanner(Planner):
         def body(carry, a):
             st, sums, growth = carry
             fed = st.replace(line=self.model.feed(lp, st.line, stock))
-            controlled = 0.5 * (jnp.clip(a, -1.0, 1.0) + 1.0) * self.p_max
+            controlled = self.action_power(a)
             ls, _ = self.model.step(lp, fed.line, env.zone_powers(fed, env_params, controlled))
             new = fed.replace(line=ls)
             terms = env.objective_terms(fed, new, env_params)

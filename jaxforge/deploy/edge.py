@@ -372,7 +372,7 @@ class PolicyModel:
         def plan_and_check(pyrometers, present, time_s, stopped, mode_time, pyrometer_ok, tracker_state, plan):
             line = planner.line_from_tracker_state(tracker_state, time_s, stopped, mode_time)
             action, plan, _ = planner.act(line, plan)
-            power = 0.5 * (action + 1.0) * planner.p_max
+            power = planner.action_power(action)
             power, shielded = shield(power, pyrometers, present, 0.0, pyrometers, pyrometer_ok)
             if not safety_filter:
                 return power, shielded, jnp.zeros(power.shape, bool), plan
