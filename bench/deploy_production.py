@@ -13,6 +13,11 @@ the shift planner (``control RUN_DIR --controller mpc``: receding horizon over e
 in place of the run's policy, on the same line; its own section of RESULTS.md.  Its solve takes tens of ms a cycle
 (bench/mpc.py): run it at a speed-up that leaves the period longer than that (``--speedup 50``: 100 ms).
 
+``--compare-filter``: issue 20's cost of the safety filter at the edge, the same deployment twice (the filter off,
+then on; the bar tracker runs in both, as the tracked policy observes it): the cycle's latency of each and the
+difference, the filter's own cost per control step as the deployed controller pays it; its own section of
+RESULTS.md and JSON (bench/deploy_production_filter.json).
+
 Prints JSON, writes bench/deploy_production.json and its section of bench/RESULTS.md.  About 2 minutes of wall time
 per 10 hours of line time at speed-up 500 (the edge's cycle takes ~10 ms of the 10 ms period there: it keeps up
 only if the machine is otherwise idle; speed-up 200 is safe).
@@ -37,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 MARK = "<!-- bench/deploy_production.py -->"
 MARK_MPC = "<!-- bench/deploy_production.py mpc -->"
+MARK_FILTER = "<!-- bench/deploy_production.py filter -->"
 COUNTS = ("pieces", "pieces_desired", "pieces_required", "pieces_stop", "pieces_stop_desired", "pieces_stop_required",
           "stops_started")
 
@@ -154,6 +160,34 @@ def write_section(results: dict, path: Path) -> None:
     replace_section(path, mark, lines)
 
 
+def write_filter_section(off: dict, on: dict, path: Path) -> dict:
+    """The filter's cost at the edge from two deployments of the same run, the filter off and on (``run``'s
+    results): the section of RESULTS.md, and the comparison as a dict."""
+    m = on["machine"]
+    lat = {name: (r["controller"]["latency_ms_median"], r["controller"]["latency_ms_p95"])
+           for name, r in (("off", off), ("on", on))}
+    added = (lat["on"][0] - lat["off"][0], lat["on"][1] - lat["off"][1])
+    out = {"run": on["run"], "machine": m, "latency_ms": lat, "added_ms_median": added[0], "added_ms_p95": added[1],
+           "target_ms": 1.0, "met": bool(added[1] <= 1.0)}
+    rows = [f"| {name} | {r['controller']['cycles']} | {r['controller']['filter_cycles']} | "
+            f"{lat[name][0]:.2f} | {lat[name][1]:.2f} | {r['peak_element_c']:.1f} | {r['outside_required']} |"
+            for name, r in (("off", off), ("on", on))]
+    lines = [MARK_FILTER, f"## The safety filter's cost at the edge, deployed (`python bench/deploy_production.py "
+             f"{on['run']} --compare-filter --hours {on['hours']:g} --speedup {on['speedup']:g} --scenario "
+             f"{on['scenario']}`, {m['cpu']}, {m['cores']} cores, {m['date']})", "",
+             "The same deployment twice, one after the other (the twin PLC and the edge over OPC-UA on loopback, the "
+             "run's policy and its bar tracker in both; the tracker runs either way, the tracked policy observes "
+             "it): the edge's cycle from reading the line to writing the setpoints, without and with the filter.", "",
+             "| filter | cycles | cycles filtered | latency median (ms) | latency p95 (ms) | hottest element (C) | "
+             "outside 1010-1090 C |", "| --- | --- | --- | --- | --- | --- | --- |", *rows, "",
+             f"The filter adds {added[0]:.2f} ms at the median and {added[1]:.2f} ms at the 95th percentile per control "
+             f"step (issue 20: at most 1 ms; {'met' if out['met'] else 'not met'}).", MARK_FILTER, ""]
+    from throughput import replace_section
+
+    replace_section(path, MARK_FILTER, lines)
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run_dir", type=Path, help="a production run on the pyrometers (train.py --mode production "
@@ -166,6 +200,9 @@ def main():
                     help="the edge's safety filter on its bar tracker (default on; off: the policy and the shield alone)")
     ap.add_argument("--controller", choices=("policy", "mpc"), default="policy",
                     help="the run's policy, or the shift planner (MPC) on its line (control --controller mpc)")
+    ap.add_argument("--compare-filter", action="store_true",
+                    help="the deployment twice, the filter off and on: its cost per control step at the edge "
+                         "(bench/deploy_production_filter.json, its own section of RESULTS.md)")
     ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file)")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_production.json"))
     ap.add_argument("--results", type=Path, default=Path(__file__).with_name("RESULTS.md"))
@@ -176,10 +213,20 @@ def main():
         raise SystemExit(f"--speedup must be in (0, 2000], got {args.speedup}")
     from throughput import machine
 
-    with tempfile.TemporaryDirectory() as d:
-        record = args.record or Path(d) / "record.sqlite"
-        results = {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
-                                               record, args.safety_filter == "on", args.controller)}
+    def deployed(filter_on: bool) -> dict:
+        with tempfile.TemporaryDirectory() as d:
+            record = args.record or Path(d) / "record.sqlite"
+            return {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
+                                                record, filter_on, args.controller)}
+
+    if args.compare_filter:
+        off, on = deployed(False), deployed(True)
+        comparison = write_filter_section(off, on, args.results)
+        path = args.out.with_name("deploy_production_filter.json")
+        path.write_text(json.dumps({"comparison": comparison, "off": off, "on": on}, indent=2))
+        print(json.dumps(comparison, indent=2))
+        return 1 if any(r["bars_missing"] or r["bars_wrong"] for r in (off, on)) else 0
+    results = deployed(args.safety_filter == "on")
     args.out.write_text(json.dumps(results, indent=2))
     write_section(results, args.results)
     print(json.dumps(results, indent=2))
