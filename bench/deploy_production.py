@@ -203,7 +203,9 @@ def main():
     ap.add_argument("--compare-filter", action="store_true",
                     help="the deployment twice, the filter off and on: its cost per control step at the edge "
                          "(bench/deploy_production_filter.json, its own section of RESULTS.md)")
-    ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file)")
+    ap.add_argument("--record", type=Path, default=None, help="the controller's record (default: a temporary file; "
+                                                              "with --compare-filter one per deployment, "
+                                                              "NAME-filter-off / -on)")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_production.json"))
     ap.add_argument("--results", type=Path, default=Path(__file__).with_name("RESULTS.md"))
     args = ap.parse_args()
@@ -216,6 +218,8 @@ def main():
     def deployed(filter_on: bool) -> dict:
         with tempfile.TemporaryDirectory() as d:
             record = args.record or Path(d) / "record.sqlite"
+            if args.compare_filter and args.record:  # each deployment its own record: the check reads it whole
+                record = record.with_name(f"{record.stem}-filter-{'on' if filter_on else 'off'}{record.suffix}")
             return {"machine": machine(), **run(args.run_dir, args.hours, args.speedup, args.scenario, args.seed,
                                                 record, filter_on, args.controller)}
 
