@@ -34,7 +34,8 @@ def episodes(env, params, action, n_envs, seed=0):
                 _, s, _, _, _, info = jax.vmap(env.step_env, (0, 0, None, None))(jax.random.split(k, n_envs), s,
                                                                                  action, params)
                 return s, {k_: info[k_] for k_ in ("peak_temperature", "zone_power", "filter_active",
-                                                   "filter_power_cut", "power_fault", "pieces")}
+                                                   "filter_power_cut", "power_fault", "pieces",
+                                                   "exit_temperature")}
             return jax.lax.scan(body, state, jax.random.split(k_run, n_steps))[1]
         _RUNS[key] = jax.jit(run)
     out = _RUNS[key](jax.random.split(jax.random.PRNGKey(seed), n_envs), params, jnp.asarray(action, jnp.float32),
@@ -78,6 +79,14 @@ def test_the_filter_holds_every_element_below_the_limit_under_all_zones_at_maxim
     unavoidable = episodes(off, params, -full, 16, seed=5)["peak_temperature"].max(axis=0)
     limit = env.spec.max_temperature - float(params.safety_margin)
     assert np.all(info["peak_temperature"].max(axis=0) <= np.maximum(limit, unavoidable) + 1e-3)
+    # And within reach of the required window: no element under a controlled zone above its top plus
+    # ``window_margin`` (3 K), so no piece leaves the shear above it; with the limit alone (``inf``) the same
+    # episodes shear pieces up to 1092.7 C.
+    top = env.spec.required_high
+    assert np.nanmax(info["exit_temperature"]) <= top, np.nanmax(info["exit_temperature"])
+    wide = episodes(env, params.replace(window_margin=jnp.asarray(np.inf, jnp.float32)), full, 16, seed=5)
+    assert np.nanmax(wide["exit_temperature"]) > top + 1.0
+    assert np.all(wide["peak_temperature"].max(axis=0) <= np.maximum(limit, unavoidable) + 1e-3)
 
 
 def test_the_interlock_on_the_fixed_zones_holds_what_the_controlled_zones_cannot():
@@ -116,7 +125,9 @@ def test_the_filter_leaves_safe_actions_unchanged_bit_for_bit():
 
 def test_safe_zone_power_returns_the_largest_safe_fraction_below_the_request():
     env = make()
-    params = env.default_params("nominal")
+    # The limit alone (no top at the required window's plus a margin: the first test holds that one), the same
+    # limit in the env's filter, the edge's and ``safe_zone_power`` called here.
+    params = env.default_params("nominal", window_margin=float("inf"))
     _, state = env.reset(jax.random.PRNGKey(0), params)
     step = jax.jit(lambda s, a: env.step_env(jax.random.PRNGKey(1), s, a, params))
     full = jnp.ones(env.num_actions)

@@ -68,10 +68,11 @@ SAFETY_ZONES = ("controlled", "all", "fixed")
 #: simulation) or the bar tracker's bound built from what the line measures (continuous production, as the edge
 #: controller runs it: :mod:`jaxforge.estimate.tracking`).
 SAFETY_STATES = ("twin", "tracked")
-#: K above the required window's top (1090 C on the default line) that the filter on the bar tracker lets an element
-#: under a controlled zone reach in continuous production.  A piece hotter than that there leaves the shear above the
-#: window: the tracked policy's 22 scrapped pieces of 200 held-out shifts all peaked at 1094.7-1096.3 C (under the
-#: 1097 C the temperature limit allows) and left at 1090.0-1091.8 C; held at 1093 C none did (docs/production.md).
+#: K above the required window's top (1090 C on the default line) that the safety filter lets an element under a
+#: controlled zone reach (every mode).  A piece hotter than that there leaves the shear above the window: the tracked
+#: policy's 22 scrapped pieces of 200 held-out shifts all peaked at 1094.7-1096.3 C (under the 1097 C the temperature
+#: limit allows) and left at 1090.0-1091.8 C; held at 1093 C none did (docs/production.md).  A single bar's scrap
+#: after a warm hold is the same kind (docs/training.md, "The window's top in every mode").
 WINDOW_MARGIN_K = 3.0
 
 
@@ -247,8 +248,8 @@ class EnvParams:
     shield_margin: jnp.ndarray  # K below the maximum temperature at which the shield cuts a zone
     safety_margin: jnp.ndarray  # K below the maximum temperature the safety filter keeps every predicted element
     window_margin: jnp.ndarray  # K above the required window's top the safety filter lets an element under a
-    #                             controlled zone reach (continuous production, on the twin or the bar tracker; inf:
-    #                             the temperature limit alone)
+    #                             controlled zone reach (every mode, on the twin or the bar tracker; inf: the
+    #                             temperature limit alone)
     safety_uncertainty: scn.Uncertainty  # the physics ranges the safety filter holds against (default: the scenario's)
     estimator: EstimatorParams  # the estimator's assumptions; its ``line`` is the controller's twin
     pyrometer_faults: pyr.PyrometerFaults  # what "faulty" pyrometers do (EnvConfig.sensors)

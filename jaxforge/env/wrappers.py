@@ -427,16 +427,16 @@ def _only_where_needed(f, needed, ops: dict, c: dict):
 
 
 def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_fixed: bool = False,
-                        fixed_only: bool = False, window: bool = False):
+                        fixed_only: bool = False):
     """The filter on the state ``state`` (an :class:`~jaxforge.env.heating.EnvState`) and the controlled zones'
     requested powers (W): ``(safe controlled powers W, flagged)``.  ``with_fixed`` (static): the fixed zones are
     filtered in the same predictions (the line's interlock: in continuous production, where a warm-hold stroke
     takes pieces that have passed a fixed zone back under it, and with ``EnvConfig.safety_zones = "all"``); then
     also ``(fixed zones' factors, their flags)``.  ``fixed_only`` (static): only the fixed zones may be reduced,
     the controlled zones kept at ``controlled_power`` in the prediction; returns ``(fixed zones' factors, their
-    flags)`` (:func:`fixed_zone_interlock`).  ``window`` (static): the controlled zones' elements are held at most
-    ``params.window_margin`` above the required window's top as well (continuous production, on the twin's state
-    and on the bar tracker's; the fixed zones at the limit alone)."""
+    flags)`` (:func:`fixed_zone_interlock`).  The controlled zones' elements are held at most
+    ``params.window_margin`` above the required window's top as well (every mode, on the twin's state and on the
+    bar tracker's; ``inf``: the limit alone), the fixed zones at the limit alone."""
     lp, ls = state.params, state.line
     u = params.safety_uncertainty if uncertainty is None else uncertainty
     lp_worst = worst_case_line(lp, params.line, u)
@@ -456,9 +456,10 @@ def _filter_zone_powers(env, params, state, controlled_power, uncertainty, with_
     else:
         zones = env.config.controlled
         lo, hi = controlled_zone_bounds(env, params.line)
-    if window and not fixed_only:
+    if not fixed_only:
         # A piece heated past the window's top plus the margin under a controlled zone leaves the shear above the
-        # window (docs/production.md, "The window's top under the controlled zones").
+        # window (docs/production.md, "The window's top under the controlled zones"; a single bar after a warm
+        # hold the same: docs/training.md, "The window's top in every mode").
         ctrl = np.isin(np.asarray(zones, int), np.asarray(env.config.controlled, int))
         limit = jnp.where(jnp.asarray(ctrl), jnp.minimum(limit, env.spec.required_high + params.window_margin), limit)
     temperature = env.line.temperature(lp, ls)
@@ -575,8 +576,7 @@ def tracked_safe_power(env, params, tp: TrackerParams, tracker_state: TrackerSta
                           hold_speed=jnp.where(tracker_state.still, 0.0, lp.hold_speed).astype(lp.hold_speed.dtype))
         state = EnvState(line=ls, params=lp_h, upstream_scale=jnp.ones(len(env.config.fixed), jnp.float32),
                          step=jnp.asarray(0, jnp.int32), extras={})
-        return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty,
-                                   window=True)
+        return _filter_zone_powers(env, nominal, state, jnp.asarray(controlled_power, jnp.float32), uncertainty)
 
     safe, flagged = jax.vmap(hypothesis)(event, margin, window)
     return jnp.min(safe, axis=0), jnp.any(flagged, axis=0)
@@ -613,7 +613,7 @@ class SafetyFilter(Wrapper):
             # The line's interlock: the fixed zones in the same predictions.
             requested, _ = self.action_to_power(action, params)
             safe_ctrl, flagged, fixed_scale, fixed_flag = _filter_zone_powers(self, params, state, requested, None,
-                                                                              with_fixed=True, window=production)
+                                                                              with_fixed=True)
             a = jnp.clip(jnp.where(jnp.isnan(jnp.asarray(action, jnp.float32)), -1.0, action), -1.0, 1.0)
             safe = jnp.where(flagged, self.power_to_action(safe_ctrl, params), a)
             cut = jnp.where(flagged, requested - safe_ctrl, 0.0)

@@ -141,7 +141,7 @@ class EnvSection:
                                    "bar tracker's bound from the pyrometers, powers and bar positions, what the edge "
                                    "controller has; docs/production.md)", choices=SAFETY_STATES)
     safety_margin: float = _f(3.0, "K below the maximum temperature the safety filter keeps every predicted element")
-    window_margin: float = _f(WINDOW_MARGIN_K, "continuous production, the safety filter (on the twin or the bar tracker): K above the "
+    window_margin: float = _f(WINDOW_MARGIN_K, "the safety filter (every mode, on the twin or the bar tracker): K above the "
                                    "required window's top that an element under a controlled zone may reach (a piece "
                                    "hotter there leaves the shear above the window; inf: the temperature limit alone)")
     safety_iterations: int = _f(1, "secant refinements of the safety filter's per-zone power scale (1 to 8)")
