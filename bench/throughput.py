@@ -306,7 +306,8 @@ def write_results(results: dict, path: Path) -> None:
                   f"the target is at least 0.25 ({met}; bench/NOTES.md, \"The radial model\").", ""]
     # Sections other benchmarks write between their own markers (bench/deploy_latency.py) are kept as they are.
     if path.is_file():
-        kept = re.findall(r"(<!-- (bench/[\w.]+) -->\n.*?<!-- \2 -->)", path.read_text(), flags=re.S)
+        # (a mark may name its part after the file: "bench/edge_filter.py production")
+        kept = re.findall(r"(<!-- (bench/[\w.]+(?: [\w-]+)?) -->\n.*?<!-- \2 -->)", path.read_text(), flags=re.S)
         lines += [block for block, _ in kept] + [""]
     safety = path.with_name("safety_filter.json")
     if safety.is_file():
