@@ -323,11 +323,13 @@ def write_results(results: dict, path: Path) -> None:
         lines += ["", "| PPO training, filter | zones filtered | envs | env steps/s |", "| --- | --- | --- | --- |"]
         lines += [f"| {r['safety_filter']} | {r.get('safety_zones', 'controlled' if r['safety_filter'] == 'on' else '-')}"
                   f" | {r['num_envs']} | {r['env_steps_per_second']:,.0f} |" for r in f["training"]]
-        lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the training time"
+        lines += ["", f"The filter adds {100 * f['training_overhead']:.0f} % to the time of a run's first updates"
                   + (f" ({100 * f['training_overhead_all_zones']:.0f} % filtering every zone, `--safety-zones all`)"
                      if "training_overhead_all_zones" in f else "")
                   + f" (medians of {f.get('repeats', 3)} calls of {f['training'][0]['updates_per_call']} updates, "
-                  f"{'the rows timed in turn, ' if 'repeats' in f else ''}one run{f.get('load_note', '')}).", ""]
+                  f"{'the rows timed in turn, ' if 'repeats' in f else ''}one run{f.get('load_note', '')}): the "
+                  "first periods of episodes that start together, mostly before a bar reaches zones 3-5. A whole run "
+                  "costs more: `--whole-run` (its sections below).", ""]
     notes = Path(__file__).with_name("NOTES.md")
     if notes.is_file():
         lines += [notes.read_text()]
