@@ -68,17 +68,22 @@ def bench_call(iterations: int, calls: int) -> dict:
             "scale": [float(s) for s in scale]}
 
 
+def compiled_chunk(exp: Experiment):
+    """``(trainer, initial state, compiled PPO chunk, compile seconds)`` of the experiment ``exp``."""
+    trainer = Trainer(exp)
+    state = trainer.initial_state()
+    t0 = time.perf_counter()
+    program = trainer.chunk_jit.lower(state, trainer.hp).compile()
+    return trainer, state, program, time.perf_counter() - t0
+
+
 def training_program(safety_filter: str, num_envs: int, updates: int, safety_zones: str = "controlled"):
     """A compiled PPO training chunk (default settings) with the filter as given, its initial state, and the
     row's fixed fields."""
     exp = Experiment().replace(ppo=dict(num_envs=num_envs, updates_per_chunk=updates,
                                         total_timesteps=num_envs * 16 * updates * 10),
                                env=dict(safety_filter=safety_filter, safety_zones=safety_zones), eval=dict(episodes=0))
-    trainer = Trainer(exp)
-    state = trainer.initial_state()
-    t0 = time.perf_counter()
-    program = trainer.chunk_jit.lower(state, trainer.hp).compile()
-    compile_s = time.perf_counter() - t0
+    trainer, state, program, compile_s = compiled_chunk(exp)
     run = lambda: program(state, trainer.hp)  # noqa: E731
     _, metrics = jax.block_until_ready(run())  # warm-up; the chunk's filter rate
     row = {"safety_filter": safety_filter, "safety_zones": safety_zones if safety_filter == "on" else "-",
@@ -125,12 +130,9 @@ def bench_whole_training(variants, num_envs: int, total_timesteps: int, init_fro
         exp = Experiment().replace(ppo=dict(num_envs=num_envs, total_timesteps=total_timesteps),
                                    env=dict(safety_filter=safety_filter, safety_zones=zones, window_margin=margin),
                                    eval=dict(episodes=0), finetune=dict(steps=0), run=dict(init_from=init_from))
-        trainer = Trainer(exp)
-        state = trainer.initial_state()
-        t0 = time.perf_counter()
-        program = trainer.chunk_jit.lower(state, trainer.hp).compile()
+        trainer, state, program, compile_s = compiled_chunk(exp)
         runs.append(dict(trainer=trainer, program=program, state=state, seconds=[], filter_rate=[],
-                         compile_seconds=time.perf_counter() - t0, safety_filter=safety_filter,
+                         compile_seconds=compile_s, safety_filter=safety_filter,
                          safety_zones=zones if safety_filter == "on" else "-", window_margin=margin))
     chunks = runs[0]["trainer"].ppo.num_chunks
     for _ in range(chunks):
