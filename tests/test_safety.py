@@ -271,8 +271,10 @@ def test_the_bound_that_skips_the_check_never_skips_a_period_the_check_flags():
             return s, out
         return jax.lax.scan(body, state, jax.random.split(keys[0], int(params.max_steps)))[1]
 
+    # The share of env-periods it lets go unchecked: 0.773 at full power and 0.967 at the recipe (the bound with
+    # every watt at the higher efficiency and no loss, before its second and third passes: 0.756 and 0.952).
     keys = jax.random.split(jax.random.PRNGKey(4), 16)
-    for action in (jnp.ones(env.num_actions), recipe):
+    for action, skipped in ((jnp.ones(env.num_actions), 0.76), (recipe, 0.96)):
         needed, flagged, above = (np.asarray(x) for x in run(keys, jnp.asarray(action, jnp.float32)))
         assert above.max() <= 1e-3 and flagged.any() and not (flagged & ~needed).any()
-        assert (~needed).mean() > 0.2, (~needed).mean()
+        assert (~needed).mean() > skipped, (~needed).mean()

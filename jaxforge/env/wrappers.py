@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EnvState
 from jaxforge.estimate.tracking import TrackerParams, TrackerState
-from jaxforge.physics import enthalpy
+from jaxforge.physics import above_curie_weight, convective_loss, enthalpy, radiative_loss
 from jaxforge.physics import temperature as temperature_of
 from jaxforge.twin import NORMAL, WARM_HOLD
 
@@ -333,22 +333,56 @@ def _filter_rounds(static: dict, ops: dict, c: dict, first_round: int, stop_roun
 
 
 def peak_bound(line, ops: dict):
-    """Each element's highest temperature over the period (C) bounded without the twin: the temperature its
-    enthalpy reaches with every watt its coils can put in and no loss, at the largest coil power per metre
-    and efficiency among the zones that can reach it (a segment lies under at most its length of coil).  The
-    twin's losses only cool an element above the air; one below it is started at the air's temperature (the
-    air warms it by less than 0.01 K in a period).  Also returns where each checked zone can reach, over the
-    movement of one period either way.  Not for rings or axial conduction (heat paths the bound leaves out)."""
+    """Each element's highest temperature over the period (C) bounded without the twin, and where each checked
+    zone can reach over the movement of one period either way.  Not for rings or axial conduction (heat paths
+    the bound leaves out).
+
+    An element's heat balance is its own in 1-D: its enthalpy gains at most the largest coil power per metre
+    among the zones that can reach it (a segment lies under at most its length of coil) times the coupling
+    efficiency, and loses at least its least loss of the period.  Three passes, each from what the last found:
+
+    1. ``hot``: every watt at the higher of the two efficiencies and no loss, an upper bound on every
+       temperature the element takes in the period;
+    2. ``cold``: no gain and the loss at ``hot`` (losses rise with the temperature; the higher of the two
+       emissivities), a lower bound on them;
+    3. the bound: the efficiency the element can have at or above ``cold`` (above the Curie point only the
+       zone's own, 0.25-0.44 on the default line against 0.9 below it) and the loss at ``cold`` subtracted (the
+       lower emissivity), since every sub-step's loss is taken at a temperature at or above it.
+
+    An element below the air is started at the air's temperature (the air warms it by less than 0.01 K in a
+    period).  Passes 2-3 make the bound 2-3 times tighter where it matters, a piece above the Curie point near
+    the limit: a trained DRL_n policy's env-steps that need the check 1.5 % -> 0.07 % (bench/NOTES.md)."""
     lp, ls = ops["lp"], ops["line_state"]
     n_zones, cpz = line.config.n_zones, line.config.coils_per_zone
     start, end = lp.coil_start.reshape(n_zones, cpz), lp.coil_end.reshape(n_zones, cpz)
-    efficiency = jnp.maximum(lp.efficiency_below_curie, lp.efficiency_above_curie)
-    per_metre = ops["zone_power"] / jnp.sum(end - start, axis=-1) * efficiency  # (n_zones,) W/m absorbed
-    pad = jnp.maximum(lp.line_speed, lp.hold_speed) * lp.control_period
+    period, mass, air = lp.control_period, lp.mass_per_metre, lp.ambient_temperature
+    per_metre = (ops["zone_power"] / jnp.sum(end - start, axis=-1))[:, None, None]  # (n_zones, 1, 1) W/m
+    pad = jnp.maximum(lp.line_speed, lp.hold_speed) * period
     heated = zone_reach(line, lp, ls.tail - pad, ls.tail + pad, ls.sheared, start[:, 0], end[:, -1])
-    gain = jnp.max(jnp.where(heated, per_metre[:, None, None], 0.0), axis=0) * lp.control_period
-    start_t = jnp.maximum(ops["temperature"], lp.ambient_temperature)
-    bound = temperature_of(enthalpy(start_t, lp.cp_scale) + gain / lp.mass_per_metre, lp.cp_scale)
+    t0 = jnp.maximum(ops["temperature"], air)
+    h0 = enthalpy(t0, lp.cp_scale)
+    perimeter = jnp.pi * lp.diameter
+
+    def loss(t, eps):  # W/m at the temperature t (C), at or above the air
+        return perimeter * (convective_loss(t, air, 1.0, lp.convection_coefficient, lp.convection_exponent)
+                            + radiative_loss(t, air, 1.0, eps))
+
+    def most_absorbed(efficiency):  # W/m: the largest coupled power among the zones that can reach the element
+        return jnp.max(jnp.where(heated, per_metre * efficiency, 0.0), axis=0)
+
+    above = lp.efficiency_above_curie[:, None, None]
+    hot = temperature_of(h0 + most_absorbed(jnp.maximum(lp.efficiency_below_curie, above)) * period / mass,
+                         lp.cp_scale)
+    lost = jnp.maximum(loss(hot, jnp.maximum(lp.emissivity, lp.liner_emissivity)), 0.0)
+    cold = temperature_of(h0 - lost * period / mass, lp.cp_scale)
+    # The efficiency at the coldest the element can be (the logistic weight rises with the temperature; sharp:
+    # above the Curie point exactly), and the zone's own above it: the higher of the two in the period.
+    w = jnp.where(lp.curie_width > 0, above_curie_weight(cold, lp.curie_temperature, lp.curie_width),
+                  (cold >= lp.curie_temperature).astype(cold.dtype))
+    efficiency = jnp.maximum(above, lp.efficiency_below_curie + (above - lp.efficiency_below_curie) * w[None])
+    least = jnp.where(cold > air, loss(jnp.maximum(cold, air), jnp.minimum(lp.emissivity, lp.liner_emissivity)), 0.0)
+    net = jnp.maximum(most_absorbed(efficiency) - least, 0.0)
+    bound = temperature_of(h0 + net * period / mass, lp.cp_scale)
     checked = zone_reach(line, lp, ls.tail - pad, ls.tail + pad, ls.sheared, ops["zone_lo"], ops["zone_hi"])
     return bound, checked
 
