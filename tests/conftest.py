@@ -22,7 +22,9 @@ import jax  # noqa: E402
 
 # Many tests compile the same small configurations (the tiny trainer, the 10-segment env): a compilation
 # cache shared by the test processes of one run compiles each graph once.
-_CACHE = os.environ.setdefault("JAXFORGE_TEST_COMPILE_CACHE", tempfile.mkdtemp(prefix="jaxforge-xla-cache-"))
+# Made once, by the first process (a worker or subprocess finds it in its environment and makes no directory).
+_CACHE = os.environ.get("JAXFORGE_TEST_COMPILE_CACHE") or tempfile.mkdtemp(prefix="jaxforge-xla-cache-")
+os.environ["JAXFORGE_TEST_COMPILE_CACHE"] = _CACHE
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)  # for the examples run in subprocesses
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")

@@ -245,7 +245,12 @@ def test_the_aggregator_says_bad_while_the_plc_is_down_and_recovers(line, free_e
                 await plc.start_server()
                 await wait_for(cycle_good(cycle), 15, "good again after the PLC's restart")
                 assert await cycle.read_value() > before
-                assert await state.read_value() == "connected" and agg.connections == 2
+                # Reconnected: once, or more where a session opened under load was dropped (3 seen, with three test
+                # processes on two cores); then it stays: no reconnecting in a loop.
+                assert await state.read_value() == "connected" and agg.connections >= 2
+                settled = agg.connections
+                await asyncio.sleep(1.0)
+                assert agg.connections == settled and agg.state == "connected", (agg.connections, settled)
                 await wait_for(lambda: (hmi.state == "connected"), 5, f"the HMI back: {hmi.error}")
                 assert hmi.connections == 1  # its session to the aggregator was never lost
                 # The subscription's notification of the good value may arrive after the read above saw it.

@@ -189,6 +189,8 @@ async def line_server(endpoint: str, title: str, uri: str, security, on_refused,
     server.set_server_name(title)
     server.product_uri = "urn:jaxforge"
     await server.set_application_uri(uri)
+    # The ServerArray's first entry is this server's URI (OPC-UA Part 5); asyncua 2.0 leaves its own default there.
+    await server.get_node(ua.ObjectIds.Server_ServerArray).write_value([uri], ua.VariantType.String)
     await server.set_build_info("urn:jaxforge", "jaxforge", title, _version(), _version(),
                                 datetime.datetime(2026, 1, 1, tzinfo=datetime.timezone.utc))
     await secure_server(server, security, on_refused, name=cert_name or title, uri=uri)
