@@ -307,8 +307,11 @@ class TwinPLC:
         self.alarm_drift, self.drift_text = False, ""  # written by the controller
         self.drift = None if drift is None else drift.validate(plant.n_zones)
         self._state = self._new_bar()
-        # Compile the step now, not in the first cycle.
-        jax.block_until_ready(self._step(self._key, self._state, np.zeros(n, np.float32), self.params)[1])
+        # Compile the step and the measurements now, not in the run: a compile in the loop stalls the line's cycles
+        # (a controller sees stale data).  The measurements of a stepped state too, whose leaves' types differ
+        # from a new bar's (a second program).
+        stepped = self._step(self._key, self._state, np.zeros(n, np.float32), self.params)[1]
+        jax.block_until_ready((self._measure(stepped), self._measure(self._state)))
         self.server = None
         self.nodes = {}
         self._last_exit = np.full(env.config.line.n_segments, np.nan)
