@@ -363,7 +363,7 @@ def peak_bound(line, ops: dict):
     h0 = enthalpy(t0, lp.cp_scale)
     perimeter = jnp.pi * lp.diameter
 
-    def loss(t, eps):  # W/m at the temperature t (C), at or above the air
+    def loss(t, eps):  # W/m at the temperature t (C), at or above the air (0 at the air)
         return perimeter * (convective_loss(t, air, 1.0, lp.convection_coefficient, lp.convection_exponent)
                             + radiative_loss(t, air, 1.0, eps))
 
@@ -373,14 +373,14 @@ def peak_bound(line, ops: dict):
     above = lp.efficiency_above_curie[:, None, None]
     hot = temperature_of(h0 + most_absorbed(jnp.maximum(lp.efficiency_below_curie, above)) * period / mass,
                          lp.cp_scale)
-    lost = jnp.maximum(loss(hot, jnp.maximum(lp.emissivity, lp.liner_emissivity)), 0.0)
+    lost = loss(hot, jnp.maximum(lp.emissivity, lp.liner_emissivity))
     cold = temperature_of(h0 - lost * period / mass, lp.cp_scale)
     # The efficiency at the coldest the element can be (the logistic weight rises with the temperature; sharp:
     # above the Curie point exactly), and the zone's own above it: the higher of the two in the period.
     w = jnp.where(lp.curie_width > 0, above_curie_weight(cold, lp.curie_temperature, lp.curie_width),
                   (cold >= lp.curie_temperature).astype(cold.dtype))
     efficiency = jnp.maximum(above, lp.efficiency_below_curie + (above - lp.efficiency_below_curie) * w[None])
-    least = jnp.where(cold > air, loss(jnp.maximum(cold, air), jnp.minimum(lp.emissivity, lp.liner_emissivity)), 0.0)
+    least = loss(jnp.maximum(cold, air), jnp.minimum(lp.emissivity, lp.liner_emissivity))
     net = jnp.maximum(most_absorbed(efficiency) - least, 0.0)
     bound = temperature_of(h0 + net * period / mass, lp.cp_scale)
     checked = zone_reach(line, lp, ls.tail - pad, ls.tail + pad, ls.sheared, ops["zone_lo"], ops["zone_hi"])
