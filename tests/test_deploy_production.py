@@ -156,7 +156,7 @@ def test_the_production_plc_and_the_edge_refuse_what_they_cannot_do(production_r
 
 
 def test_the_edge_controls_a_production_line_with_stops_and_records_every_bar(production_run, tmp_path,
-                                                                                free_endpoint):
+                                                                                free_endpoint, count_compiles):
     """The edge controller with the production policy on ``serve-twin --mode production``: the line stops and
     restarts under it, and the record has every bar that left the line while it ran, each piece as the PLC cut
     it."""
@@ -177,7 +177,11 @@ def test_the_edge_controls_a_production_line_with_stops_and_records_every_bar(pr
             loop.cancel()
             await plc.stop_server()
 
-    summary = asyncio.run(main())
+    with count_compiles() as seen:
+        summary = asyncio.run(main())
+    # Nothing compiles once both run: a compile blocks the event loop the PLC and the edge share for longer than
+    # the 3 periods (75 ms) the edge waits for a cycle (a JAX index in the PLC's bar accounting did, once per run).
+    assert seen.compiled == [], seen.compiled
     assert summary["bars"] >= 6 and summary["faults"] == 0, summary
     assert plc.setpoint_writes > 50
     db = sqlite3.connect(record)
