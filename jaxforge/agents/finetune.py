@@ -34,6 +34,7 @@ import optax
 from flax import struct
 
 from jaxforge.agents.networks import all_finite
+from jaxforge.devices import batched_with
 from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 #: Fine-tuning steps that train.py runs by default after PPO in warm-hold mode (DRL_wh).
@@ -118,7 +119,8 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
             return (obs, state, sums, counts), None
 
         zero = jnp.zeros((), jnp.float32)
-        carry = (obs, state, (zero, zero, zero), (zero, zero))
+        # Batched from the start under vmap: the body is traced once (devices.batched_with).
+        carry = batched_with((obs, state, (zero, zero, zero), (zero, zero)), key, params, obs_norm)
         (_, _, sums, (desired, overheated)), _ = jax.lax.scan(
             jax.checkpoint(body), carry, jax.random.split(k_noise, n_steps))
         loss = episode_objective(*sums, overheat_weight=config.overheat_weight)

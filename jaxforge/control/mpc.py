@@ -55,6 +55,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from jaxforge.devices import batched_with
 from jaxforge.env import episode_objective
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EXIT_ERROR_SCALE, OBJECTIVE_TERMS, EnvState
@@ -223,7 +224,8 @@ class Planner:
             return (new, tuple(s + terms[k] for s, k in zip(sums, OBJECTIVE_TERMS))), None
 
         zero = jnp.asarray(0.0, jnp.float32)
-        (st, sums), _ = jax.lax.scan(body, (st0, (zero, zero, zero)), actions)
+        carry = batched_with((st0, (zero, zero, zero)), actions, lp, upstream, bar)  # the body traced once under vmap
+        (st, sums), _ = jax.lax.scan(body, carry, actions)
         track = episode_objective(*sums, overheat_weight=cfg.overheat_weight)
         limit = env.spec.max_temperature - cfg.constraint_margin
         excess = lambda t: jnp.sum(jax.nn.relu(t - limit))  # noqa: E731
@@ -262,7 +264,7 @@ class Planner:
             a = jnp.clip(optax.apply_updates(a, upd), -1.0, 1.0)  # projection onto the power bounds
             return (a, opt_state, best_a, best_l), l
 
-        carry = (a0, opt.init(a0), a0, jnp.asarray(jnp.inf, jnp.float32))
+        carry = batched_with((a0, opt.init(a0), a0, jnp.asarray(jnp.inf, jnp.float32)), a0, bar)
         (a, _, best_a, best_l), hist = jax.lax.scan(body, carry, None, length=k)
         final_l = self.cost(a, bar)
         better = final_l < best_l
@@ -411,7 +413,8 @@ class ShiftPlanner(Planner):
             return (new, tuple(s + terms[k] for s, k in zip(sums, OBJECTIVE_TERMS)), growth), None
 
         zero = jnp.asarray(0.0, jnp.float32)
-        (st, sums, growth), _ = jax.lax.scan(body, (st0, (zero, zero, zero), zero), actions)
+        carry = batched_with((st0, (zero, zero, zero), zero), actions, lp, upstream, line)
+        (st, sums, growth), _ = jax.lax.scan(body, carry, actions)
         track = episode_objective(*sums, overheat_weight=cfg.overheat_weight)
         if cfg.terminal_weight > 0:
             ls = st.line

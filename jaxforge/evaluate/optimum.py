@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxforge.devices import map_batches
+from jaxforge.devices import batched_with, map_batches
 from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 
@@ -60,7 +60,8 @@ def episode_loss(env, env_params, cfg: OptimumConfig):
 
         zero = jnp.asarray(0.0, jnp.float32)
         keys = jax.random.split(k_run, actions.shape[0])
-        (_, sums), _ = jax.lax.scan(body, (state, (zero, zero, zero)), (actions, keys))
+        carry = batched_with((state, (zero, zero, zero)), key, actions)  # the body traced once under vmap
+        (_, sums), _ = jax.lax.scan(body, carry, (actions, keys))
         return episode_objective(*sums, overheat_weight=cfg.overheat_weight)
 
     return loss
@@ -96,7 +97,7 @@ def optimise(env, env_params, keys, initial_actions, cfg: OptimumConfig = Optimu
             a = jnp.clip(optax.apply_updates(a, upd), -1.0, 1.0)  # projection onto the power bounds
             return (a, opt_state, best_a, best_l), l
 
-        carry = (a0, opt.init(a0), a0, jnp.asarray(jnp.inf))
+        carry = batched_with((a0, opt.init(a0), a0, jnp.asarray(jnp.inf)), a0, key)
         (a, _, best_a, best_l), hist = jax.lax.scan(body, carry, None, length=cfg.iterations)
         final_l = loss(a, key)
         best_a = jnp.where(final_l < best_l, a, best_a)

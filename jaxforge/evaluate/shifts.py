@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.devices import batched_with
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_families, run_per_key
@@ -68,7 +69,8 @@ def _shift(env, env_params, controller: Controller, trajectory: bool):
         zero_i = jnp.asarray(0, jnp.int32)
         extra = dict(episode_return=jnp.asarray(0.0), power_faults=zero_i, filter_steps=zero_i,
                      filter_kwh=jnp.asarray(0.0))
-        (_, state, _, extra), traj = jax.lax.scan(body, (obs, state, memory, extra), jax.random.split(k_run, n_steps))
+        carry = batched_with((obs, state, memory, extra), key, ctrl_params)  # the body traced once under vmap
+        (_, state, _, extra), traj = jax.lax.scan(body, carry, jax.random.split(k_run, n_steps))
         record = dict(state.production.counts, peak_temperature=state.line.peak_temperature,
                       energy_j=state.line.energy.electrical,
                       piece_tonnes=state.params.mass_per_metre * env.line.segment_length(state.params) / 1000.0,
