@@ -9,6 +9,7 @@ import jaxforge
 
 #: Layer of every module, by the longest matching prefix; a module may import its own layer and the ones below.
 LAYERS = {
+    "jaxforge.batching": 0,  # a tracing aid for vmap (scan carries batched from the start), imports nothing of jaxforge
     "jaxforge.physics": 0,
     "jaxforge.twin": 1,
     "jaxforge.twin.plot": 1,

@@ -209,9 +209,15 @@ def test_with_only_its_heating_corner_the_tracker_is_no_bound(short_stops):
     m = tracked_measurement(np.full(n_pyro, np.nan), np.zeros(n_pyro, bool), np.zeros(5), 29.7, 0, 1, 500.0)
     shape = (tracker.line.config.n_bars, tracker.line.config.n_segments)
     temps = []
+
+    @jax.jit  # one program for both (op by op, the tracker's update compiled about 500 one-operation programs)
+    def updated(p):
+        st = tracker.update(p, tracker.init(p, m, jnp.full(shape, 1050.0)), m)
+        return st.line.sheared, tracker.temperature(p, st)
+
     for p in (tp, one_corner):
-        st = tracker.update(p, tracker.init(p, m, np.full(shape, 1050.0)), m)
-        temps.append(np.where(np.asarray(st.line.sheared), np.nan, np.asarray(tracker.temperature(p, st))))
+        sheared, temperature = updated(p)
+        temps.append(np.where(np.asarray(sheared), np.nan, np.asarray(temperature)))
     assert np.all((temps[0] >= temps[1] - 1e-3) | np.isnan(temps[0]))
     assert np.nanmax(temps[0] - temps[1]) > 0.05
 

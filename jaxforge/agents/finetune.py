@@ -34,7 +34,7 @@ import optax
 from flax import struct
 
 from jaxforge.agents.networks import all_finite
-from jaxforge.devices import batched_with
+from jaxforge.batching import batched_with
 from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 #: Fine-tuning steps that train.py runs by default after PPO in warm-hold mode (DRL_wh).

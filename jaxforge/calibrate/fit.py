@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxforge.batching import batched_with
 from jaxforge.calibrate.replay import Replays, replay, replay_bar
 from jaxforge.twin import HeatingLine, LineParams, line_config, line_params
 
@@ -266,7 +267,8 @@ class Calibrator:
             return (z, state), value
 
         def run(z, state):
-            (z, state), values = jax.lax.scan(iteration, (z, state), None, length=self.config.chunk)
+            carry = batched_with((z, state), z)  # vmapped over starts: the body traced once
+            (z, state), values = jax.lax.scan(iteration, carry, None, length=self.config.chunk)
             return z, state, values[-1]
 
         return opt, jax.jit(jax.vmap(run))

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxforge.batching import batched_with
 from jaxforge.twin import NORMAL, HeatingLine, LineParams
 
 #: Readings nearer than this many segment lengths to either end of the bar are not compared (the twin's
@@ -179,6 +180,7 @@ def replay_bar(line: HeatingLine, params: LineParams, bar: Replays, entry) -> Pr
         state, _ = line.step_measured(params, state, power, disp, mode)
         return state, view(state)
 
+    start = batched_with(start, params, bar, entry)  # vmapped over bars: the body traced once
     final, (seen, compare, along) = jax.lax.scan(period, start, (bar.power, bar.displacement, bar.mode))
     seen0, compare0, along0 = view(start)
     cat = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxforge.batching import batched_with
 from jaxforge.twin import HeatingLine, line_config, line_params
 from jaxforge.twin import pyrometers as pyr
 from jaxforge.twin.linelog import LogWriter
@@ -115,7 +116,7 @@ def _simulator(plant, n_segments: int, hold_every: int):
         reading0, ps = read(jax.random.fold_in(k_read, 10**6), state, ps)
         keys = jax.random.split(k_read, n_steps)
         _, (time, mode, head, power, reading, done, exits) = jax.lax.scan(
-            period, (state, ps), (jnp.arange(n_steps), keys))
+            period, batched_with((state, ps), keys, lp), (jnp.arange(n_steps), keys))
         # Rows: the initial state, then after every period until the one in which the bar leaves.
         steps = jnp.argmax(done)  # index of that period
         cat = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731

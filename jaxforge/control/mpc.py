@@ -55,7 +55,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from jaxforge.devices import batched_with
+from jaxforge.batching import batched_with
 from jaxforge.env import episode_objective
 from jaxforge.env import scenarios as scn
 from jaxforge.env.heating import EXIT_ERROR_SCALE, OBJECTIVE_TERMS, EnvState

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from jaxforge.batching import batched_with
 from jaxforge.physics import enthalpy, temperature
 from jaxforge.twin import HeatingLine, LineConfig, LineParams, LineState
 
@@ -333,7 +334,7 @@ class Estimator:
             x = jnp.where(use, updated, x)
             return (x, outlier.at[j].set(bad)), None
 
-        carry0 = (x0, jnp.zeros(n_pyro, bool))
+        carry0 = batched_with((x0, jnp.zeros(n_pyro, bool)), x0, reading)  # under vmap: the body traced once
         x, outlier = jax.lax.scan(one, carry0, jnp.arange(n_pyro))[0]
         # When most readings disagree with the estimate, the estimate is wrong, not the pyrometers (a
         # controller started mid-bar, a line far from its twin): use them all, as a gate cannot tell.

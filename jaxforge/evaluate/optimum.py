@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxforge.devices import batched_with, map_batches
+from jaxforge.batching import batched_with
+from jaxforge.devices import map_batches
 from jaxforge.env import OBJECTIVE_TERMS, episode_objective
 
 

@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.devices import batched_with, map_batches
+from jaxforge.batching import batched_with
+from jaxforge.devices import map_batches
 from jaxforge.twin.spec import SPEC
 
 @dataclasses.dataclass(frozen=True)

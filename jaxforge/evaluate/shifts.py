@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxforge.devices import batched_with
+from jaxforge.batching import batched_with
 from jaxforge.evaluate import controllers as ctl
 from jaxforge.evaluate.optimum import OptimumConfig, optimise
 from jaxforge.evaluate.rollout import Controller, episode_keys, format_table, run_families, run_per_key
