@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from throughput import machine  # noqa: E402
 
+from jaxforge.batching import batched_with  # noqa: E402
 from jaxforge.env.scenarios import SENSOR_FAULTS  # noqa: E402
 from jaxforge.estimate import drift as D  # noqa: E402
 from jaxforge.estimate import measurement  # noqa: E402
@@ -126,7 +127,7 @@ def simulator(env, params, n_bars: int, zone: int, record_innovations: bool = Fa
                     rec = (jnp.where(keep, z, 0.0), jnp.where(keep, count, 0.0))
                 return (s2, e, d, t, done, top, alarm_t), rec
 
-            c0 = (s, e, d, t, jnp.asarray(False), jnp.zeros((2, n_zones), jnp.float32), alarm_t)
+            c0 = batched_with((s, e, d, t, jnp.asarray(False), jnp.zeros((2, n_zones), jnp.float32), alarm_t), kb)
             (s, e, d, t, _, top, alarm_t), rec = jax.lax.scan(step, c0, jax.random.split(k_steps, n_steps))
             gain = jnp.mean(e.gain, 0)
             d = D.bar_end(cfg, thr, d, gain)
@@ -138,7 +139,7 @@ def simulator(env, params, n_bars: int, zone: int, record_innovations: bool = Fa
                 out["z"], out["count"] = rec
             return (e, d, t, alarm_t), out
 
-        carry0 = (e0, D.init(cfg), jnp.asarray(0.0, jnp.float32), inf)
+        carry0 = batched_with((e0, D.init(cfg), jnp.asarray(0.0, jnp.float32), inf), key)  # vmapped: traced once
         (_, _, _, alarm_t), out = jax.lax.scan(bar, carry0, jax.random.split(key, n_bars))
         out["alarm_time"] = alarm_t
         return out

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import line_with_stops
 
+from jaxforge.batching import batched_with
 from jaxforge.env import EnvConfig
 from jaxforge.estimate.tracking import BarTracker, tracker_params
 from jaxforge.experiment import Experiment, build_env
@@ -67,7 +68,7 @@ def _random_power_shifts(env, params, record, n_shifts=4):
             _, state, _, _, _, info = env.step_env(k_step, state, action, params)
             return state, record(state, info)
 
-        return jax.lax.scan(body, state, jax.random.split(key, STEPS))[1]
+        return jax.lax.scan(body, batched_with(state, key), jax.random.split(key, STEPS))[1]
 
     return jax.device_get(jax.jit(jax.vmap(shift))(jax.random.split(jax.random.PRNGKey(3), n_shifts)))
 
