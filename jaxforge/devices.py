@@ -47,4 +47,3 @@ def map_batches(f, xs, batch_size: int):
         xs = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], padded - n, axis=0)]), xs)
     out = jax.lax.map(f, xs, batch_size=size)
     return jax.tree.map(lambda a: a[:n], out)
-

@@ -119,7 +119,7 @@ def make_finetune(config: FinetuneConfig, env, env_params, network, normalize):
             return (obs, state, sums, counts), None
 
         zero = jnp.zeros((), jnp.float32)
-        # Batched from the start under vmap: the body is traced once (devices.batched_with).
+        # Batched from the start under vmap: the body is traced once (jaxforge.batching).
         carry = batched_with((obs, state, (zero, zero, zero), (zero, zero)), key, params, obs_norm)
         (_, _, sums, (desired, overheated)), _ = jax.lax.scan(
             jax.checkpoint(body), carry, jax.random.split(k_noise, n_steps))

@@ -109,7 +109,7 @@ def _episode(env, env_params, controller: Controller, trajectory: bool):
                           pyrometers_rejected=jnp.asarray(0, jnp.int32))
             if "exit_core" in estimate_names:
                 record.update(estimate_sq_exit_core=jnp.asarray(0.0), estimate_n_exit_core=jnp.asarray(0, jnp.int32))
-        # Batched from the start under vmap: the scan's body (the env step) is then traced once (devices.batched_with).
+        # Batched from the start under vmap: the scan's body (the env step) is then traced once (jaxforge.batching).
         carry = batched_with((obs, state, memory, jnp.asarray(False), record), key, ctrl_params)
         (_, _, _, done, record), traj = jax.lax.scan(body, carry, jax.random.split(k_run, n_steps))
         record["finished"] = done
