@@ -392,7 +392,7 @@ class TwinPLC:
         for slot in sorted(np.flatnonzero(done & ~self._slot_done), key=lambda i: serial[i]):
             if int(serial[slot]) in self._partial:
                 continue  # pieces of it left before this PLC started
-            self._last_exit = np.asarray(state.line.exit_temperature, np.float64)[slot]  # indexed on the host: no JAX op
+            self._last_exit = np.asarray(state.line.exit_temperature, np.float64)[slot]  # on the host: no JAX op
             finished = (int(serial[slot]), self._last_exit)
             self.finished.append(self._last_exit)
             self.history.append(finished)
