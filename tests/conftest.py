@@ -9,14 +9,17 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 # The suite's time is XLA compiling, not computing (a test's programs run for milliseconds): LLVM at -O0 compiles
-# them 2-3x faster (bench/NOTES.md, "The test suite's time").  It changes the last bits of float results (no fused
-# multiply-adds), so the tests that compare against stored bit-exact references are marked
-# ``default_optimisation`` and run again in a process at XLA's default level (``_rerun_at_default``).  The
-# subprocesses of tests inherit it.  JAXFORGE_TEST_XLA_OPT=default runs everything at the default level.
-O0_FLAG = "--xla_backend_optimization_level=0"
+# them 2-3x faster (bench/NOTES.md, "The test suite's time"), and XLA:CPU's older loop emitters instead of its
+# MLIR fusion emitters compile them in about two thirds of the time again ("The test suite's time, sixth look").
+# Both change the last bits of float results (no fused multiply-adds), so the tests that compare against stored
+# bit-exact references are marked ``default_optimisation`` and run again in a process at XLA's defaults
+# (``_rerun_at_default``).  The subprocesses of tests inherit the flags.  JAXFORGE_TEST_XLA_OPT=default runs
+# everything at XLA's defaults.
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 AT_O0 = os.environ.get("JAXFORGE_TEST_XLA_OPT", "O0") != "default"
-if AT_O0 and O0_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + O0_FLAG).strip()
+if AT_O0:
+    _flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in FAST_COMPILE_FLAGS if f not in _flags])
 
 import jax  # noqa: E402
 
@@ -62,7 +65,7 @@ def _rerun_at_default(item):
     import sys
 
     env = dict(os.environ, JAXFORGE_TEST_XLA_OPT="default")
-    flags = env.get("XLA_FLAGS", "").replace(O0_FLAG, "").strip()
+    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split() if f not in FAST_COMPILE_FLAGS)
     env["XLA_FLAGS"] = flags
     if not flags:
         env.pop("XLA_FLAGS")
