@@ -278,3 +278,43 @@ def test_the_bound_that_skips_the_check_never_skips_a_period_the_check_flags():
         needed, flagged, above = (np.asarray(x) for x in run(keys, jnp.asarray(action, jnp.float32)))
         assert above.max() <= 1e-3 and flagged.any() and not (flagged & ~needed).any()
         assert (~needed).mean() > skipped, (~needed).mean()
+
+
+def test_a_large_batch_runs_the_predictions_on_the_few_envs_that_need_them_with_the_same_result(monkeypatch):
+    # In a batch of at least FILTER_FEW_FROM envs, at most FILTER_FEW of which need the filter's predictions,
+    # they run on those envs alone (gathered, scattered back): the step equals the one-cond path's, with 0, 1,
+    # FILTER_FEW and more envs needing them, the filter cutting power in the hot ones.
+    from jaxforge.env import wrappers
+    env = make()
+    params = env.default_params("held-out")
+    n = 8
+    keys = jax.random.split(jax.random.PRNGKey(2), n)
+    full = jnp.ones(env.num_actions, jnp.float32)
+
+    def compiled(few_from, few):
+        monkeypatch.setattr(wrappers, "FILTER_FEW_FROM", few_from)
+        monkeypatch.setattr(wrappers, "FILTER_FEW", few)
+        return jax.jit(jax.vmap(lambda k, s: env.step_env(k, s, full, params)))  # traced at its first call
+
+    def active(info):  # (n,) whether the filter cut a zone of each env
+        return np.asarray(info["filter_active"]).reshape(n, -1).any(-1)
+
+    _, cold = jax.jit(jax.vmap(env.reset, (0, None)))(keys, params)
+    one_cond = compiled(10**9, 2)
+    hot, cut = cold, None
+    for _ in range(int(params.max_steps)):  # full power until the filter cuts in every env
+        _, nxt, _, _, _, info = one_cond(keys, hot)
+        if active(info).all():
+            cut = np.asarray(info["filter_power_cut"]).reshape(n, -1).sum(-1)
+            break
+        hot = nxt
+    assert cut is not None and (cut > 0).all()
+    gathered = compiled(4, 2)
+    for n_hot in (0, 1, 2, 3, n):
+        batch = jax.tree.map(lambda c, h, k=n_hot: c.at[:k].set(h[:k]), cold, hot)
+        a, b = one_cond(keys, batch), gathered(keys, batch)
+        np.testing.assert_array_equal(active(b[-1]), np.arange(n) < n_hot)
+        # To rounding: the search's trials in a program of 2 envs round differently (a cut 5e-6 apart).
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            y = np.asarray(y)
+            np.testing.assert_allclose(np.asarray(x), y, rtol=2e-5, atol=2e-5 * float(np.max(np.abs(y), initial=0)))

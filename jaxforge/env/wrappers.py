@@ -402,14 +402,23 @@ def _may_pass_limit(line, ops: dict, slack: float = 0.05):
     return jnp.any(checked & (bound[None] > ops["limit"][:, None, None] - slack))
 
 
+#: A batch of at least ``FILTER_FEW_FROM`` envs in which at most ``FILTER_FEW`` need the filter's predictions
+#: runs them on those envs alone, gathered (in training from a trained DRL_n policy at 2048 envs: none in 60-78 %
+#: of the steps, at most 11 in any; bench/NOTES.md).  Smaller batches (the tests, the evaluation's few episodes)
+#: keep the one ``cond`` and compile no second copy of the predictions.
+FILTER_FEW = 16
+FILTER_FEW_FROM = 256
+
+
 def _only_where_needed(f, needed, ops: dict, c: dict):
     """``f(ops, c)`` where ``needed``, ``c`` elsewhere: the caller's ``f`` gives ``c`` back (in what is read
     after it) wherever it is not needed, so per env this is ``f`` itself, skipped.  One env (the edge
     controller): a ``lax.cond``.  Batched (the trainer's and the evaluation's vmap over environments, seeds
     and configurations) a vmapped ``cond`` would run ``f`` for every env at every step, so a rule for the
-    whole batch skips it in one ``cond`` when no env of the batch needs it (bench/NOTES.md: gathering the envs
-    that do into a smaller batch ran no faster and doubled the compile).  Nested vmaps are merged into one
-    batch first.  Reverse mode (fine-tuning through the twin) differentiates the plain per-env form:
+    whole batch skips it in one ``cond`` when no env of the batch needs it; in a batch of at least
+    :data:`FILTER_FEW_FROM` envs of which at most :data:`FILTER_FEW` need it, ``f`` runs on those alone,
+    gathered, and its results are scattered back (the rest of the batch as skipped).  Nested vmaps are merged
+    into one batch first.  Reverse mode (fine-tuning through the twin) differentiates the plain per-env form:
     ``custom_vmap`` has no reverse-mode rule."""
 
     def keep(ops, c):
@@ -427,8 +436,21 @@ def _only_where_needed(f, needed, ops: dict, c: dict):
     @jax.custom_batching.custom_vmap
     def on_batch(needed_b, ops_b, c_b):
         """A batch of envs stacked on a leading axis: one decision for all of them."""
-        return jax.lax.cond(jnp.any(needed_b), lambda o, c: jax.vmap(plain)(needed_b, o, c), lambda o, c: c,
-                            ops_b, c_b)
+        b = needed_b.shape[0]
+        full = lambda o, c: jax.vmap(plain)(needed_b, o, c)  # noqa: E731
+        if b < FILTER_FEW_FROM:
+            return jax.lax.cond(jnp.any(needed_b), full, lambda o, c: c, ops_b, c_b)
+
+        def few(o, c):
+            (idx,) = jnp.nonzero(needed_b, size=FILTER_FEW, fill_value=b)
+            take = jnp.minimum(idx, b - 1)
+            o_k, c_k = jax.tree.map(lambda a: a[take], (o, c))
+            out_k = jax.vmap(plain)(needed_b[take] & (idx < b), o_k, c_k)
+            return jax.tree.map(lambda a, v: a.at[idx].set(v, mode="drop"), c, out_k)
+
+        count = jnp.sum(needed_b)
+        branch = jnp.where(count == 0, 0, jnp.where(count <= FILTER_FEW, 1, 2))
+        return jax.lax.switch(branch, [lambda o, c: c, few, full], ops_b, c_b)
 
     @on_batch.def_vmap
     def _merge_outer(n, batched, needed_b, ops_b, c_b):
