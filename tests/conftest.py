@@ -136,6 +136,17 @@ def free_endpoint():
     return _free_endpoint
 
 
+def assert_leaves_close(a, b, rtol: float):
+    """Every leaf of the pytrees ``a`` and ``b`` equal to ``rtol`` of itself, with an absolute slack of ``rtol``
+    times the leaf's largest magnitude (values near 0 in a leaf of large ones); NaN equals NaN.  For two programs
+    that compute the same thing but that XLA may fuse, and so round, differently."""
+    import numpy as np
+
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        y = np.asarray(y)
+        np.testing.assert_allclose(np.asarray(x), y, rtol=rtol, atol=rtol * float(np.nanmax(np.abs(y), initial=0)))
+
+
 def line_with_stops(directory, shift_s: float, stop_duration_s: tuple, mean_time_between_stops_s: float) -> str:
     """The default line's file with its ``[production]`` shifts and stops replaced, written into ``directory``:
     many stops in a short test."""

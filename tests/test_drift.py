@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_leaves_close
 
 from jaxforge.estimate import Estimator, EstimatorConfig, Measurement, estimator_params
 from jaxforge.estimate import drift as D
@@ -57,9 +58,7 @@ def test_the_estimator_gives_the_same_state_with_the_innovations():
         a = update(params, a, at(i))
         b, inn = with_innovation(params, b, at(i))
         innovations.append(inn)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        y = np.asarray(y)  # NaN (no reading yet) equals NaN
-        np.testing.assert_allclose(np.asarray(x), y, rtol=1e-4, atol=1e-4 * float(np.nanmax(np.abs(y), initial=0)))
+    assert_leaves_close(a, b, 1e-4)  # NaN (no reading yet) equals NaN
     # The innovations: used only where a bar was read, and small on the line the twin is (3 K noise).
     used = np.stack([np.asarray(inn.used) for inn in innovations])
     assert used.any() and not used[~np.asarray(meas.present)].any()

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_leaves_close
 
 from jaxforge.env import SCENARIOS, EnvConfig, HeatingEnv, Scenario, wrap
 from jaxforge.twin import MW, LineConfig
@@ -102,9 +103,7 @@ def test_a_fresh_episode_given_ahead_is_what_the_auto_reset_starts():
     given = step_given(step_keys, state, action, params, reset(step_keys, params))
     # Equal to float32 rounding: the two are different programs, which XLA may fuse and so round differently
     # (at its default optimisation level they are equal bit for bit; the suite compiles for speed).
-    for a, b in zip(jax.tree.leaves(drawn), jax.tree.leaves(given)):
-        b = np.asarray(b)
-        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-6, atol=1e-6 * float(np.max(np.abs(b), initial=0)))
+    assert_leaves_close(drawn, given, 1e-6)
     # A pool drawn with other keys: the ended envs start it, the others go on unchanged.
     pool_obs, pool_state = reset(jax.random.split(jax.random.PRNGKey(5), 4), params)
     obs, nxt, *_, info = step_given(step_keys, state, action, params, (pool_obs, pool_state))

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_leaves_close
 
 from jaxforge.env import EnvConfig, HeatingEnv, Scenario, wrap
 from jaxforge.env.scenarios import SCENARIOS, Uncertainty
@@ -315,6 +316,4 @@ def test_a_large_batch_runs_the_predictions_on_the_few_envs_that_need_them_with_
         a, b = one_cond(keys, batch), gathered(keys, batch)
         np.testing.assert_array_equal(active(b[-1]), np.arange(n) < n_hot)
         # To rounding: the search's trials in a program of 2 envs round differently (a cut 5e-6 apart).
-        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-            y = np.asarray(y)
-            np.testing.assert_allclose(np.asarray(x), y, rtol=2e-5, atol=2e-5 * float(np.max(np.abs(y), initial=0)))
+        assert_leaves_close(a, b, 2e-5)
